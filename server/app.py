@@ -119,6 +119,8 @@ def create_app(settings: Settings | None = None, *, lab: Any = None, executor: A
             services = Services(settings=settings, lab=the_lab, db=db, tokens=tokens, cows=CowRecords(db),
                                 recorder=recorder, hub=hub, bus=bus, admin_token_path=admin_path, version=_version())
             hub.on_fault = services.fault
+            from server.calibration_service import calibration_service  # noqa: PLC0415 - issue 7: restore the
+            calibration_service(services)  # active calibration and its stale flag before anything moves
             if executor == "auto":
                 services.executor = _build_executor(services)
             else:

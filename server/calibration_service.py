@@ -9,8 +9,14 @@ One `CalibrationService` per console (created on first use, kept on `Services.ca
 - runs: `calibrate_stereo` in a background thread, progress as "calibration" WS events, the
   results (RMS, per-view errors, Table 3.1) and the Figs. 3.8–3.10 plots as PNG;
 - named calibrations: shipped ones in config/calibration/ (read-only) and the user's in
-  `<data_dir>/calibrations/` (a user file shadows a shipped one of the same name); save, import
-  (OpenCV YAML or Bouguet .mat), export (both), compare (`compare_calibrations`), activate;
+  `Settings.calibration_dir` (default `<data_dir>/calibrations/`; a user file shadows a shipped one
+  of the same name); save, import (OpenCV YAML or Bouguet .mat), export (both), compare
+  (`compare_calibrations`), activate. A name that exists (user or shipped) is never overwritten
+  unless the request says `overwrite`;
+- persistence (server/calibration/store.py): the YAML files, the captures as PNG pairs with their
+  corners, and the active name with the stale flag in the console's SQLite; all reloaded when the
+  console starts (the app creates this service in its lifespan), so a restart neither forgets a
+  capture nor lifts a stale mark;
 - the stale rule: activating a new stereo calibration replaces the lab's rig and marks the
   camera→robot transform STALE (two good calibrations of one rig disagree by millimetres in the
   camera frame — issue 7), so `POST /apply` is refused until the point-cloud re-fit ran
@@ -46,8 +52,8 @@ from core.calibration.volume import working_volume_grid
 from core.calibration_format import stereo_rig_from_bouguet_mat, stereo_rig_from_opencv_yaml
 from core.frames import transform_points
 from core.stereo_rig import StereoRig
-from drivers.calibration_files import save_stereo_rig
 from drivers.config_files import config_dir
+from server.calibration.store import CalibrationStore, NameExists, StoredCapture
 from server.camera_hub import SIDES
 from server.events import jsonable
 from server.services import BadInput
@@ -76,7 +82,6 @@ class Capture:
     capture_id: int
     view: StereoView
     thumb_jpeg: bytes
-    images: tuple[np.ndarray, np.ndarray]
     source: str          # "live" (a frame pair) or "sim" (the automatic routine)
     frame_id: int | None
     at: float
@@ -127,15 +132,45 @@ class CalibrationService:
         self.services = services
         self._lock = threading.RLock()
         self._captures: dict[int, Capture] = {}
-        self._ids = itertools.count(1)
         self._tasks: dict[int, Task] = {}
         self._task_ids = itertools.count(1)
-        self.user_dir = Path(services.settings.data_dir) / "calibrations"
+        settings = services.settings
+        folder = getattr(settings, "calibration_dir", None) or Path(settings.data_dir) / "calibrations"
+        self.user_dir = Path(folder)
         self.user_dir.mkdir(parents=True, exist_ok=True)
+        self.store = CalibrationStore(self.user_dir, services.db)
         configured = (services.lab.config.get("calibration") or {}).get("file", "calibration/sim_lab.yaml")
         self.active_name = Path(str(configured)).stem
         self.stale = False
+        self.restore_error: str | None = None
         services.calibration_stale = False  # read by POST /apply (server/routers/jobs.py)
+        for stored in self.store.load_captures():
+            self._captures[stored.capture_id] = Capture(
+                stored.capture_id, StereoView(str(stored.capture_id), stored.corners_left, stored.corners_right),
+                stored.thumb_jpeg, stored.source, stored.frame_id, stored.at)
+        self._ids = itertools.count(max(self._captures, default=0) + 1)
+        self._restore_active()
+
+    def _restore_active(self) -> None:
+        """The active calibration and its stale flag as the last run of the console left them."""
+        state = self.store.active()
+        if state is None:
+            return
+        try:
+            rig = self.load(state.name)
+            self._check_resolution(rig, "name")
+        except (BadInput, NotFound) as error:
+            # The active file is gone or unusable: keep the configured rig but refuse cups until
+            # someone activates a calibration and re-fits (or keeps) the transform.
+            self.restore_error = f"the active calibration {state.name!r} could not be restored: {error}"
+            log.error("%s", self.restore_error)
+            self._set_stale(True, self.restore_error, persist=False)
+            return
+        if state.kept_T_robot_camera is not None:
+            rig = rig.with_T_robot_camera(state.kept_T_robot_camera)
+        self.services.lab.rig = rig
+        self.active_name = state.name
+        self._set_stale(state.stale, "restored at start", persist=False)
 
     # -- the board and live detection ---------------------------------------------------------
 
@@ -182,8 +217,9 @@ class CalibrationService:
             capture_id = next(self._ids)
             view = views[0]
             view = StereoView(str(capture_id), view.corners_left, view.corners_right)
-            capture = Capture(capture_id, view, _thumbnail(left, right, view), (left, right), source, frame_id,
-                              time.time())
+            capture = Capture(capture_id, view, _thumbnail(left, right, view), source, frame_id, time.time())
+            self.store.save_capture(StoredCapture(capture_id, view.corners_left, view.corners_right, capture.thumb_jpeg,
+                                                  source, frame_id, capture.at), left, right)
             self._captures[capture_id] = capture
         self.services.bus.publish("calibration", {"event": "captured", **capture.as_dict()})
         return capture.as_dict()
@@ -203,10 +239,20 @@ class CalibrationService:
         with self._lock:
             if self._captures.pop(capture_id, None) is None:
                 raise NotFound(f"capture_id: no capture {capture_id}")
+            self.store.delete_capture(capture_id)
+
+    def capture_images(self, capture_id: int) -> tuple[np.ndarray, np.ndarray]:
+        """The captured pair as stored (PNG, lossless)."""
+        with self._lock:
+            if capture_id not in self._captures:
+                raise NotFound(f"capture_id: no capture {capture_id}")
+        return self.store.capture_images(capture_id)
 
     def clear_captures(self) -> int:
         with self._lock:
             count = len(self._captures)
+            for capture_id in list(self._captures):
+                self.store.delete_capture(capture_id)
             self._captures.clear()
         return count
 
@@ -338,17 +384,36 @@ class CalibrationService:
                 found[path.stem] = {"name": path.stem, "source": source, "active": path.stem == self.active_name}
         return list(found.values())
 
-    def save_run(self, run_id: int, name: str, actor: str) -> dict[str, Any]:
+    def _exists(self, name: str) -> str | None:
+        """'user' or 'shipped' if a calibration of that name exists, else None."""
+        try:
+            return self._path(name)[1]
+        except NotFound:
+            return None
+
+    def _save_named(self, name: str, rig: StereoRig, comment: str, overwrite: bool) -> Path:
+        self._check_name(name)
+        existing = self._exists(name)
+        if existing is not None and not overwrite:
+            raise BadInput("name", f"a calibration {name!r} exists already ({existing}); choose another name or "
+                                   "set overwrite (nothing was overwritten)")
+        if overwrite and name == self.active_name:
+            raise BadInput("name", f"{name!r} is the active calibration; save under another name and activate it")
+        try:
+            return self.store.save(name, rig, comment=comment, overwrite=overwrite)
+        except NameExists as error:
+            raise BadInput("name", str(error).removeprefix("name: ")) from None
+
+    def save_run(self, run_id: int, name: str, actor: str, overwrite: bool = False) -> dict[str, Any]:
         result = self.run_calibration(run_id)
         self._check_name(name)
         rig = result.rig.with_T_robot_camera(self.services.lab.rig.T_robot_camera)
-        path = save_stereo_rig(rig, self.user_dir / f"{name}.yaml",
-                               comment=f"stereo calibration run {run_id}, rms {result.rms_px:.4f} px, "
-                                       f"saved by {actor}; T_robot_camera copied from the active calibration "
-                                       "(re-fit it after activating)")
+        path = self._save_named(name, rig, f"stereo calibration run {run_id}, rms {result.rms_px:.4f} px, "
+                                           f"saved by {actor}; T_robot_camera copied from the active calibration "
+                                           "(re-fit it after activating)", overwrite)
         return {"name": name, "source": "user", "path": path.name}
 
-    def import_file(self, name: str, file_name: str, data: bytes) -> dict[str, Any]:
+    def import_file(self, name: str, file_name: str, data: bytes, overwrite: bool = False) -> dict[str, Any]:
         self._check_name(name)
         suffix = Path(file_name or "").suffix.lower()
         try:
@@ -365,18 +430,18 @@ class CalibrationService:
             if isinstance(error, BadInput):
                 raise
             raise BadInput("file", str(error)) from None
+        self._check_resolution(rig, "file")
+        self._save_named(name, rig, f"imported from {Path(file_name).name}", overwrite)
+        return {"name": name, "source": "user", "T_robot_camera": rig.T_robot_camera is not None}
+
+    def _check_resolution(self, rig: StereoRig, field: str) -> None:
         width, height = self.image_size()
         for side in SIDES:
             model = getattr(rig, side)
             if (model.width_px, model.height_px) != (width, height):
-                raise BadInput("file", f"the {side} camera of this calibration is {model.width_px}×{model.height_px} "
-                                       f"but the lab's cameras are {width}×{height}; it is for another camera or "
-                                       "resolution (nothing was saved)")
-        target = self.user_dir / f"{name}.yaml"
-        if target.exists():
-            raise BadInput("name", f"a calibration {name!r} exists already; choose another name (nothing was overwritten)")
-        save_stereo_rig(rig, target, comment=f"imported from {Path(file_name).name}")
-        return {"name": name, "source": "user", "T_robot_camera": rig.T_robot_camera is not None}
+                raise BadInput(field, f"the {side} camera of this calibration is {model.width_px}×{model.height_px} "
+                                      f"but the lab's cameras are {width}×{height}; it is for another camera or "
+                                      "resolution (nothing was saved or changed)")
 
     def export_yaml(self, name: str) -> bytes:
         path, _ = self._path(name)
@@ -406,12 +471,17 @@ class CalibrationService:
 
     def status(self) -> dict[str, Any]:
         return {"active": self.active_name, "stale": self.stale, "stale_message": STALE_MESSAGE if self.stale else None,
+                "restore_error": self.restore_error, "folder": str(self.user_dir),
                 "board": self.board.pattern_text, "square_mm": self.board.square_mm,
                 "image_size_px": list(self.image_size()), "captures": len(self._captures), "sim": self.services.is_sim,
                 "T_robot_camera": None if self.services.lab.rig.T_robot_camera is None
                 else np.round(self.services.lab.rig.T_robot_camera, 4).tolist()}
 
-    def _set_stale(self, stale: bool, reason: str) -> None:
+    def _set_stale(self, stale: bool, reason: str, *, persist: bool = True, actor: str | None = None,
+                   kept_T_robot_camera: Any = None) -> None:
+        if persist:
+            self.store.set_active(self.active_name, stale, kept_T_robot_camera=kept_T_robot_camera, actor=actor,
+                                  reason=reason)
         self.stale = stale
         self.services.calibration_stale = stale
         self.services.bus.publish("calibration", {"event": "stale" if stale else "fresh", "reason": reason,
@@ -420,10 +490,7 @@ class CalibrationService:
     def activate(self, name: str, actor: str) -> dict[str, Any]:
         self._busy_with_job("activate a calibration")
         rig = self.load(name)
-        width, height = self.image_size()
-        if (rig.left.width_px, rig.left.height_px) != (width, height):
-            raise BadInput("name", f"{name} is for {rig.left.width_px}×{rig.left.height_px} images; the lab's are "
-                                   f"{width}×{height}")
+        self._check_resolution(rig, "name")
         old = self.services.lab.rig
         # Keep the old T_robot_camera in the rig so selections still compute, but mark it stale:
         # it was fitted against another camera frame.
@@ -431,14 +498,16 @@ class CalibrationService:
         self.services.lab.rig = rig.with_T_robot_camera(keep_T)
         self.previous_T_robot_camera = keep_T
         self.active_name = name
-        self._set_stale(True, f"{name} activated by {actor}")
+        self.restore_error = None
+        self._set_stale(True, f"{name} activated by {actor}", actor=actor, kept_T_robot_camera=keep_T)
         self.services.recorder.record("calibration", {"event": "activated", "name": name}, actor=actor)
         return self.status()
 
     def keep_transform(self, actor: str) -> dict[str, Any]:
         if self.services.lab.rig.T_robot_camera is None:
             raise BadInput("keep", "there is no camera→robot transform to keep: run the re-fit")
-        self._set_stale(False, f"old T_robot_camera kept by {actor}")
+        self._set_stale(False, f"old T_robot_camera kept by {actor}", actor=actor,
+                        kept_T_robot_camera=self.services.lab.rig.T_robot_camera)
         self.services.recorder.record("calibration", {"event": "kept_T_robot_camera", "name": self.active_name},
                                       actor=actor)
         return self.status()
@@ -498,7 +567,7 @@ class CalibrationService:
 
             lab.rig = save_T_robot_camera(rig, cloud.rigid.T_robot_camera, path,
                                           comment=f"T_robot_camera re-fitted by {actor} (point cloud, {points} points)")
-            self._set_stale(False, f"re-fit by {actor}")
+            self._set_stale(False, f"re-fit by {actor}", actor=actor)
             self.services.recorder.record("calibration", {"event": "refit", "name": self.active_name,
                                                           "rms_mm": cloud.as_dict()["rigid"]["rms_mm"]}, actor=actor)
             body = cloud.as_dict()

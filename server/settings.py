@@ -19,6 +19,8 @@ class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="MOTHERSHIP_", extra="forbid")
 
     data_dir: Path = Field(default=Path("data"), description="SQLite database, admin token, recordings")
+    calibration_dir: Path | None = Field(default=None, description="named calibrations (OpenCV YAML) and "
+                                         "captured pairs (PNG); None: <data_dir>/calibrations")
     config: Path | None = Field(default=None, description="lab config TOML (None: config/default.toml)")
     host: str = "127.0.0.1"
     port: int = Field(default=8000, ge=0, le=65535)

@@ -61,6 +61,7 @@ class SaveBody(BaseModel):
     model_config = ConfigDict(extra="forbid")
     run_id: int = Field(ge=1)
     name: str = Field(min_length=1, max_length=64)
+    overwrite: bool = Field(default=False, description="replace an existing calibration of that name")
 
 
 class RefitBody(BaseModel):
@@ -134,7 +135,7 @@ def saved(principal: Viewer, calibration: CalibrationDep) -> dict:
 
 @router.post("/saved", status_code=201)
 def save(body: SaveBody, principal: Admin, calibration: CalibrationDep) -> dict:
-    return _call(calibration.save_run, body.run_id, body.name, principal.name)
+    return _call(calibration.save_run, body.run_id, body.name, principal.name, body.overwrite)
 
 
 @router.post("/saved/{name}/activate")
@@ -158,7 +159,8 @@ def export_mat(name: str, principal: Viewer, calibration: CalibrationDep) -> Res
 async def import_file(request: Request, principal: Admin, calibration: CalibrationDep,
                       name: Annotated[str, Query(min_length=1, max_length=64)],
                       filename: Annotated[str, Query(min_length=1, max_length=255,
-                                                     description="the uploaded file's name: .mat, .yaml or .yml")]
+                                                     description="the uploaded file's name: .mat, .yaml or .yml")],
+                      overwrite: Annotated[bool, Query(description="replace an existing calibration of that name")] = False
                       ) -> dict:
     """The request body is the file's bytes (Content-Type: application/octet-stream)."""
     data = await request.body()
@@ -166,7 +168,7 @@ async def import_file(request: Request, principal: Admin, calibration: Calibrati
         raise HTTPException(422, "file: the upload is empty")
     if len(data) > MAX_UPLOAD_BYTES:
         raise HTTPException(413, f"file: larger than {MAX_UPLOAD_BYTES} bytes; a calibration file is a few kB")
-    return _call(calibration.import_file, name, filename, data)
+    return _call(calibration.import_file, name, filename, data, overwrite)
 
 
 @router.get("/compare")

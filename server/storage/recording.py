@@ -52,6 +52,21 @@ CONSOLE_MIGRATIONS: tuple[Migration, ...] = (
         CREATE INDEX session_records_by_session ON session_records(session_id, id);
         """,
     ),
+    Migration(
+        103,
+        "the active stereo calibration's name and its camera->robot stale flag (issue 7)",
+        """
+        CREATE TABLE calibration_state (
+            id                        INTEGER PRIMARY KEY CHECK (id = 1),
+            active_name               TEXT NOT NULL,
+            t_robot_camera_stale      INTEGER NOT NULL CHECK (t_robot_camera_stale IN (0, 1)),
+            kept_t_robot_camera_json  TEXT,
+            updated_at                TEXT NOT NULL,
+            actor                     TEXT,
+            reason                    TEXT
+        );
+        """,
+    ),
 )
 
 

@@ -1,9 +1,9 @@
 """The calibration API against the real simulated lab (issue 7, "In the console").
 
-One console per module; the tests run in file order as an operator's session does: no board in
-view → refused; the automatic routine captures a few poses; a calibration runs; it is saved,
-activated (apply refused: stale), re-fitted against the twin (apply allowed again), compared,
-exported and re-imported.
+One console per module (conftest), but no test depends on another having run: what a test needs
+(captures, a finished run, a saved calibration) comes from the fixtures below, which make it on
+first use, and a test that activates a calibration puts the shipped one back (`restore_active`).
+Any single test, or the file in any order, passes.
 """
 
 from __future__ import annotations
@@ -18,12 +18,49 @@ from tests.server.api.conftest import wait_run  # the module-scoped `console` fi
 N_PAIRS = 5
 
 
+@pytest.fixture(scope="module")
+def calibration_run(console) -> int:
+    """A finished stereo run on N_PAIRS auto-captured pairs (the run id)."""
+    c = console.client
+    started = c.post("/api/v1/calibration/sim/auto-capture", json={"n_pairs": N_PAIRS, "seed": 11},
+                     headers=console.headers("operator"))
+    assert started.status_code == 202, started.text
+    assert wait_run(console, f"/api/v1/calibration/runs/{started.json()['run_id']}")["status"] == "done"
+    ids = [cap["capture_id"] for cap in c.get("/api/v1/calibration/captures", headers=console.headers("viewer")).json()["captures"]]
+    run = c.post("/api/v1/calibration/runs", json={"capture_ids": ids[-N_PAIRS:]}, headers=console.headers("operator"))
+    assert run.status_code == 202, run.text
+    done = wait_run(console, f"/api/v1/calibration/runs/{run.json()['run_id']}")
+    assert done["status"] == "done", done
+    return run.json()["run_id"]
+
+
+_names = iter(range(1, 1000))
+
+
+def save_new(console, run_id: int) -> str:
+    """Save the run under a fresh name; return the name."""
+    name = f"mine{next(_names)}"
+    saved = console.client.post("/api/v1/calibration/saved", json={"run_id": run_id, "name": name},
+                                headers=console.headers("admin"))
+    assert saved.status_code == 201, saved.text
+    return name
+
+
+@pytest.fixture()
+def restore_active(console):
+    """After the test: the shipped sim_lab active again with a fresh transform (its own)."""
+    yield
+    c = console.client
+    assert c.post("/api/v1/calibration/saved/sim_lab/activate", headers=console.headers("admin")).status_code == 200
+    assert c.post("/api/v1/calibration/camera-robot/keep", headers=console.headers("admin")).status_code == 200
+
+
 def test_roles_viewer_reads_operator_cannot_activate(console):
     c = console.client
     assert c.get("/api/v1/calibration").status_code == 401
     status = c.get("/api/v1/calibration", headers=console.headers("viewer"))
     assert status.status_code == 200
-    assert status.json()["stale"] is False and status.json()["board"] == "7x7"
+    assert status.json()["board"] == "7x7" and isinstance(status.json()["stale"], bool)
     assert c.post("/api/v1/calibration/captures", headers=console.headers("viewer")).status_code == 403
     assert c.post("/api/v1/calibration/runs", headers=console.headers("viewer")).status_code == 403
     assert c.post("/api/v1/calibration/saved/sim_lab/activate", headers=console.headers("operator")).status_code == 403
@@ -35,12 +72,16 @@ def test_live_detection_and_capture_without_a_board_is_refused_with_a_reason(con
     detect = c.get("/api/v1/calibration/detect?cam=left", headers=console.headers("viewer")).json()
     assert detect["found"] is False and "7x7" in detect["reason"] and detect["corners"] is None
     assert c.get("/api/v1/calibration/detect?cam=middle", headers=console.headers("viewer")).status_code == 422
+    before = c.get("/api/v1/calibration/captures", headers=console.headers("viewer")).json()["captures"]
     refused = c.post("/api/v1/calibration/captures", headers=console.headers("operator"))
     assert refused.status_code == 422
     assert "both cameras must see the whole 7x7 board" in refused.json()["message"]
-    assert c.get("/api/v1/calibration/captures", headers=console.headers("viewer")).json()["captures"] == []
-    too_few = c.post("/api/v1/calibration/runs", headers=console.headers("operator"))
-    assert too_few.status_code == 422 and "at least 4" in too_few.json()["message"]
+    assert c.get("/api/v1/calibration/captures", headers=console.headers("viewer")).json()["captures"] == before
+    ids = [cap["capture_id"] for cap in before][:3]
+    too_few = c.post("/api/v1/calibration/runs", json={"capture_ids": ids or [999]}, headers=console.headers("operator"))
+    assert too_few.status_code == 422 and ("at least 4" in too_few.json()["message"] or "no capture" in too_few.json()["message"])
+    if ids:
+        assert "at least 4" in too_few.json()["message"]
 
 
 def wait_new_frame(console, after_id: int, timeout_s: float = 30.0) -> None:
@@ -78,7 +119,9 @@ def test_live_detection_and_capture_when_both_cameras_see_the_board(console):
         assert c.get(f"/api/v1/calibration/captures/{capture_id}/thumb.jpg", headers=console.headers("viewer")).status_code == 200
         assert c.delete(f"/api/v1/calibration/captures/{capture_id}", headers=console.headers("viewer")).status_code == 403
         assert c.delete(f"/api/v1/calibration/captures/{capture_id}", headers=console.headers("operator")).status_code == 200
-        assert c.get("/api/v1/calibration/captures", headers=console.headers("viewer")).json()["captures"] == []
+        left = c.get("/api/v1/calibration/captures", headers=console.headers("viewer")).json()["captures"]
+        assert capture_id not in [cap["capture_id"] for cap in left]
+        assert not list((console.data_dir / "calibrations" / "captures").glob(f"{capture_id:05d}*"))
     finally:
         world.place_checkerboard(None)
         world.set_teats(tips)
@@ -86,6 +129,7 @@ def test_live_detection_and_capture_when_both_cameras_see_the_board(console):
 
 def test_sim_auto_capture_places_the_board_and_keeps_every_pair(console):
     c = console.client
+    before = len(c.get("/api/v1/calibration/captures", headers=console.headers("viewer")).json()["captures"])
     started = c.post("/api/v1/calibration/sim/auto-capture", json={"n_pairs": N_PAIRS, "seed": 3},
                      headers=console.headers("operator"))
     assert started.status_code == 202, started.text
@@ -93,18 +137,21 @@ def test_sim_auto_capture_places_the_board_and_keeps_every_pair(console):
     assert done["status"] == "done", done
     assert len(done["result"]["captured"]) == N_PAIRS and done["result"]["refused"] == []
     captures = c.get("/api/v1/calibration/captures", headers=console.headers("viewer")).json()["captures"]
-    assert len(captures) == N_PAIRS and all(cap["corners"] == 49 for cap in captures)
+    assert len(captures) == before + N_PAIRS and all(cap["corners"] == 49 for cap in captures)
+    on_disk = console.data_dir / "calibrations" / "captures"
+    for capture_id in done["result"]["captured"]:  # a PNG pair and its corners per capture
+        assert {p.name for p in on_disk.glob(f"{capture_id:05d}*")} >= {f"{capture_id:05d}_left.png",
+                                                                         f"{capture_id:05d}_right.png",
+                                                                         f"{capture_id:05d}.json"}
     thumb = c.get(f"/api/v1/calibration/captures/{captures[0]['capture_id']}/thumb.jpg",
                   headers=console.headers("viewer"))
     assert thumb.status_code == 200 and thumb.headers["content-type"] == "image/jpeg" and thumb.content[:2] == b"\xff\xd8"
     assert c.get("/api/v1/calibration/captures/999/thumb.jpg", headers=console.headers("viewer")).status_code == 404
 
 
-def test_calibration_run_reports_rms_per_view_errors_table_3_1_and_plots(console):
+def test_calibration_run_reports_rms_per_view_errors_table_3_1_and_plots(console, calibration_run):
     c = console.client
-    started = c.post("/api/v1/calibration/runs", json={}, headers=console.headers("operator"))
-    assert started.status_code == 202, started.text
-    done = wait_run(console, f"/api/v1/calibration/runs/{started.json()['run_id']}")
+    done = c.get(f"/api/v1/calibration/runs/{calibration_run}", headers=console.headers("viewer")).json()
     assert done["status"] == "done", done
     result = done["result"]
     truth = c.get("/api/v1/sim/truth", headers=console.headers("viewer")).json()["cameras"]["left"]
@@ -114,31 +161,46 @@ def test_calibration_run_reports_rms_per_view_errors_table_3_1_and_plots(console
     # five views are few, but the rendered truth is recovered to well under 1 %
     assert np.allclose(table["left"]["fc_px"], truth["fc"], rtol=0.01)
     assert all(s > 0 for s in table["left"]["fc_std_px"])
-    console.services.test_run_id = started.json()["run_id"]
     for figure in ("reprojection", "histogram", "distortion"):
-        png = c.get(f"/api/v1/calibration/runs/{started.json()['run_id']}/plots/{figure}.png",
+        png = c.get(f"/api/v1/calibration/runs/{calibration_run}/plots/{figure}.png",
                     headers=console.headers("viewer"))
         assert png.status_code == 200 and png.content[:8] == b"\x89PNG\r\n\x1a\n", figure
-    assert c.get(f"/api/v1/calibration/runs/{started.json()['run_id']}/plots/nope.png",
+    assert c.get(f"/api/v1/calibration/runs/{calibration_run}/plots/nope.png",
                  headers=console.headers("viewer")).status_code == 404
 
 
-def test_save_activate_marks_stale_and_apply_is_refused_until_the_refit(console):
+def test_saving_never_overwrites_a_name_without_the_flag(console, calibration_run):
     c = console.client
-    run_id = console.services.test_run_id
+    run_id = calibration_run
     assert c.post("/api/v1/calibration/saved", json={"run_id": run_id, "name": "mine"},
                   headers=console.headers("operator")).status_code == 403
     assert c.post("/api/v1/calibration/saved", json={"run_id": run_id, "name": "../evil"},
                   headers=console.headers("admin")).status_code == 422
-    saved = c.post("/api/v1/calibration/saved", json={"run_id": run_id, "name": "mine"}, headers=console.headers("admin"))
-    assert saved.status_code == 201, saved.text
-    assert (console.data_dir / "calibrations" / "mine.yaml").is_file()
+    name = save_new(console, run_id)
+    path = console.data_dir / "calibrations" / f"{name}.yaml"
+    first = path.read_bytes()
+    again = c.post("/api/v1/calibration/saved", json={"run_id": run_id, "name": name}, headers=console.headers("admin"))
+    assert again.status_code == 422 and "exists already" in again.json()["message"]
+    shipped = c.post("/api/v1/calibration/saved", json={"run_id": run_id, "name": "sim_lab"},
+                     headers=console.headers("admin"))
+    assert shipped.status_code == 422 and "shipped" in shipped.json()["message"]
+    assert path.read_bytes() == first
+    forced = c.post("/api/v1/calibration/saved", json={"run_id": run_id, "name": name, "overwrite": True},
+                    headers=console.headers("admin"))
+    assert forced.status_code == 201, forced.text
+    assert not [p for p in path.parent.iterdir() if p.name.endswith(".tmp")]
+
+
+def test_save_activate_marks_stale_and_apply_is_refused_until_the_refit(console, calibration_run, restore_active):
+    c = console.client
+    name = save_new(console, calibration_run)
+    assert (console.data_dir / "calibrations" / f"{name}.yaml").is_file()
     unknown = c.post("/api/v1/calibration/saved/nobody/activate", headers=console.headers("admin"))
     assert unknown.status_code == 404 and "nobody" in unknown.json()["message"]
 
     before = console.services.lab.rig
-    active = c.post("/api/v1/calibration/saved/mine/activate", headers=console.headers("admin"))
-    assert active.status_code == 200 and active.json()["stale"] is True and active.json()["active"] == "mine"
+    active = c.post(f"/api/v1/calibration/saved/{name}/activate", headers=console.headers("admin"))
+    assert active.status_code == 200 and active.json()["stale"] is True and active.json()["active"] == name
     assert console.services.lab.rig is not before
     refused = c.post("/api/v1/apply", headers=console.headers("operator"))
     assert refused.status_code == 422
@@ -148,7 +210,7 @@ def test_save_activate_marks_stale_and_apply_is_refused_until_the_refit(console)
     assert c.post("/api/v1/calibration/camera-robot/keep", headers=console.headers("admin")).json()["stale"] is False
     assert c.post("/api/v1/apply", headers=console.headers("operator")).json().get("message") != \
         "camera→robot transform is stale: run the re-fit"
-    assert c.post("/api/v1/calibration/saved/mine/activate", headers=console.headers("admin")).json()["stale"] is True
+    assert c.post(f"/api/v1/calibration/saved/{name}/activate", headers=console.headers("admin")).json()["stale"] is True
 
     started = c.post("/api/v1/calibration/camera-robot", json={"points": 6, "seed": 1}, headers=console.headers("operator"))
     assert started.status_code == 202, started.text
@@ -163,29 +225,36 @@ def test_save_activate_marks_stale_and_apply_is_refused_until_the_refit(console)
     assert after.json().get("message") != "camera→robot transform is stale: run the re-fit"
 
 
-def test_compare_in_the_camera_and_the_robot_frame(console):
+def test_compare_in_the_camera_and_the_robot_frame(console, calibration_run):
     c = console.client
-    body = c.get("/api/v1/calibration/compare?a=sim_lab&b=mine", headers=console.headers("viewer"))
+    name = save_new(console, calibration_run)
+    # its T_robot_camera is the active one's: compare with the camera→robot transform each carries
+    body = c.get(f"/api/v1/calibration/compare?a=sim_lab&b={name}", headers=console.headers("viewer"))
     assert body.status_code == 200, body.text
     body = body.json()
     assert body["camera_frame"]["points"] > 10
-    # the re-fitted calibration agrees with the shipped (true) one in the robot frame within millimetres
-    assert body["robot_frame_mm"]["median"] < 3.0
+    # five views, the shipped transform: the robot frame agrees within millimetres
+    assert body["robot_frame_mm"]["median"] < 5.0
     assert c.get("/api/v1/calibration/compare?a=nobody", headers=console.headers("viewer")).status_code == 404
 
 
-def test_export_and_import_yaml_and_bouguet_mat(console):
+def test_export_and_import_yaml_and_bouguet_mat(console, calibration_run):
     c = console.client
+    name = save_new(console, calibration_run)
     yaml_text = c.get("/api/v1/calibration/saved/sim_lab/export.yaml", headers=console.headers("viewer")).text
-    mat = c.get("/api/v1/calibration/saved/mine/export.mat", headers=console.headers("viewer"))
+    mat = c.get(f"/api/v1/calibration/saved/{name}/export.mat", headers=console.headers("viewer"))
     assert mat.status_code == 200 and mat.content[:6] == b"MATLAB"
-    imported = c.post("/api/v1/calibration/import?name=from_mat&filename=Calib_Results_stereo.mat", content=mat.content,
+    target = f"from_mat_{name}"
+    imported = c.post(f"/api/v1/calibration/import?name={target}&filename=Calib_Results_stereo.mat", content=mat.content,
                       headers={**console.headers("admin"), "Content-Type": "application/octet-stream"})
     assert imported.status_code == 201, imported.text
+    twice = c.post(f"/api/v1/calibration/import?name={target}&filename=Calib_Results_stereo.mat", content=mat.content,
+                   headers={**console.headers("admin"), "Content-Type": "application/octet-stream"})
+    assert twice.status_code == 422 and "exists already" in twice.json()["message"]
     from core.calibration_format import stereo_rig_from_opencv_yaml
 
-    rig = stereo_rig_from_opencv_yaml((console.data_dir / "calibrations" / "from_mat.yaml").read_text())
-    mine = stereo_rig_from_opencv_yaml((console.data_dir / "calibrations" / "mine.yaml").read_text())
+    rig = stereo_rig_from_opencv_yaml((console.data_dir / "calibrations" / f"{target}.yaml").read_text())
+    mine = stereo_rig_from_opencv_yaml((console.data_dir / "calibrations" / f"{name}.yaml").read_text())
     assert np.allclose(rig.left.fc, mine.left.fc) and np.allclose(rig.T, mine.T)
 
     width = console.services.lab.rig.left.width_px
@@ -201,4 +270,4 @@ def test_export_and_import_yaml_and_bouguet_mat(console):
                      headers={**console.headers("admin"), "Content-Type": "application/octet-stream"})
     assert garbage.status_code == 422
     names = {s["name"] for s in c.get("/api/v1/calibration/saved", headers=console.headers("viewer")).json()["saved"]}
-    assert {"sim_lab", "mine", "from_mat"} <= names and "other_res" not in names
+    assert {"sim_lab", name, target} <= names and "other_res" not in names
