@@ -18,6 +18,17 @@ noise the near-coplanar affine map is so ill-conditioned that the loop also wand
 converging, and most trials fail. The pattern's frame matters too: the translation is kept
 from the affine fit, so a pattern whose origin is far from the teats diverges; the pattern is
 used in its cluster frame (origin at the centroid). `FourPointResult.reflection` records it.
+
+Audit against §4.6.3.1 as printed: (1) eq. 4.31 ^C T_M = Ĉp / ^M p on 4×4 homogeneous points —
+the exact affine map through the four pairs; (2) eq. 4.33–4.34 R = A S⁻¹, S = P √Λ Pᵀ from the
+eigen-decomposition of AᵀA, applied to the 3×3 part (on the whole 4×4 the unit-norm columns would
+crush the translation); (3) eq. 4.32 maps the definitive points through the orthogonalised
+transform; (4) only the detected point is replaced, the three good measured points stay fixed,
+100 times. The update is therefore C_w ← C_w + (R − A)·M_w, whose fixed points satisfy
+S·M_w = M_w: with exact good points the true position is one, but not the only one (a reflection
+when det A < 0, which the formulas keep), and with noise the fixed point moves by about
+noise × span / (M_w's height over the plane of the other three) — the amplification that makes
+near-coplanar tips fail without a reflection (server/experiments/misid.py counts both).
 """
 
 from __future__ import annotations

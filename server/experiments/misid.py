@@ -86,6 +86,22 @@ def _one_test(lab, rng, base_tips, k: int, click_sigma_px: float) -> dict[str, f
     verdict = check_against_pattern(measured, pattern, measurement_cov_mm2=covs)
     ours = np.nan if verdict.tips_mm is None else float(np.linalg.norm(verdict.tips_mm[k] - truth[k]))
     others = [i for i in range(4) if i != k]
+    # Why the four-point method fails here (§4.6.3.1 as printed): the same misidentified point with
+    # exact good points and an exact pattern (only the method's own failure: reflections), the
+    # reflection corrected, and the thesis's own simulated misidentification (+50 mm on one coordinate).
+    exact_pattern = TeatPattern.from_tips(truth).points_mm
+    exact = truth.copy()
+    exact[k] = measured[k]
+    four_exact = four_point_orthogonalisation(exact_pattern, exact, worst_index=k)
+    four_corrected = four_point_orthogonalisation(definitive_cow, measured, worst_index=detection.worst_index,
+                                                  correct_reflection=True)
+    sim_rng = np.random.default_rng(int(1000 * abs(truth).sum()) % 2**32)   # own stream: the tests stay as they were
+    sim = measured.copy()
+    sim[k] = truth[k] + (measured[others] - truth[others]).std() * sim_rng.standard_normal(3)
+    sim[k, int(sim_rng.integers(3))] += 50.0 * sim_rng.choice([-1.0, 1.0])
+    sim_detection = detect_by_distances(definitive_cow, sim)
+    four_sim = four_point_orthogonalisation(definitive_cow, sim, worst_index=sim_detection.worst_index)
+    three_sim = three_point_mapping(definitive_cow, sim, worst_index=sim_detection.worst_index)
     return {
         "teat": k + 1,
         "misidentified_mm": float(np.linalg.norm(measured[k] - truth[k])),
@@ -97,7 +113,24 @@ def _one_test(lab, rng, base_tips, k: int, click_sigma_px: float) -> dict[str, f
         "eq429_detected": int(detection.worst_index == k),
         "four_point_reflection": int(four.reflection),
         "other_teats_error_mm": float(np.linalg.norm(measured[others] - truth[others], axis=1).max()),
+        "true_height_over_plane_mm": _height_over_plane(truth, k),
+        "misidentified_height_over_plane_mm": _height_over_plane(exact, k),
+        "four_point_exact_points_mm": float(np.linalg.norm(four_exact.repaired_mm[k] - truth[k])),
+        "four_point_exact_points_reflection": int(four_exact.reflection),
+        "four_point_reflection_corrected_mm": float(np.linalg.norm(four_corrected.repaired_mm[k] - truth[k])),
+        "four_point_thesis_sim_50mm_mm": float(np.linalg.norm(four_sim.repaired_mm[k] - truth[k])),
+        "three_point_thesis_sim_50mm_mm": float(np.linalg.norm(three_sim.repaired_mm[k] - truth[k])),
     }
+
+
+def _height_over_plane(points: np.ndarray, k: int) -> float:
+    """Signed distance (mm) of point k from the plane of the other three, normal oriented upwards (+z):
+    the affine map of eq. 4.31 reverses orientation when the measured point's sign differs from the true one's."""
+    others = [i for i in range(4) if i != k]
+    a, b, c = points[others]
+    normal = np.cross(b - a, c - a)
+    normal = normal / np.linalg.norm(normal) * (1.0 if normal[2] >= 0 else -1.0)
+    return float((points[k] - a) @ normal)
 
 
 def _summarise(rows: list[dict], report: Report, prefix: str, compare: bool) -> None:
@@ -119,6 +152,17 @@ def _summarise(rows: list[dict], report: Report, prefix: str, compare: bool) -> 
                       "three_point": float(np.median(three)), "ours": float(np.nanmedian(ours)) if np.any(ours == ours) else None},
         "max_mm": {"three_point": float(three.max()), "ours": float(np.nanmax(ours)) if np.any(ours == ours) else None},
         "eq429_detected": int(sum(r["eq429_detected"] for r in rows)),
+        # Why (see the notes): counts over the same tests.
+        "four_point_over_mm": {f"{t:g}": int(np.sum(four > t)) for t in (5.0, 20.0, 50.0, 100.0)},
+        "four_point_reflections": int(sum(r["four_point_reflection"] for r in rows)),
+        "side_flipped": int(sum(np.sign(r["true_height_over_plane_mm"]) != np.sign(r["misidentified_height_over_plane_mm"])
+                                for r in rows)),
+        "median_abs_true_height_over_plane_mm": float(np.median([abs(r["true_height_over_plane_mm"]) for r in rows])),
+        "four_point_exact_points_unusable": int(sum(r["four_point_exact_points_mm"] > USABLE_MM for r in rows)),
+        "four_point_exact_points_reflections": int(sum(r["four_point_exact_points_reflection"] for r in rows)),
+        "four_point_reflection_corrected_unusable": int(sum(r["four_point_reflection_corrected_mm"] > USABLE_MM for r in rows)),
+        "four_point_thesis_sim_50mm_unusable": int(sum(r["four_point_thesis_sim_50mm_mm"] > USABLE_MM for r in rows)),
+        "three_point_thesis_sim_50mm_unusable": int(sum(r["three_point_thesis_sim_50mm_mm"] > USABLE_MM for r in rows)),
     }
     report.values[prefix] = values
     if compare:
@@ -136,6 +180,15 @@ def _summarise(rows: list[dict], report: Report, prefix: str, compare: bool) -> 
                   ["ours (check_against_pattern)", values["median_mm"]["ours"], values["max_mm"]["ours"],
                    values["ours_unusable_or_rejected"]]],
                  source="Fig. 5.14")
+    report.table(f"{n} tests: why the four-point method fails (counts of {n})",
+                 ["case", f"four-point > {USABLE_MM:g} mm", "reflections"],
+                 [["as run (doorframe corner, noisy points)", values["four_point_unusable"], values["four_point_reflections"]],
+                  ["same corner, exact good points and pattern", values["four_point_exact_points_unusable"],
+                   values["four_point_exact_points_reflections"]],
+                  ["as run, the polar factor's reflection corrected", values["four_point_reflection_corrected_unusable"], 0],
+                  ["thesis §4.6.3.1 simulation: +50 mm on one coordinate, same noisy points",
+                   values["four_point_thesis_sim_50mm_unusable"], ""]],
+                 source="§4.6.3.1, Fig. 5.14")
 
 
 def run(ctx: ExperimentContext) -> Report:
@@ -186,6 +239,22 @@ def run(ctx: ExperimentContext) -> Report:
                 "11, 14 and 17 unusable for four-point without a threshold.")
     report.note("Four-point and three-point are given eq. 4.29's detection (as the thesis); ours detects, "
                 "relabels and repairs on its own, or rejects the frame (counted as unusable).")
+    v = report.values["twenty"]
+    report.note(f"Four-point (§4.6.3.1 as printed) fails here for two reasons, counted on the same {v['tests']} tests. "
+                "(1) Reflections: eq. 4.31's affine map reverses orientation when the misidentified point lies on the other "
+                f"side of the plane of the other three from the true teat ({v['side_flipped']} tests; the tips are "
+                f"{v['median_abs_true_height_over_plane_mm']:.1f} mm from that plane (median), so any pick along the left "
+                "ray makes the side a coin toss), and eq. 4.33's polar factor of a matrix with det < 0 is a reflection "
+                "(Appendix A claims det R = 1; the formula keeps the sign), on which the loop settles. With exact good "
+                f"points and pattern the method fails {v['four_point_exact_points_unusable']} times "
+                f"({v['four_point_exact_points_reflections']} reflections). (2) Noise: the loop's fixed point is S·M_w = M_w "
+                "(S = √(AᵀA), M_w the pattern's point), which moves by about noise × span / height over the plane, so 1–2 mm "
+                f"noise on near-coplanar tips defeats it without any reflection: {v['four_point_reflection_corrected_unusable']} "
+                "failures with the reflection corrected. The thesis's own simulated misidentification (+50 mm on one "
+                f"coordinate, §4.6.3.1) fails {v['four_point_thesis_sim_50mm_unusable']} of the same tests: the gap to the "
+                "thesis's ~1 in 4 lies in the points (their flatness and noise), not in the doorframe pick.")
+    report.note("The thesis names tests 4, 11, 14 and 17 unusable, 'still out by up to 220mm' (test 11: 166 mm), and never "
+                "gives a threshold: four_point_over_mm counts our errors above 5, 20, 50 and 100 mm.")
     if not long_rows:
         report.note(f"The long variant (--long, {LONG_TRIALS} seeded configurations, ~1 min) was not run.")
     return report
