@@ -1,5 +1,6 @@
 """Each experiment end to end on a tiny configuration: files, JSON keys with the thesis's values,
-and numbers that respond to their inputs (a worse error model gives worse numbers)."""
+and numbers that respond to their inputs (a worse error model gives worse numbers).
+components, pixel, kalman, misid run with seed 1; accuracy, approach, rotary with seed 2."""
 
 from __future__ import annotations
 
@@ -9,15 +10,16 @@ import numpy as np
 import pytest
 
 from server.experiments.framework import ExperimentContext, discover_experiments, run_experiment
+from server.experiments.rotary import schedule_stalls
 from server.experiments.thesis_numbers import load_thesis_numbers
 
 EXPERIMENTS = discover_experiments()
 NUMBERS = load_thesis_numbers()
 
 
-def _run(name, tmp_path, **params):
+def _run(name, tmp_path, *, seed=1, **params):
     out = tmp_path / name
-    report = run_experiment(EXPERIMENTS[name], ExperimentContext(seed=1, out_dir=out, quick=True, params=params))
+    report = run_experiment(EXPERIMENTS[name], ExperimentContext(seed=seed, out_dir=out, quick=True, params=params))
     return report, json.loads((out / "summary.json").read_text()), out
 
 
@@ -79,12 +81,30 @@ def test_kalman_reports_table_5_8_and_noisier_clicks_give_worse_figures(tmp_path
     # the filters reduce the error, as in the thesis
     for name in ("kalman_i", "kalman_ii", "kalman_iii"):
         assert summary["values"][f"{name}_reduction_mean"] > 1.0
-    noisy = run_experiment(EXPERIMENTS["kalman"],
-                           ExperimentContext(seed=1, params={"runs": 2, "click_sigma_px": 2.0, "method": "midpoint"})).summary()["comparisons"]
+    # the lab's filter is the thesis's own §4.4.2 matrices: their run-in gives eq. 4.19 and Table 4.1
+    for key in ("run_in_gain_100_steps.position", "run_in_gain_1000_steps.position", "run_in_gain_1000_steps.velocity"):
+        assert c[key]["ours"] == pytest.approx(c[key]["thesis"], rel=0.02), key
+    for key in ("kalman_i.teat_1.y.overshoot_end_step", "kalman_i.teat_1.y.overshoot_end_step_diagonal_q",
+                "kalman_i.teat_1.y.overshoot_peak_step", "vs_microscribe_no_hole_play.kalman_i.teat_1.y.sigma_mm"):
+        assert key in c, key
+    values = summary["values"]
+    six = values["six_step_mean_abs_error_mm"]
+    assert set(six) == {"measurement", "thesis_lab", "thesis_offline_p0", "ours"}
+    assert six["ours"][-1] < six["measurement"][-1]                      # ours settles within six steps
+    assert six["thesis_offline_p0"][-1] > six["thesis_lab"][-1]          # the offline P0 drifts on 3 mm moves
+    assert 0.0 < values["twenty_one_step_thesis_lab_fixed_gain_pole_radius"] < 1.0
+    noisy_summary = run_experiment(EXPERIMENTS["kalman"], ExperimentContext(
+        seed=1, params={"runs": 2, "overshoot_runs": 2, "click_sigma_px": 2.0, "method": "midpoint"})).summary()
+    noisy = noisy_summary["comparisons"]
     for name in ("measurement", "kalman_i"):
-        ours = np.mean([c[k]["ours"] for k in c if k.startswith(name + ".")])
-        worse = np.mean([noisy[k]["ours"] for k in noisy if k.startswith(name + ".")])
+        ours = np.mean([c[k]["ours"] for k in c if k.startswith(name + ".") and k.endswith(".sigma_mm")])
+        worse = np.mean([noisy[k]["ours"] for k in noisy if k.startswith(name + ".") and k.endswith(".sigma_mm")])
         assert worse > 2.0 * ours, name
+    for name in ("measurement", "thesis_lab", "ours"):       # the six- and 21-step tests respond too
+        assert np.mean(noisy_summary["values"]["six_step_mean_abs_error_mm"][name]) > 2.0 * np.mean(six[name]), name
+    lab = "time-variant (i), thesis lab"
+    assert np.mean(noisy_summary["values"]["twenty_one_step_rms_last10_mm"][lab]) > \
+        2.0 * np.mean(values["twenty_one_step_rms_last10_mm"][lab])
 
 
 def test_misid_reports_fig_5_14_and_noisier_clicks_give_worse_repairs(tmp_path):
@@ -99,11 +119,89 @@ def test_misid_reports_fig_5_14_and_noisier_clicks_give_worse_repairs(tmp_path):
     assert values["median_mm"]["ours"] < 5.0
     noisy = run_experiment(EXPERIMENTS["misid"],
                            ExperimentContext(seed=1, params={"tests": 8, "click_sigma_px": 3.0})).summary()
-    assert noisy["values"]["twenty"]["median_mm"]["three_point"] > values["median_mm"]["three_point"]
-    assert noisy["values"]["twenty"]["median_mm"]["ours"] > values["median_mm"]["ours"]
+    # the four-point diagnosis is counted on the same tests
+    assert 0 <= values["four_point_exact_points_reflections"] <= 8
+    assert values["four_point_over_mm"]["5"] >= values["four_point_over_mm"]["100"]
+    assert {"four_point_reflection_corrected_unusable", "four_point_thesis_sim_50mm_unusable", "side_flipped"} <= set(values)
+    lines = (out / "tests.csv").read_text().strip().splitlines()
+    assert len(lines) == 1 + 8 and "four_point_exact_points_mm" in lines[0]
+    noisy = run_experiment(EXPERIMENTS["misid"],
+                           ExperimentContext(seed=1, params={"tests": 8, "click_sigma_px": 3.0})).summary()
+    worse = noisy["values"]["twenty"]
+    assert worse["median_mm"]["three_point"] > values["median_mm"]["three_point"]
+    assert worse["median_mm"]["ours"] > values["median_mm"]["ours"]
+    assert worse["median_mm"]["four_point"] > values["median_mm"]["four_point"]
 
 
 def test_misid_long_variant_runs_its_trials(tmp_path):
     summary = run_experiment(EXPERIMENTS["misid"], ExperimentContext(seed=2, params={"tests": 4, "trials": 8})).summary()
     assert summary["values"]["long"]["tests"] == 8
     assert "long.four_point_max_mm" in summary["comparisons"]
+
+
+def test_accuracy_reports_tables_5_5_5_6_6_1_and_worse_clicks_give_worse_vision(tmp_path):
+    tiny = dict(configurations=2, measurements=2, measure_components=False)
+    report, summary, out = _run("accuracy", tmp_path, seed=2, **tiny)
+    _check_structure(summary, out, csv=["vision_errors.csv", "positioning_errors.csv"],
+                     png=["fig_5_5_positioning_x_teat1.png", "fig_5_6_vision_errors_in_order.png",
+                          "fig_5_7_vision_errors_vs_position.png"])
+    c = summary["comparisons"]
+    assert c["teat_4.y.mean_mm"]["thesis"] == -3.44 and c["teat_4.y.mean_mm"]["source"] == "Table 5.5"
+    assert c["teat_2.x.sigma_mm.corrected"]["thesis"] == 1.235
+    assert c["vision.z.sigma_mm"]["thesis"] == 1.171 and c["vision.z.sigma_mm"]["source"] == "Table 5.6"
+    assert c["propagated.teat_3.x.two_sigma_mm"]["thesis"] == 5.88
+    # the twins carry the thesis's component σ's, so eq. 6.3 from them lands on Table 6.1's totals
+    for n in range(1, 5):
+        for a in "xy":
+            entry = c[f"propagated.teat_{n}.{a}.two_sigma_mm"]
+            assert abs(entry["difference"]) < 0.1 * entry["thesis"] + 0.05
+    values = summary["values"]
+    assert values["vision_points"] == 2 * 2 * 4 and values["positioning_points"] == 2 * 4
+    # every cup, corrected, lands within the 5 mm capture radius of §1.5.5
+    assert values["positioning_within_goal"]["corrected"] == 1.0
+    lines = (out / "vision_errors.csv").read_text().strip().splitlines()
+    assert len(lines) == 1 + 16
+
+    worse = run_experiment(EXPERIMENTS["accuracy"],
+                           ExperimentContext(seed=2, quick=True, params={**tiny, "click_sigma_px": 5.0})).summary()
+    base_sigma = np.mean([c[f"vision.{a}.sigma_mm"]["ours"] for a in "xyz"])
+    worse_sigma = np.mean([worse["comparisons"][f"vision.{a}.sigma_mm"]["ours"] for a in "xyz"])
+    assert worse_sigma > 2.0 * base_sigma
+
+
+def test_approach_reports_fig_5_8_and_worse_clicks_give_worse_errors(tmp_path):
+    tiny = dict(tests=2, steps=3)
+    report, summary, out = _run("approach", tmp_path, seed=2, **tiny)
+    _check_structure(summary, out, csv=["approach_errors.csv"], png=["fig_5_8_approach_errors.png"])
+    c = summary["comparisons"]
+    assert [c[f"teat_{n}.best_x_step"]["thesis"] for n in range(1, 5)] == [3, 4, 4, 5]
+    assert c["steps"]["source"] == "Fig. 5.8" and c["steps"]["ours"] == 3
+    depth = summary["values"]["mean_depth_mm"]
+    assert depth[0] > depth[-1] + 300.0          # it really approaches
+    assert depth[0] > 1000.0
+    errors = np.array(summary["values"]["mean_abs_error_mm"])
+    assert errors.shape == (3, 4, 3)
+
+    worse = run_experiment(EXPERIMENTS["approach"],
+                           ExperimentContext(seed=2, quick=True, params={**tiny, "click_sigma_px": 5.0})).summary()
+    assert np.mean(worse["values"]["mean_abs_error_mm"]) > 2.0 * np.mean(errors)
+
+
+def test_schedule_takes_every_stall_when_fast_and_skips_when_slow():
+    taken, busy = schedule_stalls([5.0, 5.0, 5.0], 9.0)
+    assert taken == [0, 1, 2] and busy == pytest.approx(23.0)
+    taken, _ = schedule_stalls([20.0, 20.0, 20.0], 9.0)
+    assert taken == [0, 3, 6]
+
+
+def test_rotary_reports_throughput_beside_the_thesis_context(tmp_path):
+    report, summary, out = _run("rotary", tmp_path, seed=2, cows=1, speed_mm_s=25.0, clock_speed=20.0)
+    _check_structure(summary, out, csv=["rotary_cows.csv"], png=["rotary_cycle_times.png"])
+    c = summary["comparisons"]
+    assert c["cows_per_hour"]["thesis"] == 300 and c["cows_per_hour"]["source"] == "§1.1"
+    assert c["cows_per_hour_vs_amr"]["thesis"] == 90
+    assert c["cycle_median_s"]["thesis"] == 60
+    values = summary["values"]
+    assert values["speed_used_mm_s"] <= 25.0
+    assert values["cows"] == 1 and len(values["cycle_s"]) == 1 and values["cycle_s"][0] > 0
+    assert values["stall_interval_s"] == pytest.approx(40 * 900.0 / values["speed_used_mm_s"] / 40, rel=1e-6)
