@@ -91,14 +91,16 @@ class SliderRig:
         return {"truth": np.array(truth), "vision": np.array(vision), "cov": np.array(covs),
                 "microscribe": np.array(probe), "microscribe_no_play": np.array(still)}
 
-    def stationary_repeats(self, reading_mm: float, count: int = 20) -> np.ndarray:
-        """(count, 4, 3) Microscribe readings of the rig at one reading, moved away and back between."""
-        out = []
+    def stationary_repeats(self, reading_mm: float, count: int = 20) -> tuple[np.ndarray, np.ndarray]:
+        """(count, 4, 3) Microscribe readings of the rig at one reading, moved away and back between:
+        (as the world's probe reads, the same without the tip's play in the hole)."""
+        out, still = [], []
         for _ in range(count):
             self.set(reading_mm + 10.0)
             self.set(reading_mm)
             out.append(self.microscribe())
-        return np.array(out)
+            still.append(self.lab.world.microscribe.measure_robot(self.truth(), in_hole=False))
+        return np.array(out), np.array(still)
 
 
 def _filter(vision: np.ndarray, covs: np.ndarray, *, step_s: float, setup: str) -> tuple[np.ndarray, TeatTracker]:
@@ -175,6 +177,12 @@ def _twenty_one_step_test(rig: SliderRig, report: Report) -> None:
         series[f"time-variant (i), {label}"] = variant
         series[f"steady-state gains, {label}"] = _steady_pass(data["vision"], tracker.last_gain)
         gains[setup] = tracker.last_gain
+    # What-if (not the thesis's): the same fixed gain started with the slider's true velocity instead of
+    # the two-point difference — isolates what the fixed gain does with a poor start.
+    A, C = transition_matrix(1.0), measurement_matrix()
+    fixed = SteadyStateFilter(A, C, gains["thesis_lab"], state_from(data["vision"][1], truth[1] - truth[0]))
+    series["steady-state gains, thesis lab, true-velocity start (what-if)"] = np.array(
+        [data["vision"][0], data["vision"][1]] + [fixed.step(z.reshape(-1))[:12].reshape(4, 3) for z in data["vision"][2:]])
     rows = []
     for name, values in series.items():
         err = values - truth
@@ -187,8 +195,10 @@ def _twenty_one_step_test(rig: SliderRig, report: Report) -> None:
     per_axis = {}
     for ref in ("truth", "microscribe"):
         rms = {name: np.sqrt(np.mean((values - data[ref]) ** 2, axis=0)) for name, values in series.items()}
-        for setup in ("thesis lab", "ours"):
-            tv, ss = rms[f"time-variant (i), {setup}"], rms[f"steady-state gains, {setup}"]
+        for setup, steady in (("thesis lab", "steady-state gains, thesis lab"), ("ours", "steady-state gains, ours"),
+                              ("what-if", "steady-state gains, thesis lab, true-velocity start (what-if)")):
+            tv = rms[f"time-variant (i), {'ours' if setup == 'ours' else 'thesis lab'}"]
+            ss = rms[steady]
             per_axis[f"{setup}_vs_{ref}"] = {
                 "time_variant_better_than_measurement": int(np.sum(tv < rms["measurement"])),
                 "steady_better_than_measurement": int(np.sum(ss < rms["measurement"])),
@@ -225,7 +235,7 @@ def _twenty_one_step_test(rig: SliderRig, report: Report) -> None:
 
 def _hundred_one_step_test(rig: SliderRig, report: Report, seed: int) -> dict:
     data = rig.sweep(-50.0, STEPS - 1, 1.0)
-    repeats = rig.stationary_repeats(-50.0)
+    repeats, repeats_still = rig.stationary_repeats(-50.0)
     run = {"truth": data["truth"], "vision": data["vision"], "microscribe": data["microscribe"], "repeats": repeats}
     estimates = run_filters(run, seed)
     truth = data["truth"]
@@ -305,14 +315,20 @@ def _hundred_one_step_test(rig: SliderRig, report: Report, seed: int) -> dict:
     # mm (teats 1, 2) though the filter follows a straight slider path — so the probe read y to ≲ 0.1 mm.
     # Our probe adds the tip's play in the 2 mm hole (σ ≈ play/2 per horizontal axis); without it:
     still = data["microscribe_no_play"]
-    est = _thesis_offline_i(data["vision"], still)
-    for key, values in (("measurement", data["vision"]), ("kalman_i", est)):
-        std_still = np.std(values[-LAST:] - still[-LAST:], axis=0)
+    no_play = run_filters({"truth": truth, "vision": data["vision"], "microscribe": still, "repeats": repeats_still}, seed)
+    no_play_rows = []
+    for key, name in (("measurement", "measurement"), ("kalman_i", "kalman_i_thesis_p0"), ("kalman_ii", "kalman_ii"),
+                      ("kalman_iii", "kalman_iii")):
+        std_still = np.std(no_play[name][-LAST:] - still[-LAST:], axis=0)
         for n in range(4):
             for a, axis in enumerate("xyz"):
                 report.compare(f"vs_microscribe_no_hole_play.{key}.teat_{n + 1}.{axis}.sigma_mm", float(std_still[n, a]),
                                f"table_5_8.{key}", index=(n, a), better=None if key == "measurement" else "lower",
-                               what="σ of (estimate − Microscribe reading) with the probe's Table 6.2/6.3 noise only")
+                               what="σ of (estimate − Microscribe reading), the probe with Table 6.2/6.3 noise only "
+                                    "(its readings also give Q and (ii)/(iii)'s process covariances)")
+        no_play_rows.append([labels[name], *std_still.reshape(-1)])
+    report.table("101 steps: σ of (estimate − Microscribe reading), last 40 steps, mm — the probe without the tip's play",
+                 header, no_play_rows, source="Table 5.8")
     return data
 
 
@@ -413,11 +429,15 @@ def run(ctx: ExperimentContext) -> Report:
                 "the run-in of exactly these reproduces eq. 4.19 and Table 4.1's gains, run_in_gain_* below). The printed "
                 "P₀ = 0.001·I is §6.5.3's offline 101-step choice; applied to the short runs (column 'thesis_offline_p0') it "
                 "trusts a two-point velocity that is off by ≈1 mm/step and drifts.")
+    per_axis = report.values["twenty_one_step_per_axis"]
     report.note("21 steps, steady-state pass: the fixed final gain K ≈ [0.19, 0.016] has closed-loop poles at |z| ≈ 0.90 "
                 "(values twenty_one_step_thesis_lab_*), a ≈10-step memory — half the run — so the two-point start's "
-                "velocity error (RMS ≈ 1.1 / 0.4 / 1.6 mm/step on x / y / z here) is integrated before it is corrected, and "
-                "the pass is worse than the measurements on most teat axes. The thesis saw improvements on two of the four "
-                "axes it plotted; we do not reproduce that, and the thesis does not say how its second pass was started.")
+                "velocity error (RMS ≈ 1.1 / 0.4 / 1.6 mm/step on x / y / z here) is integrated before it is corrected: the "
+                f"pass beats the measurements on {per_axis['thesis lab_vs_truth']['steady_better_than_measurement']} of 12 "
+                "teat axes. Started with the slider's true velocity instead (a what-if, not the thesis's), the same gain "
+                f"beats them on {per_axis['what-if_vs_truth']['steady_better_than_measurement']} and the time-variant pass on "
+                f"{per_axis['what-if_vs_truth']['steady_better_than_time_variant']}: the thesis's 'beneficial' on some axes "
+                "fits a second pass with a better start than the two-point difference, which the thesis does not describe.")
     report.note("Fig. 5.12a: with Q = Matlab's full cov() of the 101-step errors, its x–y and y–z cross terms (sampling noise "
                 "of ~1e-2 mm², as §6.5.3 describes) let the large x/z start-up errors leak into y, so teat 1's y overshoot "
                 "peaks at step ≈13 and ends ≈22–27; with cov()'s variances only it peaks at 5 and ends at ≈8. The thesis's "
