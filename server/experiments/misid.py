@@ -54,17 +54,17 @@ def doorframe_pixel_right(world, t_s: float) -> tuple[np.ndarray, np.ndarray]:
                      "point (check world.toml's floor camera pose)")
 
 
-def _configuration(rng: np.random.Generator, base_tips: np.ndarray) -> np.ndarray:
-    """An arbitrary teat configuration: each teat moved ±20 mm horizontally, ±10 mm vertically, the
+def _configuration(rng: np.random.Generator, base_tips: np.ndarray, height_mm: float = 10.0) -> np.ndarray:
+    """An arbitrary teat configuration: each teat moved ±20 mm horizontally, ±height_mm vertically, the
     cluster shifted ±40 mm in y (the rig's universal joints and slider)."""
-    tips = base_tips + rng.uniform([-20, -20, -10], [20, 20, 10], (4, 3))
+    tips = base_tips + rng.uniform([-20, -20, -height_mm], [20, 20, height_mm], (4, 3))
     tips[:, 1] += rng.uniform(-40, 40)
     return tips
 
 
-def _one_test(lab, rng, base_tips, k: int, click_sigma_px: float) -> dict[str, float]:
+def _one_test(lab, rng, base_tips, k: int, click_sigma_px: float, height_mm: float = 10.0) -> dict[str, float]:
     world = lab.world
-    world.set_teats(_configuration(rng, base_tips))
+    world.set_teats(_configuration(rng, base_tips, height_mm))
     t = lab.clock.now_s()
     truth = world.true_tips_robot(t)
     definitive = world.probe_tips(t)                       # the Microscribe: her pattern
@@ -196,6 +196,7 @@ def run(ctx: ExperimentContext) -> Report:
     tests = int(ctx.param("tests", report.numbers.raw("fig_5_14.tests")))
     trials = int(ctx.param("trials", LONG_TRIALS if ctx.long else 0))
     sigma = float(ctx.param("click_sigma_px", 0.6))
+    height = float(ctx.param("height_mm", 10.0))   # ± spread of the tips' heights (the thesis gives none)
     lab = open_lab(seed=ctx.seed, config_path=ctx.config_path)
     try:
         lab.world.use_rig()
@@ -203,12 +204,12 @@ def run(ctx: ExperimentContext) -> Report:
         rng = np.random.default_rng([ctx.seed, 5, 6])
         rows = []
         for i in range(tests):
-            rows.append(_one_test(lab, rng, base, i % 4, sigma))
+            rows.append(_one_test(lab, rng, base, i % 4, sigma, height))
             ctx.progress(0.05 + (0.9 if not trials else 0.2) * (i + 1) / tests, f"test {i + 1}/{tests}")
         long_rows = []
         long_rng = np.random.default_rng([ctx.seed, 1000])
         for i in range(trials):
-            long_rows.append(_one_test(lab, long_rng, base, i % 4, sigma))
+            long_rows.append(_one_test(lab, long_rng, base, i % 4, sigma, height))
             if (i + 1) % 25 == 0 or i + 1 == trials:
                 ctx.progress(0.25 + 0.7 * (i + 1) / trials, f"long variant: trial {i + 1}/{trials}")
         corner_px, corner = doorframe_pixel_right(lab.world, lab.clock.now_s())
@@ -217,7 +218,7 @@ def run(ctx: ExperimentContext) -> Report:
     _summarise(rows, report, "twenty", compare=True)
     if long_rows:
         _summarise(long_rows, report, "long", compare=True)
-    report.values.update({"click_sigma_px": sigma, "doorframe_corner_robot_mm": corner,
+    report.values.update({"click_sigma_px": sigma, "height_mm": height, "doorframe_corner_robot_mm": corner,
                           "doorframe_corner_right_px": corner_px})
     keys = list(rows[0])
     report.csv("tests.csv", ["test", *keys], [[i + 1, *[r[k] for k in keys]] for i, r in enumerate(rows)])
@@ -266,4 +267,4 @@ DESCRIPTION = ("§5.6: twenty tests, the misidentified teat cycled 1–4, the ri
 EXPERIMENTS = [Experiment(NAME, DESCRIPTION, run, needs_truth=True,
                           hardware_note="it needs the Microscribe's pattern and the teats' true positions",
                           long_variant=f"{LONG_TRIALS} seeded configurations instead of twenty",
-                          params=("tests", "trials", "click_sigma_px"))]
+                          params=("tests", "trials", "click_sigma_px", "height_mm"))]
