@@ -523,14 +523,20 @@ class CalibrationService:
         if busy:
             raise Busy(f"a cup job is running: cannot {what} now")
 
-    def start_refit(self, points: int, seed: int, actor: str) -> Task:
-        """The point-cloud camera→robot procedure (issue 7 (b)) with the lab's robot; in simulation
-        the marker is observed through the world's true cameras (the twin). Saves into the active
-        calibration (a user copy when the active one is shipped) and clears the stale mark."""
+    def start_refit(self, points: int, seed: int, actor: str, visits: int = 2) -> Task:
+        """The point-cloud camera→robot procedure (issue 7 (b)) with the lab's robot: the marker is
+        measured by snapping to it in both cameras' images near the pixels the current calibration
+        predicts (server.calibration.camera_to_robot_procedure.SnapMarkerObserver); in simulation
+        the images are rendered from the world with the marker on the twin's true flange. Saves
+        into the active calibration (a user copy when the active one is shipped) and clears the
+        stale mark. In simulation the result carries `sim_check`: the tips over the working volume
+        against the ground truth as the robot realises it (the acceptance figure) and against the
+        simulated world's frame (+ the robot's Table 5.4 mean error), computed after the fit."""
         world = getattr(self.services.lab, "world", None)
         if world is None or not self.services.is_sim:
-            raise Busy("the guided camera→robot procedure needs the marker observer: in this build only the "
-                       "simulated lab has one (snap-to-marker on hardware is not built yet)")
+            raise Busy("the guided camera→robot procedure needs the cameras' marker images: in this build only "
+                       "the simulated lab renders the marker (on hardware: snap-to-marker on the live frames is "
+                       "built — SnapMarkerObserver — but not wired to the console's camera hub yet)")
         if points < 6:
             raise BadInput("points", "a point cloud needs at least 6 robot positions")
         self._busy_with_job("move the robot for the re-fit")
@@ -543,35 +549,44 @@ class CalibrationService:
 
         def work(task: Task, progress) -> dict:
             from server.calibration.camera_to_robot_procedure import (  # noqa: PLC0415
+                cloud_targets_camera,
                 poses_for_marker_targets,
                 run_point_cloud,
+                save_T_robot_camera,
             )
-            from server.calibration.sim_session import DEFAULT_MARKER_FLANGE_MM, marker_observer  # noqa: PLC0415
+            from server.calibration.sim_session import (  # noqa: PLC0415
+                DEFAULT_MARKER_FLANGE_MM,
+                snap_marker_observer,
+                sim_ground_truth_check,
+            )
 
             rig = lab.rig
+            # The prediction (where to look, where to go) comes from the current — possibly stale —
+            # transform; with none, from the configured mount.
             guess = rig.T_robot_camera if rig.T_robot_camera is not None else world.mount.T
-            grid = working_volume_grid(rig, counts=(4, 3, 3), margin=0.2)
-            rng = np.random.default_rng(seed)
-            picks = np.sort(rng.choice(len(grid), size=min(points, len(grid)), replace=False))
-            poses = poses_for_marker_targets(transform_points(guess, grid[picks]), DEFAULT_MARKER_FLANGE_MM)
-            observer = marker_observer(world, twin, seed=seed)
+            poses = poses_for_marker_targets(transform_points(guess, cloud_targets_camera(rig, points, seed)),
+                                             DEFAULT_MARKER_FLANGE_MM)
+            observer = snap_marker_observer(world, twin, rig, guess, seed=seed)
             home = lab.robot.pose()
             try:
                 cloud = run_point_cloud(lab.robot, observer, rig, poses=poses, marker_flange_mm=DEFAULT_MARKER_FLANGE_MM,
-                                        speed="fast", on_progress=lambda d, t, m: progress(0.9 * d / t, m))
+                                        speed="fast", visits=visits,
+                                        on_progress=lambda d, t, m: progress(0.9 * d / t, m))
             finally:
                 lab.robot.move_linear(home, speed="fast", wait=True)
             progress(0.95, "saving into the active calibration")
             path = self._active_user_path()
-            from server.calibration.camera_to_robot_procedure import save_T_robot_camera  # noqa: PLC0415
-
             lab.rig = save_T_robot_camera(rig, cloud.rigid.T_robot_camera, path,
-                                          comment=f"T_robot_camera re-fitted by {actor} (point cloud, {points} points)")
+                                          comment=f"T_robot_camera re-fitted by {actor} (point cloud, "
+                                                  f"{len(cloud.points_camera)} points × {visits} visits, marker "
+                                                  "snapped in both images)")
             self._set_stale(False, f"re-fit by {actor}", actor=actor)
             self.services.recorder.record("calibration", {"event": "refit", "name": self.active_name,
                                                           "rms_mm": cloud.as_dict()["rigid"]["rms_mm"]}, actor=actor)
             body = cloud.as_dict()
             body["saved_as"] = self.active_name
+            body["marker"] = {"accepted": observer.accepted, "rejected": len(observer.rejected)}
+            body["sim_check"] = sim_ground_truth_check(world, twin, lab.rig, cloud.rigid.T_robot_camera)
             return body
 
         return self._start("camera_robot", work)

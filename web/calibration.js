@@ -220,9 +220,21 @@ function showRun(task) {
 function showRefit(task) {
   const rigid = task.result.rigid;
   const ortho = Math.max(...rigid.orthogonality_errors.map(Math.abs));
-  say("refit-status", `re-fitted from ${task.result.points} positions and saved into ${task.result.saved_as}`, "good");
+  const r = task.result;
+  say("refit-status", `re-fitted from ${r.points} positions × ${r.visits} visits and saved into ${r.saved_as}`, "good");
   const kv = document.getElementById("refit-kv");
-  kv.replaceChildren(
+  const rows = [];
+  if (r.marker) rows.push(el("dt", { text: "marker snaps" }),
+    el("dd", { text: `${r.marker.accepted} measured, ${r.marker.rejected} rejected (snap failed or epipolar error); ${r.rejected.length} positions dropped` }));
+  if (r.sim_check) {
+    const c = r.sim_check;
+    rows.push(
+      el("dt", { text: "tips vs robot-realised truth (acceptance)", title: c.what }),
+      el("dd", { text: `median ${fmt(c.robot_mm.median, 3)} mm, p95 ${fmt(c.robot_mm.p95, 3)} mm — what cup placement sees`, id: "refit-robot-truth" }),
+      el("dt", { text: "tips vs simulated world frame", title: c.what }),
+      el("dd", { text: `median ${fmt(c.world_mm.median, 3)} mm, p95 ${fmt(c.world_mm.p95, 3)} mm (includes the robot's Table 5.4 mean error ${c.robot_mean_error_mm.map((v) => fmt(v, 2)).join(", ")} mm, invisible to a robot-referenced fit)` }));
+  }
+  kv.replaceChildren(...rows,
     el("dt", { text: "residual RMS" }), el("dd", { text: `${fmt(rigid.rms_mm, 3)} mm` }),
     el("dt", { text: "orthogonality error" }), el("dd", { text: ortho.toExponential(1) }),
     el("dt", { text: "thesis's least squares" }), el("dd", { text: `${fmt(task.result.affine.rms_mm, 3)} mm RMS, orthogonality ${Math.max(...task.result.affine.orthogonality_errors.map(Math.abs)).toExponential(1)}` }),
@@ -276,7 +288,8 @@ async function saveRun() {
   const name = document.getElementById("save-name").value.trim();
   if (!cal.lastRun) return;
   try {
-    await api("POST", "/calibration/saved", { run_id: cal.lastRun.run_id, name });
+    const overwrite = document.getElementById("save-overwrite").checked;
+    await api("POST", "/calibration/saved", { run_id: cal.lastRun.run_id, name, overwrite });
     say("save-status", `saved as ${name}`, "good");
     loadStatus();
   } catch (e) { say("save-status", `not saved: ${e.message}`, "bad"); }
@@ -329,7 +342,9 @@ async function start() {
   });
   document.getElementById("run").addEventListener("click", () => startTask("stereo", "/calibration/runs",
     { drop_outliers: document.getElementById("drop-outliers").checked }));
-  const refit = () => startTask("camera_robot", "/calibration/camera-robot", { points: Number(document.getElementById("refit-points").value) });
+  const refit = () => startTask("camera_robot", "/calibration/camera-robot", {
+    points: Number(document.getElementById("refit-points").value),
+    visits: Number(document.getElementById("refit-visits").value) });
   document.getElementById("refit").addEventListener("click", refit);
   document.getElementById("stale-refit").addEventListener("click", () => { document.getElementById("refit-panel").scrollIntoView(); refit(); });
   document.getElementById("stale-keep").addEventListener("click", async () => {

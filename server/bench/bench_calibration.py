@@ -5,8 +5,23 @@ The world is the default lab (config/world.toml): TRUE cameras = thesis Table 3.
 fc ≈ 2590 px, om, T) on the floor; the 8×8-square board (30 mm squares) is rendered with the
 renderer's noise (2 DN) and blur (0.6 px) at 20 poses 780–1150 mm away, the teat rig taken down.
 The robot twin carries thesis Table 5.4's pose errors (mean −0.44, −0.45, 0.02 mm; σ 0.19–0.34 mm
-per move), so the robot frame the cameras are fitted to is the controller's: figures are given
-against the true positions and against "where the robot goes" (true − the Table 5.4 mean bias).
+per move).
+
+Which ground truth. The robot frame is defined by its controller: a point's position "in the
+robot frame" is the command that puts the tool on it. On the Table 5.4 robot that is the true
+(simulated-world) position minus the mean error, and a constant offset between the simulated
+world's robot frame and the controller's is invisible to any robot-referenced calibration (thesis
+§6.1 after Table 5.4: the mean error may be the Microscribe→robot transform). So the ACCEPTANCE
+figures (`tips_vs_robot_truth_*`) are against the ground truth as the robot realises it; the
+`tips_vs_world_truth_*` figures are against the simulated world's frame and carry the 0.63 mm
+Table 5.4 offset. `placement_*` shows which one matters: the robot is commanded to put the marker
+on each estimated tip and the true distance from the true tip is measured — it is what the
+robot-realised figure predicts (exactly so on a robot with the bias but no per-move scatter).
+
+Measurement: the marker (drivers/sim/render/marker.py) is snapped in both rendered images
+(server.calibration.camera_to_robot_procedure.SnapMarkerObserver) near the pixels predicted from
+the calibration under test and a camera→robot guess ~5 mm / 0.3° off the mount (~20 px in the images); the true marker
+position is used only by the oracle cross-check (`marker_image_path_vs_oracle_max_mm`).
 
 Two references for the point-cloud re-fit (server/calibration/camera_to_robot_procedure.py):
 "robot" (the controller's positions; automatic) and "microscribe" (the simulated probe on the
@@ -28,12 +43,16 @@ from core.calibration.uncertainty import triangulation_uncertainty
 from drivers.sim.clock import ManualClock
 from drivers.sim.microscribe import Microscribe
 from drivers.sim.render.effects import Effects
-from drivers.sim.robot_physics import TABLE_5_4_MEAN_MM
+from drivers.sim.robot_physics import TABLE_5_4_MEAN_MM, TABLE_5_4_SIGMA_MM
 from drivers.sim.world_config import build_world, load_world_table
 from server.bench.registry import Benchmark, BenchContext, Figure
 from core.calibration.volume import working_volume_grid
 from core.frames import transform_points
+from core.frames import make_transform
+from scipy.spatial.transform import Rotation
 from server.calibration.camera_to_robot_procedure import (
+    DEFAULT_CLOUD_POINTS,
+    DEFAULT_CLOUD_VISITS,
     poses_for_marker_targets,
     register_microscribe_frame,
     run_axis_method,
@@ -45,28 +64,37 @@ from server.calibration.sim_session import (
     SimMarkerProbe,
     marker_observer,
     sim_robot,
+    snap_marker_observer,
     tips_in_robot_frame,
     true_tips_over_volume,
 )
 
 N_PAIRS = 20
-CLOUD_POINTS = 24
+CLOUD_POINTS = DEFAULT_CLOUD_POINTS  # 48 positions, each visited twice (see _spread figures)
+CLOUD_VISITS = DEFAULT_CLOUD_VISITS
+# The camera→robot guess the procedure predicts the marker's pixels with (and chooses where to go
+# from): the mount, ~5 mm and 0.3° off — what a stale transform or a tape-measured mount gives.
+GUESS_ERROR = make_transform(Rotation.from_rotvec(np.radians(0.3) * np.array([0.6, -0.8, 0.0])).as_matrix(),
+                             [3.0, -3.0, 3.0])
 # The axis method's start: the marker near the middle of the working volume.
-CLOUD_CENTRE = np.array([[1.0, 0, 0, 1595.0], [0, 1.0, 0, 62.0], [0, 0, 1.0, 550.0], [0, 0, 0, 1.0]])
+CLOUD_CENTRE = np.array([[1.0, 0, 0, 1595.0], [0, 1.0, 0, -48.0], [0, 0, 1.0, 550.0], [0, 0, 0, 1.0]])
+
+
+def guess_T(world) -> np.ndarray:
+    return world.mount.T @ GUESS_ERROR
 
 
 def cloud_targets(rig, T_robot_camera_guess, count: int, seed: int) -> np.ndarray:
     """Marker targets spread through the volume the (believed) cameras see, mapped to the robot with
-    a rough T_robot_camera (the configured mount: a guess is enough to choose where to go)."""
-    grid = working_volume_grid(rig, counts=(4, 3, 3), margin=0.2)
-    rng = np.random.default_rng(seed)
-    picks = rng.choice(len(grid), size=min(count, len(grid)), replace=False)
-    return transform_points(T_robot_camera_guess, grid[np.sort(picks)])
+    a rough T_robot_camera (a guess is enough to choose where to go)."""
+    from server.calibration.camera_to_robot_procedure import cloud_targets_camera  # noqa: PLC0415
+
+    return transform_points(T_robot_camera_guess, cloud_targets_camera(rig, count, seed))
 
 
 def _register_microscribe(world, twin, driver, rig, seed):
     """§2.1.5: the marker probed at six of the cloud's targets farthest apart (greedy), translation fitted."""
-    targets = cloud_targets(rig, world.mount.T, CLOUD_POINTS, seed + 500)
+    targets = cloud_targets(rig, guess_T(world), CLOUD_POINTS, seed + 500)
     chosen = [int(np.argmax(np.linalg.norm(targets - targets.mean(axis=0), axis=1)))]
     while len(chosen) < 6:
         gap = np.min(np.linalg.norm(targets[:, None, :] - targets[chosen][None, :, :], axis=2), axis=1)
@@ -77,16 +105,23 @@ def _register_microscribe(world, twin, driver, rig, seed):
 
 
 def _tip_figures(label, what, estimate, tips, reachable, target=True) -> list[Figure]:
+    """tips_vs_robot_truth_* (the acceptance figure: against the command that puts the tool on each
+    true tip) and tips_vs_world_truth_* (against the simulated world's frame: + the Table 5.4 offset)."""
     error = np.linalg.norm(estimate - tips, axis=1)
     error_robot = np.linalg.norm(estimate - reachable, axis=1)
     out = []
-    for name, e, against in (("", error, "the TRUE positions"), ("_robot_frame", error_robot, "where the robot goes")):
+    suffix = f"_{label}" if label else ""
+    for name, e, against, accept in (
+            ("robot", error_robot, "the ground truth as the robot realises it (true − Table 5.4 mean error: the "
+             "command that puts the tool on the tip) — ACCEPTANCE", target),
+            ("world", error, "the simulated world's frame (the robot's Table 5.4 mean error, 0.63 mm, is in "
+             "this figure; no robot-referenced calibration can see it)", False)):
         med, p95 = float(np.median(e)), float(np.percentile(e, 95))
-        out.append(Figure("calibration", f"tips_error{name}_{label}_median_mm", med, "mm", len(tips),
-                          f"{what}: tips over the volume against {against}", "< 0.5" if target else None,
-                          bool(med < 0.5) if target else None))
-        out.append(Figure("calibration", f"tips_error{name}_{label}_p95_mm", p95, "mm", len(tips), "p95 of the same",
-                          "< 1.0" if target else None, bool(p95 < 1.0) if target else None))
+        out.append(Figure("calibration", f"tips_vs_{name}_truth{suffix}_median_mm", med, "mm", len(tips),
+                          f"{what}: teat tips over the volume (exact pixels) against {against}",
+                          "< 0.5" if accept else None, bool(med < 0.5) if accept else None))
+        out.append(Figure("calibration", f"tips_vs_{name}_truth{suffix}_p95_mm", p95, "mm", len(tips),
+                          "p95 of the same", "< 1.0" if accept else None, bool(p95 < 1.0) if accept else None))
     return out
 
 
@@ -96,16 +131,33 @@ def _world(seed: int):
     return build_world(table, clock=ManualClock())
 
 
-def _fit_and_check(world, twin, driver, rig, tips, left, right, seed, T_robot_microscribe=None):
-    """The point-cloud re-fit; T_robot_microscribe given: against the probe (reference "microscribe")."""
-    observer = marker_observer(world, twin, seed=seed)
-    targets = cloud_targets(rig, world.mount.T, CLOUD_POINTS, seed)
+def _fit_and_check(world, twin, driver, rig, tips, left, right, seed, T_robot_microscribe=None, *,
+                   points=CLOUD_POINTS, visits=CLOUD_VISITS, oracle=False):
+    """The point-cloud re-fit, the marker snapped in rendered images (oracle=True: the true
+    projections instead — a cross-check only); T_robot_microscribe given: against the probe."""
+    guess = guess_T(world)
+    observer = (marker_observer(world, twin, seed=seed) if oracle
+                else snap_marker_observer(world, twin, rig, guess, seed=seed))
+    targets = cloud_targets(rig, guess, points, seed)
     poses = poses_for_marker_targets(targets, DEFAULT_MARKER_FLANGE_MM)
     probe = dict(reference="microscribe", probe=SimMarkerProbe(world, twin),
                  T_robot_microscribe=T_robot_microscribe) if T_robot_microscribe is not None else {}
-    cloud = run_point_cloud(driver, observer, rig, poses=poses, marker_flange_mm=DEFAULT_MARKER_FLANGE_MM, **probe)
+    cloud = run_point_cloud(driver, observer, rig, poses=poses, marker_flange_mm=DEFAULT_MARKER_FLANGE_MM,
+                            visits=visits, speed="fast", **probe)
     estimate = tips_in_robot_frame(rig, cloud.rigid.T_robot_camera, left, right)
     return cloud, estimate
+
+
+def _placement(twin, driver, estimate, tips, count: int):
+    """Command the marker onto each of the first `count` estimated tips (estimates are controller
+    coordinates) and measure, in the simulated world, how far the TRUE marker lands from the TRUE tip."""
+    poses = poses_for_marker_targets(estimate[:count], DEFAULT_MARKER_FLANGE_MM)
+    landed = []
+    for pose in poses:
+        driver.move_linear(pose, speed="fast", wait=True)
+        flange = twin.physics.flange_pose(twin.clock.now_s())
+        landed.append(transform_points(flange, DEFAULT_MARKER_FLANGE_MM[None, :])[0])
+    return np.linalg.norm(np.array(landed) - tips[:count], axis=1)
 
 
 def run(ctx: BenchContext) -> list[Figure]:
@@ -138,22 +190,41 @@ def run(ctx: BenchContext) -> list[Figure]:
                           T_error < 0.3, extra={"T_error_mm": (rig.T - truth.T).tolist(), "T_std_mm": rig.T_std.tolist()}))
 
     tips, left, right = true_tips_over_volume(world)
-    reachable = tips - np.asarray(TABLE_5_4_MEAN_MM)  # the controller's coordinates of the true points
+    reachable = tips - np.asarray(TABLE_5_4_MEAN_MM)  # the commands that put the tool on the true tips
     with sim_robot(seed=ctx.seed) as (twin, driver):
         cloud, estimate = _fit_and_check(world, twin, driver, rig, tips, left, right, ctx.seed)
-        error = np.linalg.norm(estimate - tips, axis=1)
-        error_robot = np.linalg.norm(estimate - reachable, axis=1)
-        figures.append(Figure("calibration", "tips_error_median_mm", float(np.median(error)), "mm", len(tips),
-                              f"teat tips over the working volume (exact pixels) after the {CLOUD_POINTS}-point "
-                              "re-fit, against the TRUE positions (includes the robot's Table 5.4 mean bias 0.63 mm)",
-                              "< 0.5", bool(np.median(error) < 0.5)))
-        figures.append(Figure("calibration", "tips_error_p95_mm", float(np.percentile(error, 95)), "mm", len(tips),
-                              "p95 of the same", "< 1.0", bool(np.percentile(error, 95) < 1.0)))
-        figures.append(Figure("calibration", "tips_error_robot_frame_median_mm", float(np.median(error_robot)), "mm",
-                              len(tips), "the same against where the robot goes (true − Table 5.4 mean bias)", "< 0.5",
-                              bool(np.median(error_robot) < 0.5)))
-        figures.append(Figure("calibration", "tips_error_robot_frame_p95_mm", float(np.percentile(error_robot, 95)),
-                              "mm", len(tips), "p95 of the same", "< 1.0", bool(np.percentile(error_robot, 95) < 1.0)))
+        what = (f"reference robot, {len(cloud.points_camera)} positions × {CLOUD_VISITS} visits, marker snapped "
+                "in the rendered images")
+        figures += _tip_figures("", what, estimate, tips, reachable)
+        figures.append(Figure("calibration", "marker_poses_rejected", len(cloud.rejected), "poses", CLOUD_POINTS,
+                              "cloud positions dropped because the marker snap or the epipolar check failed",
+                              extra={"rejected": [list(r) for r in cloud.rejected]}))
+        # Placement: what the cups would see. Predicted by the robot-realised figure plus the per-move scatter.
+        count = min(len(tips), 12 if ctx.quick else 60)
+        placed = _placement(twin, driver, estimate, tips, count)
+        predicted_vec = estimate[:count] - reachable[:count]
+        rng = np.random.default_rng(ctx.seed + 3)
+        scatter = rng.normal(0.0, 1.0, (2000, 1, 3)) * np.asarray(TABLE_5_4_SIGMA_MM)
+        predicted_median = float(np.median(np.linalg.norm(predicted_vec[None] + scatter, axis=2)))
+        world_median = float(np.median(np.linalg.norm(estimate[:count] - tips[:count], axis=1)))
+        figures.append(Figure("calibration", "placement_error_median_mm", float(np.median(placed)), "mm", count,
+                              "the marker commanded onto each estimated tip: TRUE distance from the TRUE tip (Table "
+                              f"5.4 robot). Predicted from tips_vs_robot_truth + per-move σ: {predicted_median:.3f} mm; "
+                              f"the world-frame figure would predict ≥ {world_median:.3f} mm",
+                              extra={"predicted_from_robot_truth_median_mm": predicted_median,
+                                     "world_frame_median_mm": world_median,
+                                     "p95_mm": float(np.percentile(placed, 95))}))
+    with sim_robot(seed=ctx.seed + 4, bias_only=True) as (twin_b, driver_b):
+        placed_b = _placement(twin_b, driver_b, estimate, tips, count)
+        predicted_b = np.linalg.norm(estimate[:count] - reachable[:count], axis=1)
+        figures.append(Figure("calibration", "placement_vs_robot_truth_prediction_max_mm",
+                              float(np.max(np.abs(placed_b - predicted_b))), "mm", count,
+                              "on a robot with Table 5.4's mean error and no per-move scatter: largest |placement "
+                              "error − tips_vs_robot_truth error| per tip (0: the robot-realised figure IS the "
+                              "placement error)", "< 0.01", bool(np.max(np.abs(placed_b - predicted_b)) < 0.01),
+                              extra={"placement_median_mm": float(np.median(placed_b)),
+                                     "world_frame_median_mm": world_median}))
+    with sim_robot(seed=ctx.seed) as (twin, driver):
         ortho = float(np.max(cloud.rigid.orthogonality_errors))
         figures.append(Figure("calibration", "point_cloud_orthogonality", ortho, "", 3,
                               "largest eq. 6.7–6.12 orthogonality error of the rigid point-cloud fit", "< 1e-9",
@@ -199,6 +270,11 @@ def run(ctx: BenchContext) -> list[Figure]:
                               bool(np.median(exact_error) < 0.5)))
         figures.append(Figure("calibration", "tips_error_exact_robot_p95_mm", float(np.percentile(exact_error, 95)),
                               "mm", len(tips), "p95 of the same", "< 1.0", bool(np.percentile(exact_error, 95) < 1.0)))
+        _, oracle_estimate = _fit_and_check(world, twin, driver, rig, tips, left, right, ctx.seed, oracle=True)
+        figures.append(Figure("calibration", "marker_image_path_vs_oracle_max_mm",
+                              float(np.max(np.linalg.norm(exact_estimate - oracle_estimate, axis=1))), "mm", len(tips),
+                              "error-free robot: tips after the re-fit measured by snapping the marker in the rendered "
+                              "images vs by the true projections (test oracle): what the image measurement costs"))
 
     # Repeatability: each recalibration gets its own camera→robot re-fit, once on an error-free robot
     # (what the image subsets alone change) and once on the Table 5.4 robot (plus its per-move noise).
@@ -226,17 +302,20 @@ def run(ctx: BenchContext) -> list[Figure]:
                           f"{runs} recalibrations from 15 of the 20 views, each with its camera→robot re-fit "
                           "(error-free robot): largest distance of a tip over the volume from the full "
                           "calibration's (thesis: up to 7 mm)", "< 0.5", max(exact_dev) < 0.5,
-                          extra={"per_run_mm": exact_dev}))
+                          extra={"per_run_mm": exact_dev, "median_run_mm": float(np.median(exact_dev))}))
     figures.append(Figure("calibration", "recalibration_spread_table_5_4_robot_max_mm", max(noisy_dev), "mm", runs,
-                          "the same with every re-fit on the Table 5.4 robot (its per-move noise in each fit; "
-                          "reference robot)", "< 0.5", max(noisy_dev) < 0.5, extra={"per_run_mm": noisy_dev}))
+                          f"the same with every re-fit on the Table 5.4 robot ({CLOUD_POINTS} positions × "
+                          f"{CLOUD_VISITS} visits, its per-move noise in each fit; reference robot) — ACCEPTANCE",
+                          "< 0.5", max(noisy_dev) < 0.5, extra={"per_run_mm": noisy_dev, "median_run_mm": float(np.median(noisy_dev))}))
     figures.append(Figure("calibration", "recalibration_spread_microscribe_max_mm", max(probe_dev), "mm", runs,
                           "the same with every re-fit against the Microscribe (registered frame, its Table "
                           "6.2–6.3 noise in each fit; Table 5.4 robot)", "< 0.5", max(probe_dev) < 0.5,
-                          extra={"per_run_mm": probe_dev}))
+                          extra={"per_run_mm": probe_dev, "median_run_mm": float(np.median(probe_dev))}))
     figures.append(Figure("calibration", "recalibration_spread_without_refit_max_mm", max(stale_dev), "mm", runs,
                           "the same recalibrations keeping the first T_robot_camera (no re-fit)",
-                          extra={"per_run_mm": stale_dev}))
+                          extra={"per_run_mm": stale_dev, "median_run_mm": float(np.median(stale_dev))}))
+    if not ctx.quick:
+        figures += _spread_sources(world, rig, views, capture, size, tips, left, right, estimate, runs, ctx.seed)
 
     if not ctx.quick:
         figures += _blurred_optics(world, ctx.seed)
@@ -253,6 +332,32 @@ def run(ctx: BenchContext) -> list[Figure]:
     figures.append(Figure("calibration", "click_std_max_mm", float(np.linalg.norm(unc.click_std_mm, axis=1).max()),
                           "mm", len(unc.points_mm), "1σ click part for σ = 1 px clicks (thesis §6.3.2)"))
     return figures
+
+
+def _spread_sources(world, rig, views, capture, size, tips, left, right, estimate, runs, seed) -> list[Figure]:
+    """What dominates the recalibration spread on the Table 5.4 robot: the robot fit's own noise
+    (the full calibration re-fitted `runs` times: no stereo change at all) and the old default
+    (24 positions, one visit) against the new (CLOUD_POINTS × CLOUD_VISITS)."""
+    out = []
+    with sim_robot(seed=seed + 2) as (twin, driver):
+        same = [float(np.max(np.linalg.norm(
+            _fit_and_check(world, twin, driver, rig, tips, left, right, seed + 10 + k)[1] - estimate, axis=1)))
+            for k in range(runs)]
+        rng = np.random.default_rng(seed + 1)
+        old = []
+        _, old_reference = _fit_and_check(world, twin, driver, rig, tips, left, right, seed, points=24, visits=1)
+        for k in range(runs):
+            subset = sorted(rng.choice(len(views), size=15, replace=False))
+            again = calibrate_stereo([views[i] for i in subset], capture.board, size).rig
+            _, e = _fit_and_check(world, twin, driver, again, tips, left, right, seed + 10 + k, points=24, visits=1)
+            old.append(float(np.max(np.linalg.norm(e - old_reference, axis=1))))
+    out.append(Figure("calibration", "refit_only_spread_table_5_4_robot_max_mm", max(same), "mm", runs,
+                      f"{runs} re-fits of the SAME stereo calibration ({CLOUD_POINTS} × {CLOUD_VISITS}, Table 5.4 "
+                      "robot): the robot fit's own noise", extra={"per_run_mm": same, "median_run_mm": float(np.median(same))}))
+    out.append(Figure("calibration", "recalibration_spread_table_5_4_robot_24x1_max_mm", max(old), "mm", runs,
+                      "the recalibration spread with the old default cloud (24 positions, one visit each)",
+                      extra={"per_run_mm": old, "median_run_mm": float(np.median(old))}))
+    return out
 
 
 def _blurred_optics(world, seed: int) -> list[Figure]:

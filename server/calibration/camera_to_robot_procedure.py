@@ -68,15 +68,132 @@ from core.stereo_rig import StereoRig
 from core.triangulation import triangulate
 from core.validation import as_array, as_transform
 from drivers.calibration_files import save_stereo_rig
-from drivers.robot import RobotArm
+from drivers.robot import RobotArm, RobotWorkspaceError
 
 ProgressCallback = Callable[[int, int, str], None]
 MIN_CLOUD_POINTS = 6
+# The default cloud: 48 positions spread through the working volume, each visited twice. The
+# recalibration spread on the Table 5.4 robot is dominated by the robot's per-move error in the
+# fit, not by the stereo subset (calibration benchmark: 24 × 1 → ~0.5 mm, 48 × 2 → ~0.25 mm; the
+# stereo subsets alone, error-free robot, ~0.18 mm; the marker snap adds ~0.01 mm).
+DEFAULT_CLOUD_POINTS = 48
+DEFAULT_CLOUD_VISITS = 2
 
 
 class PointObserver(Protocol):
-    def observe(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """(pixel_left (2,), pixel_right (2,)) of the marked point now."""
+    def observe(self, expected_robot_mm: NDArray[np.float64] | None = None
+                ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """(pixel_left (2,), pixel_right (2,)) of the marked point now. expected_robot_mm: where the
+        controller says the marker is (the procedure's prediction; an observer may use it to
+        know where to look). MarkerNotFound if the marker cannot be measured at this pose."""
+
+
+class MarkerNotFound(ValueError):
+    """The marker was not measured at this pose (snap failed, epipolar check failed): skip the pose."""
+
+
+ImagePair = tuple[NDArray[np.uint8], NDArray[np.uint8]]
+
+
+def epipolar_error_px(rig: StereoRig, left_px: ArrayLike, right_px: ArrayLike) -> float:
+    """Distance (right-image px) of `right_px` from the epipolar line of `left_px` under `rig`
+    (both undistorted first): how far the two measurements are from being one 3D point."""
+    xl = np.append(rig.left.undistort_pixels(np.asarray(left_px, dtype=np.float64)[None, :])[0], 1.0)
+    xr = np.append(rig.right.undistort_pixels(np.asarray(right_px, dtype=np.float64)[None, :])[0], 1.0)
+    t = rig.T
+    E = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]]) @ rig.R_right_left
+    line = E @ xl
+    return float(abs(xr @ line) / np.hypot(line[0], line[1]) * float(np.mean(rig.right.fc)))
+
+
+class SnapMarkerObserver:
+    """The marker measured from the IMAGES: grab a pair, snap to the marker's dark dot near a
+    predicted pixel in each (core.vision.snap_to_tip.snap_to_hole), check the two agree.
+
+    images(): the current (left, right) images — the cameras' frames on hardware, the renderer's
+    in simulation (the same code either way; nothing here knows the true marker position).
+    The predicted pixels come from `rig` (the believed calibration) and `T_robot_camera_guess`
+    (the current, possibly stale, camera→robot transform or the configured mount: it only has to
+    be good to the search radius) applied to the controller's marker position; or, with no guess,
+    from `click()` (the operator clicks the marker in both images). A pose is rejected
+    (MarkerNotFound) when a snap finds nothing, lands farther than `search_radius_px` from the
+    prediction, or the pair's epipolar error exceeds `max_epipolar_px`. `repeats` > 1 grabs that
+    many pairs at the pose and averages the snapped pixels (the marker measurement's own noise
+    goes down by √repeats; the robot's pose error at the pose does not).
+    Counters: `accepted`, `rejected` [(reason)], `last_epipolar_px`.
+    """
+
+    def __init__(self, images: Callable[[], ImagePair], rig: StereoRig, *,
+                 T_robot_camera_guess: ArrayLike | None = None,
+                 click: Callable[[ImagePair], tuple[ArrayLike, ArrayLike]] | None = None,
+                 search_radius_px: float = 40.0, max_epipolar_px: float = 1.5, repeats: int = 1) -> None:
+        from core.vision.snap_to_tip import snap_to_hole  # noqa: PLC0415 - cv2 only when used
+
+        if T_robot_camera_guess is None and click is None:
+            raise ValueError("T_robot_camera_guess, click: give a camera→robot guess to predict the marker's "
+                             "pixels, or a click callback (the operator clicks the marker)")
+        if repeats < 1:
+            raise ValueError(f"repeats: must be ≥ 1, got {repeats}")
+        self._snap = snap_to_hole
+        self.images = images
+        self.rig = rig
+        self.T_camera_robot = None if T_robot_camera_guess is None else invert_transform(
+            as_transform("T_robot_camera_guess", T_robot_camera_guess))
+        self.click = click
+        self.search_radius_px = float(search_radius_px)
+        self.max_epipolar_px = float(max_epipolar_px)
+        self.repeats = int(repeats)
+        self.accepted = 0
+        self.rejected: list[str] = []
+        self.last_epipolar_px = float("nan")
+
+    def predict(self, expected_robot_mm: ArrayLike | None, pair: ImagePair) -> tuple[NDArray, NDArray]:
+        if self.T_camera_robot is not None and expected_robot_mm is not None:
+            point = transform_points(self.T_camera_robot, np.asarray(expected_robot_mm, dtype=np.float64)[None, :])
+            left = self.rig.left.project(point)[0]
+            right = self.rig.right.project(point @ self.rig.R_right_left.T + self.rig.T)[0]
+            return left, right
+        if self.click is None:
+            raise MarkerNotFound("no prediction of the marker's pixels (no pose, no camera→robot guess, no click)")
+        left, right = self.click(pair)
+        return np.asarray(left, dtype=np.float64), np.asarray(right, dtype=np.float64)
+
+    def _reject(self, reason: str) -> MarkerNotFound:
+        self.rejected.append(reason)
+        return MarkerNotFound(reason)
+
+    def _snap_one(self, image, guess, side: str) -> NDArray[np.float64]:
+        height, width = np.shape(image)[:2]
+        if not (0 <= guess[0] <= width - 1 and 0 <= guess[1] <= height - 1):
+            raise self._reject(f"the marker is predicted outside the {side} image at ({guess[0]:.0f}, {guess[1]:.0f})")
+        first = self._snap(image, guess, search_radius_px=self.search_radius_px, max_area_px=800)
+        if not first.found:
+            raise self._reject(f"{side}: no marker near the predicted pixel ({first.reason})")
+        # again centred on what was found: the window then lies on the marker's face
+        again = self._snap(image, first.pixel, search_radius_px=8.0, max_area_px=800)
+        if not again.found or np.hypot(*(again.pixel - guess)) > self.search_radius_px:
+            raise self._reject(f"{side}: the marker snap did not settle within {self.search_radius_px:g} px "
+                               "of the prediction")
+        return again.pixel
+
+    def observe(self, expected_robot_mm: NDArray[np.float64] | None = None
+                ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        lefts, rights = [], []
+        guess = None
+        for _ in range(self.repeats):
+            pair = self.images()
+            if guess is None:
+                guess = self.predict(expected_robot_mm, pair)
+            lefts.append(self._snap_one(pair[0], guess[0], "left"))
+            rights.append(self._snap_one(pair[1], guess[1], "right"))
+        left, right = np.mean(lefts, axis=0), np.mean(rights, axis=0)
+        error = epipolar_error_px(self.rig, left, right)
+        self.last_epipolar_px = error
+        if error > self.max_epipolar_px:
+            raise self._reject(f"the left and right snaps are {error:.2f} px off the epipolar line "
+                               f"(> {self.max_epipolar_px:g} px): not the same point")
+        self.accepted += 1
+        return left, right
 
 
 class PointProbe(Protocol):
@@ -88,7 +205,8 @@ REFERENCES = ("robot", "microscribe")
 
 
 class SimPointObserver:
-    """The true projection of a point through the world's TRUE cameras, plus N(0, sigma_px²) clicks.
+    """A TEST ORACLE, not a measurement: the true projection of a point through the world's TRUE
+    cameras, plus N(0, sigma_px²) clicks. The procedures measure with SnapMarkerObserver on images.
 
     point_robot(): the point's true robot position now (a marker on the true flange, or a fixed point);
     T_robot_camera(): the true left camera pose now (fixed on the floor, or carried by the true flange).
@@ -102,7 +220,8 @@ class SimPointObserver:
         self.sigma_px = float(sigma_px)
         self.rng = np.random.default_rng(seed)
 
-    def observe(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    def observe(self, expected_robot_mm: NDArray[np.float64] | None = None
+                ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         point = transform_points(invert_transform(self.T_robot_camera()), self.point_robot()[None, :])
         if point[0, 2] <= 0.0 or (point @ self.true_rig.R_right_left.T + self.true_rig.T)[0, 2] <= 0.0:
             raise ValueError("the marked point is behind the cameras (outside the images); choose poses the cameras see")
@@ -118,9 +237,10 @@ class SimPointObserver:
         return left, right
 
 
-def measure_point_camera(rig: StereoRig, observer: PointObserver, *, method: str = "optimal") -> NDArray[np.float64]:
+def measure_point_camera(rig: StereoRig, observer: PointObserver, *, method: str = "optimal",
+                         expected_robot_mm: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
     """(3,) the marked point in the (believed) left camera frame: observe, then triangulate with `rig`."""
-    left, right = observer.observe()
+    left, right = observer.observe(expected_robot_mm)
     return triangulate(rig, np.asarray(left)[None, :], np.asarray(right)[None, :], method=method).points_mm[0]
 
 
@@ -147,6 +267,8 @@ class PointCloudCalibration:
     points_robot: NDArray[np.float64]
     reference: str = "robot"
     points_commanded: NDArray[np.float64] | None = None
+    visits: int = 1
+    rejected: tuple[tuple[int, str], ...] = ()
 
     def as_dict(self) -> dict:
         def one(r: CameraToRobotResult) -> dict:
@@ -154,8 +276,9 @@ class PointCloudCalibration:
                     "orthogonality_errors": np.asarray(r.orthogonality_errors).tolist(),
                     "residuals_mm": np.asarray(r.residuals_mm).tolist(),
                     "rms_mm": float(np.sqrt(np.mean(np.asarray(r.residuals_mm) ** 2)))}
-        return {"points": len(self.points_camera), "reference": self.reference, "rigid": one(self.rigid),
-                "affine": one(self.affine)}
+        return {"points": len(self.points_camera), "reference": self.reference, "visits": self.visits,
+                "rejected": [{"pose": k, "reason": reason} for k, reason in self.rejected],
+                "rigid": one(self.rigid), "affine": one(self.affine)}
 
 
 def run_axis_method(robot: RobotArm, observer: PointObserver, rig: StereoRig, *, start_pose: ArrayLike,
@@ -168,12 +291,12 @@ def run_axis_method(robot: RobotArm, observer: PointObserver, rig: StereoRig, *,
     progress = on_progress or (lambda done, total, message: None)
     reported = _move(robot, start, speed)
     point_robot = transform_points(reported, marker[None, :])[0]
-    p = measure_point_camera(rig, observer)
+    p = measure_point_camera(rig, observer, expected_robot_mm=point_robot)
     progress(1, 4, "start point measured")
     moved = []
     for k, axis in enumerate("xyz"):
-        _move(robot, _translated(start, move_mm * np.eye(3)[k]), speed)
-        moved.append(measure_point_camera(rig, observer))
+        there = _move(robot, _translated(start, move_mm * np.eye(3)[k]), speed)
+        moved.append(measure_point_camera(rig, observer, expected_robot_mm=transform_points(there, marker[None, :])[0]))
         progress(k + 2, 4, f"moved {move_mm:g} mm along {axis}")
         _move(robot, start, speed)
     return axis_method(p, moved[0], moved[1], moved[2], point_robot, move_mm=move_mm)
@@ -197,6 +320,20 @@ def point_cloud_poses(center_pose: ArrayLike, count: int, *, half_extent_mm: Arr
     return [_translated(centre, offset) for offset in offsets[:count]]
 
 
+def cloud_targets_camera(rig: StereoRig, count: int = DEFAULT_CLOUD_POINTS, seed: int = 0) -> NDArray[np.float64]:
+    """`count` marker targets (left camera frame of `rig`, mm) drawn without repetition from a
+    6×4×3 lattice of the working volume (image margin 10 %, depths 650–900 mm): spread through
+    what both cameras see. Map them to the robot with the current camera→robot guess."""
+    from core.calibration.volume import working_volume_grid  # noqa: PLC0415
+
+    if count < MIN_CLOUD_POINTS:
+        raise ValueError(f"count: a point cloud needs at least {MIN_CLOUD_POINTS} positions, got {count}")
+    grid = working_volume_grid(rig, counts=(6, 4, 3) if count > 36 else (4, 3, 3), margin=0.1 if count > 36 else 0.2)
+    rng = np.random.default_rng(seed)
+    picks = rng.choice(len(grid), size=min(count, len(grid)), replace=False)
+    return grid[np.sort(picks)]
+
+
 def poses_for_marker_targets(targets_robot: ArrayLike, marker_flange_mm: ArrayLike, *,
                              orientation: ArrayLike | None = None) -> list[NDArray[np.float64]]:
     """Flange poses (orientation fixed, default the robot's axes) that put the marker on each of
@@ -216,12 +353,18 @@ def poses_for_marker_targets(targets_robot: ArrayLike, marker_flange_mm: ArrayLi
 def run_point_cloud(robot: RobotArm, observer: PointObserver, rig: StereoRig, *, poses: Sequence[ArrayLike],
                     marker_flange_mm: ArrayLike, speed="slow", reference: str = "robot",
                     probe: PointProbe | None = None, T_robot_microscribe: ArrayLike | None = None,
-                    on_progress: ProgressCallback | None = None) -> PointCloudCalibration:
+                    visits: int = 1, on_progress: ProgressCallback | None = None) -> PointCloudCalibration:
     """(b) Move the flange through `poses` (N ≥ 6), measure the marker at each, fit rigidly.
 
     reference "robot": the marker's robot position is the reported pose ∘ marker offset;
     "microscribe": `probe` measures the marker at each pose (in its frame) and T_robot_microscribe
-    (e.g. from `register_microscribe_frame`) maps the reading into the robot frame."""
+    (e.g. from `register_microscribe_frame`) maps the reading into the robot frame.
+    visits: passes through the whole cloud; each pose is reached `visits` times from another pose,
+    so each visit carries a fresh draw of the robot's per-move error, and the pose's camera and
+    robot positions are the means over its visits (the per-move noise in the fit goes down by
+    √visits). A visit whose marker is not measured (MarkerNotFound: snap or epipolar check
+    failed) is skipped; a pose with no measured visit is dropped (`rejected`); fewer than six
+    poses left is an error."""
     if reference not in REFERENCES:
         raise ValueError(f"reference: expected one of {REFERENCES}, got {reference!r}")
     if len(poses) < MIN_CLOUD_POINTS:
@@ -232,21 +375,50 @@ def run_point_cloud(robot: RobotArm, observer: PointObserver, rig: StereoRig, *,
             raise ValueError("probe, T_robot_microscribe: the microscribe reference needs the probe and its "
                              "registration to the robot frame (register_microscribe_frame)")
         T_rm = as_transform("T_robot_microscribe", T_robot_microscribe)
+    if int(visits) < 1:
+        raise ValueError(f"visits: must be ≥ 1, got {visits}")
+    visits = int(visits)
     marker = as_array("marker_flange_mm", marker_flange_mm, (3,))
+    targets = [as_transform(f"poses[{k}]", pose) for k, pose in enumerate(poses)]
     progress = on_progress or (lambda done, total, message: None)
-    camera, commanded, probed = [], [], []
-    for k, pose in enumerate(poses):
-        reported = _move(robot, as_transform(f"poses[{k}]", pose), speed)
-        commanded.append(transform_points(reported, marker[None, :])[0])
-        camera.append(measure_point_camera(rig, observer))
-        if T_rm is not None:
-            reading = as_array(f"probe reading at poses[{k}]", probe.measure(), (3,))
-            probed.append(transform_points(T_rm, reading[None, :])[0])
-        progress(k + 1, len(poses), f"position {k + 1} of {len(poses)} measured")
-    cam, cmd = np.array(camera), np.array(commanded)
-    rob = cmd if T_rm is None else np.array(probed)
+    camera: list[list] = [[] for _ in targets]
+    commanded: list[list] = [[] for _ in targets]
+    probed: list[list] = [[] for _ in targets]
+    reasons: dict[int, str] = {}
+    total = visits * len(targets)
+    for visit in range(visits):
+        for k, pose in enumerate(targets):
+            try:
+                reported = _move(robot, pose, speed)
+            except RobotWorkspaceError as error:  # refused before anything moved: skip the position
+                reasons[k] = str(error)
+                progress(visit * len(targets) + k + 1, total, f"position {k + 1}: outside the workspace")
+                continue
+            expected = transform_points(reported, marker[None, :])[0]
+            try:
+                measured = measure_point_camera(rig, observer, expected_robot_mm=expected)
+            except MarkerNotFound as error:
+                reasons[k] = str(error)
+                progress(visit * len(targets) + k + 1, total, f"position {k + 1}: marker not measured")
+                continue
+            camera[k].append(measured)
+            commanded[k].append(expected)
+            if T_rm is not None:
+                reading = as_array(f"probe reading at poses[{k}]", probe.measure(), (3,))
+                probed[k].append(transform_points(T_rm, reading[None, :])[0])
+            progress(visit * len(targets) + k + 1, total, f"position {k + 1} of {len(targets)} measured"
+                     + (f" (pass {visit + 1} of {visits})" if visits > 1 else ""))
+    kept = [k for k in range(len(targets)) if camera[k]]
+    rejected = tuple((k, reasons[k]) for k in range(len(targets)) if not camera[k])
+    if len(kept) < MIN_CLOUD_POINTS:
+        detail = "; ".join(f"pose {k}: {reason}" for k, reason in rejected[:3])
+        raise ValueError(f"poses: the marker was measured at only {len(kept)} of {len(targets)} positions "
+                         f"(at least {MIN_CLOUD_POINTS} needed): {detail}")
+    cam = np.array([np.mean(camera[k], axis=0) for k in kept])
+    cmd = np.array([np.mean(commanded[k], axis=0) for k in kept])
+    rob = cmd if T_rm is None else np.array([np.mean(probed[k], axis=0) for k in kept])
     return PointCloudCalibration(rigid_fit_method(cam, rob), point_cloud_least_squares(cam, rob), cam, rob,
-                                 reference, cmd)
+                                 reference, cmd, visits, rejected)
 
 
 @dataclass(frozen=True, eq=False)

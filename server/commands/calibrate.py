@@ -4,6 +4,8 @@
                                 [--json] [--drop-outliers] [--mode joint|fixed_intrinsics] [--force]
                                 [--fast] [--compare-with OLD.yaml]
     mothership calibrate compare A.yaml B.yaml [--json]
+    mothership calibrate camera-robot --sim --calibration FILE [--points 48] [--visits 2] [--seed S]
+                                      [--out FILE [--force]] [--json]
 
 `stereo` pairs the files `left<suffix>` and `right<suffix>` of DIR (any image extension; e.g.
 left01.jpg ↔ right01.jpg), detects the board (inner corners COLSxROWS, squares S mm), calibrates
@@ -12,6 +14,14 @@ to stderr. The new file carries no T_robot_camera: the camera→robot transform 
 for every new stereo calibration (server/calibration/camera_to_robot_procedure.py). The output file is never overwritten unless --force, and nothing is written on error.
 `compare` triangulates a grid over the working volume with both calibrations and reports how far
 apart the points are, raw and after fitting the rigid transform between the camera frames.
+`camera-robot --sim` runs the point-cloud camera→robot procedure in the simulated lab: the robot
+twin (Table 5.4 pose errors) moves the effector's marker through the working volume, the marker is
+snapped in both rendered images near the pixels FILE (and its T_robot_camera, if any, else the
+configured mount) predicts, and T_robot_camera is fitted rigidly; then — simulation only — the teat
+tips over the volume are checked against the ground truth as the robot realises it (the acceptance
+figure: the command that puts the tool on each tip) and against the simulated world's frame (which
+also carries the robot's Table 5.4 mean error, invisible to any robot-referenced calibration).
+--out writes FILE's calibration with the new T_robot_camera.
 Bad input (unmatched or unreadable files, a board not found, too few views, mixed resolutions,
 calibrations of different resolutions) is one line and exit code 2.
 """
@@ -61,6 +71,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     compare.add_argument("b", metavar="B.yaml")
     compare.add_argument("--json", action="store_true", help="print one JSON object")
     compare.set_defaults(handler=run_compare)
+    refit = sub.add_parser("camera-robot", help="camera→robot point-cloud re-fit (simulated lab: --sim)")
+    refit.add_argument("--sim", action="store_true", help="run against the simulated lab (robot twin, rendered "
+                       "marker); on hardware the procedure runs from the console")
+    refit.add_argument("--calibration", required=True, metavar="FILE", help="the stereo calibration to re-fit (.yaml/.mat)")
+    refit.add_argument("--points", type=int, default=None, metavar="N", help="robot positions (default 48)")
+    refit.add_argument("--visits", type=int, default=None, metavar="V", help="passes through the cloud (default 2)")
+    refit.add_argument("--seed", type=int, default=0)
+    refit.add_argument("--out", metavar="FILE", help="write the calibration with the re-fitted T_robot_camera (.yaml)")
+    refit.add_argument("--force", action="store_true", help="overwrite --out if it exists")
+    refit.add_argument("--json", action="store_true", help="print one JSON object")
+    refit.set_defaults(handler=run_camera_robot)
     from server.commands.calibrate_actuators import add_subcommand as add_actuators  # `calibrate actuators`
     add_actuators(sub)
 
@@ -282,4 +303,98 @@ def run_compare(args: argparse.Namespace) -> int:
     print(f"baseline |T|: A {a.baseline_mm:.3f} mm, B {b.baseline_mm:.3f} mm")
     if not math.isfinite(report["aligned_mm"]["max"]):
         return 1
+    return 0
+
+
+def run_camera_robot(args: argparse.Namespace) -> int:
+    """`calibrate camera-robot --sim`: the point-cloud re-fit with the snapped marker, and the sim's
+    ground-truth check reported both ways (robot-realised: acceptance; world frame: + Table 5.4)."""
+    from drivers.errors import ConfigError  # noqa: PLC0415
+    from drivers.sim.clock import ManualClock  # noqa: PLC0415
+    from drivers.sim.world_config import build_world, load_world_table  # noqa: PLC0415
+    from core.frames import transform_points  # noqa: PLC0415
+    from server.calibration.camera_to_robot_procedure import (  # noqa: PLC0415
+        DEFAULT_CLOUD_POINTS,
+        DEFAULT_CLOUD_VISITS,
+        cloud_targets_camera,
+        poses_for_marker_targets,
+        run_point_cloud,
+        save_T_robot_camera,
+    )
+    from server.calibration.sim_session import (  # noqa: PLC0415
+        DEFAULT_MARKER_FLANGE_MM,
+        sim_ground_truth_check,
+        sim_robot,
+        snap_marker_observer,
+    )
+
+    if not args.sim:
+        raise CliError("--sim: only the simulated lab is supported from the command line; on hardware run the "
+                       "re-fit from the console's calibration page (it needs the live cameras and the arm)")
+    points = DEFAULT_CLOUD_POINTS if args.points is None else args.points
+    visits = DEFAULT_CLOUD_VISITS if args.visits is None else args.visits
+    if points < 6:
+        raise CliError(f"--points: a point cloud needs at least 6 robot positions, got {points}")
+    if not 1 <= visits <= 10:
+        raise CliError(f"--visits: expected 1..10, got {visits}")
+    out = Path(args.out) if args.out else None
+    if out is not None:
+        _check_out(out, args.force)
+    try:
+        rig = load_stereo_rig(args.calibration)
+    except ConfigError as error:
+        raise CliError(f"--calibration: {error}") from error
+    table = load_world_table()
+    table = {**table, "seed": args.seed, "render": {**table.get("render", {}), "glint_probability": 0.0}}
+    world = build_world(table, clock=ManualClock())
+    truth = world.true_rig
+    if rig.left.image_size != truth.left.image_size or rig.right.image_size != truth.right.image_size:
+        raise CliError(f"--calibration: it is for {rig.left.width_px}×{rig.left.height_px} images but the simulated "
+                       f"cameras are {truth.left.width_px}×{truth.left.height_px}; it is from another camera or resolution")
+    guess = rig.T_robot_camera if rig.T_robot_camera is not None else world.mount.T
+    guess_source = "the calibration's T_robot_camera" if rig.T_robot_camera is not None else "the configured mount"
+    poses = poses_for_marker_targets(transform_points(guess, cloud_targets_camera(rig, points, args.seed)),
+                                     DEFAULT_MARKER_FLANGE_MM)
+    with sim_robot(seed=args.seed) as (twin, driver):
+        observer = snap_marker_observer(world, twin, rig, guess, seed=args.seed)
+        try:
+            cloud = run_point_cloud(driver, observer, rig, poses=poses, marker_flange_mm=DEFAULT_MARKER_FLANGE_MM,
+                                    visits=visits, speed="fast",
+                                    on_progress=None if args.json else ProgressBar("re-fit   "))
+        except ValueError as error:
+            raise CliError(f"camera-robot: {error}") from error
+        check = sim_ground_truth_check(world, twin, rig, cloud.rigid.T_robot_camera)
+    if out is not None:
+        _check_out(out, args.force)
+        save_T_robot_camera(rig, cloud.rigid.T_robot_camera, out,
+                            comment=f"mothership calibrate camera-robot --sim: {len(cloud.points_camera)} positions x "
+                                    f"{visits} visits, marker snapped in both images")
+    body = cloud.as_dict()
+    summary = {"calibration": args.calibration, "guess": guess_source, "positions": len(poses), "visits": visits,
+               "measured": len(cloud.points_camera), "rejected": body["rejected"],
+               "rigid": {k: body["rigid"][k] for k in ("T_robot_camera", "orthogonality_errors", "rms_mm")},
+               "affine_orthogonality_errors": body["affine"]["orthogonality_errors"],
+               "tips_vs_robot_truth_mm": check["robot_mm"], "tips_vs_world_truth_mm": check["world_mm"],
+               "robot_mean_error_mm": check["robot_mean_error_mm"], "what": check["what"],
+               "out": None if out is None else str(out)}
+    if args.json:
+        print(json.dumps(summary, indent=2))
+        return 0
+    r, w = check["robot_mm"], check["world_mm"]
+    lines = [f"camera→robot point cloud (simulated lab): {len(cloud.points_camera)} of {len(poses)} positions measured "
+             f"× {visits} visits (marker snapped in both images, predicted from {guess_source})",
+             f"  rigid fit: residual RMS {body['rigid']['rms_mm']:.3f} mm, orthogonality "
+             f"{max(abs(e) for e in body['rigid']['orthogonality_errors']):.1e} (thesis least squares: "
+             f"{max(abs(e) for e in body['affine']['orthogonality_errors']):.1e})",
+             f"  teat tips over the working volume ({check['points']} points, exact pixels):",
+             f"    vs the ground truth as the robot realises it (ACCEPTANCE: < 0.5 / 1.0 mm): median "
+             f"{r['median']:.3f} mm, p95 {r['p95']:.3f} mm",
+             f"    vs the simulated world frame: median {w['median']:.3f} mm, p95 {w['p95']:.3f} mm — includes the robot's "
+             f"mean pose error {check['robot_mean_error_mm']} mm (thesis Table 5.4), which no robot-referenced "
+             "calibration can see; placing cups sees the first figure"]
+    for rejected in body["rejected"]:
+        lines.append(f"  position {rejected['pose']} dropped: {rejected['reason']}")
+    if out is not None:
+        lines.append(f"  written: {out}")
+    print("\n".join(lines))
     return 0

@@ -66,7 +66,9 @@ class SaveBody(BaseModel):
 
 class RefitBody(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    points: int = Field(default=12, ge=6, le=36)
+    points: int = Field(default=48, ge=6, le=72, description="robot positions spread through the working volume")
+    visits: int = Field(default=2, ge=1, le=4, description="passes through the cloud (averages the robot's "
+                        "per-move error)")
     seed: int = Field(default=0, ge=0, le=2**31 - 1)
 
 
@@ -180,7 +182,7 @@ def compare(principal: Viewer, calibration: CalibrationDep, a: Annotated[str, Qu
 @router.post("/camera-robot", status_code=202)
 def refit(principal: Operator, calibration: CalibrationDep, body: RefitBody | None = None) -> dict:
     body = body or RefitBody()
-    return _call(calibration.start_refit, body.points, body.seed, principal.name).as_dict()
+    return _call(calibration.start_refit, body.points, body.seed, principal.name, body.visits).as_dict()
 
 
 @router.post("/camera-robot/keep")

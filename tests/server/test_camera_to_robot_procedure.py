@@ -18,7 +18,7 @@ from server.calibration.camera_to_robot_procedure import (
 from server.calibration.sim_session import DEFAULT_MARKER_FLANGE_MM, SimMarkerProbe, marker_observer, sim_robot
 from tests.drivers.sim.world_fixtures import default_world
 
-CENTRE = make_transform(np.eye(3), [1595.0, 62.0, 550.0])
+CENTRE = make_transform(np.eye(3), [1595.0, -48.0, 550.0])  # the marker (y +110 mm) mid-volume
 
 
 @pytest.fixture(scope="module")

@@ -181,3 +181,35 @@ def test_compare_with_a_calibration_of_another_resolution_writes_nothing(tmp_pat
     report = json.loads(stdout)
     assert report["comparison"]["previous"] == str(first)
     assert report["comparison"]["aligned_mm"]["max"] <= report["comparison"]["raw_mm"]["max"] + 1e-9
+
+
+def test_camera_robot_sim_reports_both_ground_truths_and_writes_the_transform(tmp_path, capsys):
+    out = tmp_path / "refit.yaml"
+    code, text, err = run(["calibrate", "camera-robot", "--sim", "--calibration", "calibration/sim_lab.yaml",
+                           "--points", "8", "--visits", "1", "--out", str(out), "--json"], capsys)
+    assert code == 0, err
+    body = json.loads(text)
+    assert body["measured"] >= 6 and max(abs(e) for e in body["rigid"]["orthogonality_errors"]) < 1e-9
+    robot, world = body["tips_vs_robot_truth_mm"], body["tips_vs_world_truth_mm"]
+    # the world-frame figure carries the robot's Table 5.4 mean error (0.63 mm); the robot-realised one does not
+    assert robot["median"] < 0.5 and world["median"] > robot["median"] + 0.3
+    assert body["robot_mean_error_mm"] == [-0.44, -0.45, 0.02]
+    assert np.allclose(load_stereo_rig(out).T_robot_camera, body["rigid"]["T_robot_camera"])
+    before = out.read_bytes()
+    code, _, err = run(["calibrate", "camera-robot", "--sim", "--calibration", "calibration/sim_lab.yaml",
+                        "--points", "8", "--out", str(out)], capsys)
+    assert code == 2 and "exists" in error_line(err) and out.read_bytes() == before
+
+
+def test_camera_robot_bad_input(tmp_path, capsys):
+    code, _, err = run(["calibrate", "camera-robot", "--calibration", "calibration/sim_lab.yaml"], capsys)
+    assert code == 2 and "--sim" in error_line(err)
+    rig = load_stereo_rig("calibration/sim_lab.yaml")
+    text = (Path(__file__).parents[2] / "config" / "calibration" / "sim_lab.yaml").read_text()
+    other = tmp_path / "other.yaml"
+    other.write_text(text.replace(f"image_width: {rig.left.width_px}", "image_width: 640"))
+    code, _, err = run(["calibrate", "camera-robot", "--sim", "--calibration", str(other)], capsys)
+    assert code == 2 and "another camera or resolution" in error_line(err)
+    code, _, err = run(["calibrate", "camera-robot", "--sim", "--calibration", "calibration/sim_lab.yaml",
+                        "--points", "4"], capsys)
+    assert code == 2 and "at least 6" in error_line(err)

@@ -212,12 +212,19 @@ def test_save_activate_marks_stale_and_apply_is_refused_until_the_refit(console,
         "camera→robot transform is stale: run the re-fit"
     assert c.post(f"/api/v1/calibration/saved/{name}/activate", headers=console.headers("admin")).json()["stale"] is True
 
-    started = c.post("/api/v1/calibration/camera-robot", json={"points": 6, "seed": 1}, headers=console.headers("operator"))
+    started = c.post("/api/v1/calibration/camera-robot", json={"points": 8, "visits": 1, "seed": 1},
+                     headers=console.headers("operator"))
     assert started.status_code == 202, started.text
-    done = wait_run(console, f"/api/v1/calibration/runs/{started.json()['run_id']}", timeout_s=90)
+    done = wait_run(console, f"/api/v1/calibration/runs/{started.json()['run_id']}", timeout_s=120)
     assert done["status"] == "done", done
     rigid = done["result"]["rigid"]
     assert rigid["rms_mm"] < 2.0 and max(abs(e) for e in rigid["orthogonality_errors"]) < 1e-9
+    # the marker was measured in the rendered images (snapped), and the sim's ground-truth check
+    # reports both figures: the robot-realised one and the world frame's (+ Table 5.4's 0.63 mm)
+    assert done["result"]["marker"]["accepted"] >= 6 and done["result"]["points"] >= 6
+    check = done["result"]["sim_check"]
+    assert check["robot_mm"]["median"] < 3.0 and check["world_mm"]["median"] > 0.0
+    assert np.allclose(check["robot_mean_error_mm"], [-0.44, -0.45, 0.02])
     status = c.get("/api/v1/calibration", headers=console.headers("viewer")).json()
     assert status["stale"] is False
     assert np.allclose(status["T_robot_camera"], rigid["T_robot_camera"], atol=1e-3)

@@ -1,0 +1,115 @@
+"""Snap-to-marker (issue 7): the camera→robot procedure measures the effector's marker from the
+IMAGES — rendered here with the marker on the robot twin's true flange — and rejects poses whose
+snap fails or whose two snaps disagree (epipolar check). The true projection is only the oracle."""
+
+import numpy as np
+import pytest
+
+from core.frames import make_transform, transform_points
+from core.stereo_rig import StereoRig
+from server.calibration.camera_to_robot_procedure import (
+    MarkerNotFound,
+    SnapMarkerObserver,
+    cloud_targets_camera,
+    epipolar_error_px,
+    poses_for_marker_targets,
+    run_point_cloud,
+)
+from server.calibration.sim_session import (
+    DEFAULT_MARKER_FLANGE_MM,
+    RenderedMarkerFeed,
+    marker_observer,
+    sim_robot,
+    snap_marker_observer,
+)
+from tests.drivers.sim.world_fixtures import default_world
+
+
+@pytest.fixture(scope="module")
+def world():
+    return default_world(glint_probability=0.0)
+
+
+def _targets(world, count, seed=0):
+    T = world.camera_poses(0.0)[0]
+    return transform_points(T, cloud_targets_camera(world.true_rig, count, seed))
+
+
+def test_the_snapped_marker_is_on_its_true_projection_to_a_tenth_of_a_pixel(world):
+    guess = world.mount.T @ make_transform(np.eye(3), [3.0, -3.0, 3.0])  # a guess only chooses where to look
+    with sim_robot(seed=1, exact=True) as (twin, driver):
+        snap = snap_marker_observer(world, twin, world.true_rig, guess, seed=2)
+        oracle = marker_observer(world, twin)
+        for pose in poses_for_marker_targets(_targets(world, 6), DEFAULT_MARKER_FLANGE_MM)[:4]:
+            driver.move_linear(pose, speed="fast", wait=True)
+            expected = transform_points(driver.pose(), DEFAULT_MARKER_FLANGE_MM[None, :])[0]
+            left, right = snap.observe(expected)
+            true_left, true_right = oracle.observe()
+            assert np.linalg.norm(left - true_left) < 0.1 and np.linalg.norm(right - true_right) < 0.1
+            assert snap.last_epipolar_px < 0.3
+    assert snap.accepted == 4 and snap.rejected == []
+
+
+def test_no_marker_in_the_images_or_disagreeing_snaps_reject_the_pose(world):
+    with sim_robot(seed=1, exact=True) as (twin, driver):
+        pose = poses_for_marker_targets(_targets(world, 6), DEFAULT_MARKER_FLANGE_MM)[0]
+        driver.move_linear(pose, speed="fast", wait=True)
+        expected = transform_points(driver.pose(), DEFAULT_MARKER_FLANGE_MM[None, :])[0]
+        blank = np.full((world.true_rig.left.height_px, world.true_rig.left.width_px), 120, np.uint8)
+        nothing = SnapMarkerObserver(lambda: (blank, blank), world.true_rig, T_robot_camera_guess=world.mount.T)
+        with pytest.raises(MarkerNotFound, match="left: no marker near the predicted pixel"):
+            nothing.observe(expected)
+        # A rig whose right camera is turned 0.5° about the baseline: both snaps succeed, but they
+        # are not one point under that rig.
+        true = world.true_rig
+        from scipy.spatial.transform import Rotation
+        twist = Rotation.from_rotvec(np.radians(0.5) * true.T / np.linalg.norm(true.T)).as_matrix()
+        wrong = StereoRig(true.left, true.right, Rotation.from_matrix(twist @ true.R_right_left).as_rotvec(), true.T)
+        assert epipolar_error_px(true, *marker_observer(world, twin).observe()) < 1e-3
+        feed = RenderedMarkerFeed(world, twin)
+        disagree = SnapMarkerObserver(feed, wrong, T_robot_camera_guess=world.mount.T, search_radius_px=60)
+        with pytest.raises(MarkerNotFound, match="epipolar"):
+            disagree.observe(expected)
+    assert len(nothing.rejected) == 1 and len(disagree.rejected) == 1
+    with pytest.raises(ValueError, match="T_robot_camera_guess, click"):
+        SnapMarkerObserver(feed, true)
+
+
+def test_point_cloud_drops_unmeasured_poses_and_needs_six(world):
+    """Every other pose's images come back blank (the marker hidden): those poses are dropped and
+    named; with fewer than six left the procedure refuses."""
+    with sim_robot(seed=3, exact=True) as (twin, driver):
+        feed = RenderedMarkerFeed(world, twin)
+        calls = {"n": 0}
+
+        def sometimes_hidden():
+            calls["n"] += 1
+            left, right = feed()
+            return (left * 0, right * 0) if calls["n"] % 3 == 0 else (left, right)
+
+        observer = SnapMarkerObserver(sometimes_hidden, world.true_rig, T_robot_camera_guess=world.mount.T)
+        poses = poses_for_marker_targets(_targets(world, 9), DEFAULT_MARKER_FLANGE_MM)
+        cloud = run_point_cloud(driver, observer, world.true_rig, poses=poses,
+                                marker_flange_mm=DEFAULT_MARKER_FLANGE_MM, speed="fast")
+        assert len(cloud.rejected) == 3 and len(cloud.points_camera) == 6
+        assert np.allclose(cloud.rigid.T_robot_camera, world.camera_poses(0.0)[0], atol=0.05)
+        assert cloud.as_dict()["rejected"][0]["reason"].startswith("left: no marker")
+        calls["n"] = 0
+        with pytest.raises(ValueError, match="measured at only 4 of 6 positions"):
+            run_point_cloud(driver, observer, world.true_rig, poses=poses[:6], marker_flange_mm=DEFAULT_MARKER_FLANGE_MM,
+                            speed="fast")
+
+
+def test_visits_average_the_robot_per_move_error(world):
+    """The same cloud on the Table 5.4 robot, visited three times: each pose's robot and camera
+    positions are means over its visits, so the rigid fit's residuals shrink."""
+    poses = poses_for_marker_targets(_targets(world, 8), DEFAULT_MARKER_FLANGE_MM)
+    with sim_robot(seed=4) as (twin, driver):
+        once = run_point_cloud(driver, marker_observer(world, twin), world.true_rig, poses=poses,
+                               marker_flange_mm=DEFAULT_MARKER_FLANGE_MM, speed="fast")
+        thrice = run_point_cloud(driver, marker_observer(world, twin), world.true_rig, poses=poses,
+                                 marker_flange_mm=DEFAULT_MARKER_FLANGE_MM, speed="fast", visits=3)
+    rms = [float(np.sqrt(np.mean(c.rigid.residuals_mm ** 2))) for c in (once, thrice)]
+    assert thrice.visits == 3 and rms[1] < rms[0]
+    with pytest.raises(ValueError, match="visits"):
+        run_point_cloud(None, None, world.true_rig, poses=poses, marker_flange_mm=DEFAULT_MARKER_FLANGE_MM, visits=0)
