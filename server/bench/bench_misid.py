@@ -24,6 +24,10 @@ the same 1000 cows, noise and background points, checked by:
 - axis1mm_held: tilt held level (4-DOF closed form);
 - *_tilt2to3*: today's udder tilted 2–3° from the stored one about a random horizontal axis —
   the prior's cost when her tilt does change (held: fails; rigid: unaffected).
+Also the thesis's own §4.6.3.1 simulation (thesis_sim_sigma*): a constant 50 mm on one coordinate
+of one teat, noise σ 0, 0.5, 1 mm per axis. Noise-free it reproduces the thesis's "wrong in
+approximately 25% of cases", every failure a reflection; with noise the fixed point of the loop
+moves with noise × span / height (see core/misid/four_point.py) and most trials fail.
 The 6-DOF fit is at the information limit of three 1 mm-per-axis points ~100 mm apart at a
 ~130 mm lever (~94% within 5 mm, error mostly vertical); the tilt prior adds the missing
 information from physics, not from the data.
@@ -163,6 +167,28 @@ def _trials(ctx: BenchContext, sigma_axis_mm: float, *, thesis_methods: bool, n:
     return c
 
 
+def _thesis_simulation(ctx: BenchContext, sigma_axis_mm: float, n: int) -> dict[str, float]:
+    """§4.6.3.1's own simulation: the definitive points measured (noise-free, the stored pattern),
+    noise σ on every coordinate, and the misidentification a constant 50 mm on one coordinate of
+    one teat; eq. 4.29 detection, then the four-point loop (and three-point) within 5 mm."""
+    rng = np.random.default_rng(ctx.seed + 4631 + int(sigma_axis_mm * 1000))
+    c = {"four_point": 0, "four_point_fail_reflection": 0, "three_point": 0, "detected": 0}
+    for _ in range(n):
+        truth = random_udder(rng)
+        pattern = TeatPattern.from_tips(truth).points_mm
+        measured = truth + rng.normal(0, sigma_axis_mm, (4, 3))
+        k = int(rng.integers(4))
+        measured[k, int(rng.integers(3))] += 50.0 * rng.choice([-1.0, 1.0])
+        w = detect_by_distances(pattern, measured).worst_index
+        c["detected"] += w == k
+        four = four_point_orthogonalisation(pattern, measured, worst_index=w)
+        ok = w == k and _within(four.repaired_mm[k], truth[k])
+        c["four_point"] += ok
+        c["four_point_fail_reflection"] += (not ok) and four.reflection
+        c["three_point"] += w == k and _within(three_point_mapping(pattern, measured, worst_index=w).repaired_mm[k], truth[k])
+    return c
+
+
 # (label, σ per axis, thesis methods too, _trials options, what the setting is). The same σ gives
 # the same seeded cows, so every axis1mm row is the same 1000 trials.
 _RIGID = {"fit": "rigid"}  # the 6-DOF fit and its ranking (soft 4° prior on absolute tilt), as before
@@ -220,6 +246,16 @@ def run(ctx: BenchContext) -> list[Figure]:
                 "share of noise-free four-point failures that are reflections", samples=int(c["four_point_exact_fail"]))
             fig("four_point_noise_free_reflection_corrected", c["four_point_corrected_exact"] / n,
                 "four-point on exact points with the polar factor's reflection corrected: within 1 mm")
+    n = 150 if ctx.quick else 1000
+    for sigma in (0.0, 0.5, 1.0):
+        c = _thesis_simulation(ctx, sigma, n)
+        where = f"§4.6.3.1's simulation: +50 mm on one coordinate, σ {sigma:g} mm/axis"
+        fails = max(1, n - c["four_point"])
+        figures.append(Figure(b, f"thesis_sim_sigma{sigma:g}.four_point_success", c["four_point"] / n, "fraction", n,
+                              f"thesis four-point within 5 mm ({where}; thesis: wrong in ~25% of cases)",
+                              extra={"failures_reflected": round(c["four_point_fail_reflection"] / fails, 3)}))
+        figures.append(Figure(b, f"thesis_sim_sigma{sigma:g}.three_point_success", c["three_point"] / n, "fraction", n,
+                              f"thesis three-point within 5 mm ({where})"))
     return figures
 
 
