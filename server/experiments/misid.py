@@ -169,6 +169,9 @@ def _summarise(rows: list[dict], report: Report, prefix: str, compare: bool) -> 
         scale = n / float(report.numbers.raw("fig_5_14.tests"))
         report.compare(f"{prefix}.four_point_max_mm", values["four_point_max_mm"], "fig_5_14.four_point_max",
                        better="lower")
+        report.compare(f"{prefix}.four_point_thesis_sim_50mm_wrong_fraction", values["four_point_thesis_sim_50mm_unusable"] / n,
+                       "sec_4_6_3_1.four_point_wrong_fraction", what="four-point > 5 mm with §4.6.3.1's simulated "
+                       "misidentification (+50 mm on one coordinate) on this test's own noisy points")
         for key in ("four_point_unusable", "four_point_improves", "four_point_beats_three_point"):
             # counts out of 20; another number of tests is scaled to twenty
             report.compare(f"{prefix}.{key}_per_20", values[key] / scale, f"fig_5_14.{key}")
