@@ -43,6 +43,11 @@ _SCALARS: tuple[tuple[str, str, str, float, bool], ...] = (
     ("stand", "phi_deg", "stand_phi_rad", math.pi / 180.0, False),
     ("stand", "approach_below_mm", "stand_approach_below_mm", 1.0, True),
     ("stand", "lift_mm", "stand_lift_mm", 1.0, True),
+    ("stand", "lift_slow_mm", "stand_lift_slow_mm", 1.0, True),
+    ("transfer", "speed_mm_s", "robot_transfer_speed_mm_s", 1.0, True),
+    ("transfer", "zone_rear_x_mm", "cow_zone_rear_x_mm", 1.0, False),
+    ("transfer", "zone_centre_y_mm", "cow_zone_centre_y_mm", 1.0, False),
+    ("transfer", "zone_half_width_mm", "cow_zone_half_width_mm", 1.0, True),
     ("neutral", "phi_deg", "neutral_phi_rad", math.pi / 180.0, False),
     ("envelope", "half_width_mm", "envelope_half_width_mm", 1.0, True),
     ("envelope", "legs_outer_half_width_mm", "legs_outer_half_width_mm", 1.0, True),
@@ -60,6 +65,7 @@ _POINTS: tuple[tuple[str, str, str], ...] = (
     ("neutral", "flange_xyz_mm", "neutral_flange_xyz_mm"),
 )
 _BOOLS: tuple[tuple[str, str, str], ...] = (
+    ("park", "at_stand", "park_at_stand"),
     ("envelope", "per_cow_hock_width", "per_cow_hock_width"),
     ("rotary", "follow_stall", "rotary_follow_stall"),
 )
@@ -82,7 +88,17 @@ class MotionLimits:
     moves more than this from its planned position during approach or application (§2.2.1).
     Stand: the flange pose at contact (cups on the pads, arms folded), approached from
     `stand_approach_below_mm` below and lifted `stand_lift_mm` out of the holders.
+    `stand_lift_slow_mm` of the lift (the cups sliding out of their holders) are at the slow speed,
+    the rest at the fast one.
     Neutral: the flange pose clear of the cow where the robot waits with the cups.
+    Park (`park_at_stand`): after a job whose cups all left the pads, the robot waits at the stand's
+    approach pose (`stand_approach_below_mm` below the contact) instead of neutral, so the next
+    retrieval starts with the slow rise into contact.
+    Transfer: `robot_transfer_speed_mm_s`, the speed class of robot moves wholly outside the cow's
+    zone — the region x ≥ `cow_zone_rear_x_mm` (the stall's rear rail, worst case) within
+    ±`cow_zone_half_width_mm` of y = `cow_zone_centre_y_mm` (her legs' outer sides); every part of
+    the effector must stay outside it by the move's stopping distance (v² / 2a), which the
+    validator checks along the sampled path (core/planning/transfer.py).
     Envelope (Table 2.1): between the hind legs, from `legs_from_behind_rear_teats_mm` to
     `legs_to_behind_rear_teats_mm` behind the rearmost rear teat along the cow's centreline,
     every part of the effector must stay within ±`envelope_half_width_mm` of the centreline
@@ -118,6 +134,12 @@ class MotionLimits:
     stand_phi_rad: float = 0.0
     stand_approach_below_mm: float = 50.0
     stand_lift_mm: float = 80.0
+    stand_lift_slow_mm: float = 30.0
+    robot_transfer_speed_mm_s: float = 400.0
+    cow_zone_rear_x_mm: float = 1300.0
+    cow_zone_centre_y_mm: float = 57.0
+    cow_zone_half_width_mm: float = 300.0
+    park_at_stand: bool = True
     neutral_flange_xyz_mm: tuple[float, float, float] = (900.0, 57.0, 420.0)
     neutral_phi_rad: float = 0.0
     envelope_half_width_mm: float = 57.5
@@ -159,6 +181,11 @@ class MotionLimits:
             raise ValueError(
                 f"robot.slow_speed_mm_s: {self.robot_slow_speed_mm_s} is faster than robot.fast_speed_mm_s "
                 f"{self.robot_fast_speed_mm_s}"
+            )
+        if self.stand_lift_slow_mm > self.stand_lift_mm:
+            raise ValueError(
+                f"stand.lift_slow_mm: {self.stand_lift_slow_mm} mm is more than the whole lift stand.lift_mm "
+                f"{self.stand_lift_mm} mm"
             )
         if self.legs_to_behind_rear_teats_mm >= self.legs_from_behind_rear_teats_mm:
             raise ValueError(

@@ -108,6 +108,7 @@ from core.placement import FRONT_PAIR, REAR_PAIR, Placement, centreline_phi_rad,
 from core.planning.durations import (
     linear_move_duration_s,
     robot_segment_length_mm,
+    rotation_angle_rad,
     segment_length_mm,
     servo_move_duration_s,
     speed_for_duration,
@@ -145,6 +146,9 @@ __all__ = [
     "SCHEDULES",
     "PAD_OUTPUTS",
     "neutral_pose",
+    "park_pose",
+    "park_state",
+    "plan_park",
     "stand_contact_pose",
     "stand_openings_robot",
     "folded_state",
@@ -188,6 +192,24 @@ def stand_contact_pose(limits: MotionLimits) -> NDArray[np.float64]:
     return flange_pose(limits.stand_contact_xyz, limits.stand_phi_rad)
 
 
+def park_pose(limits: MotionLimits) -> NDArray[np.float64]:
+    """(4, 4) T_robot_flange where the robot waits between jobs with `park_at_stand`: the stand's
+    approach pose, `stand_approach_below_mm` below the contact, where every retrieval begins its
+    slow rise into contact (config [park])."""
+    return _raised(stand_contact_pose(limits), -limits.stand_approach_below_mm)
+
+
+def park_state(constants: EffectorConstants, limits: MotionLimits) -> DeviceState:
+    """The devices parked: at `park_pose`, arms folded (the state a job starts from after the last one parked)."""
+    return folded_state(constants, park_pose(limits))
+
+
+def _at_pose(T: ArrayLike, target: NDArray[np.float64], tol_mm: float = 0.5, tol_rad: float = 1e-3) -> bool:
+    A = np.asarray(T, float)
+    return (float(np.linalg.norm(A[:3, 3] - target[:3, 3])) <= tol_mm
+            and rotation_angle_rad(A, target) <= tol_rad)
+
+
 def stand_openings_robot(constants: EffectorConstants, limits: MotionLimits) -> NDArray[np.float64]:
     """(4, 3) where the cup openings stand on the stand: the folded cups at the contact pose.
 
@@ -225,8 +247,11 @@ def _robot_duration(T_from: NDArray, path: tuple[NDArray, ...], speed_mm_s: floa
 def _robot_step(name: str, phase: str, T_from: NDArray, target: NDArray, speed: str, limits: MotionLimits, *,
                 waypoints: tuple[NDArray, ...] = (), after: tuple[str, ...] = (), delay_s: float = 0.0,
                 speed_mm_s: float | None = None) -> Step:
-    v = speed_mm_s if speed_mm_s is not None else (
-        limits.robot_fast_speed_mm_s if speed == "fast" else limits.robot_slow_speed_mm_s)
+    """A straight-line robot move (through `waypoints`) of the class `speed`: "fast", "slow", or
+    "transfer" (only wholly outside the cow's zone; the validator checks it, core/planning/transfer.py)."""
+    v = speed_mm_s if speed_mm_s is not None else {
+        "fast": limits.robot_fast_speed_mm_s, "slow": limits.robot_slow_speed_mm_s,
+        "transfer": limits.robot_transfer_speed_mm_s}[speed]
     move = RobotMove(target, speed, v, waypoints)  # type: ignore[arg-type]
     return Step(name, phase, move, _robot_duration(T_from, move.path, v, limits), after, delay_s)  # type: ignore[arg-type]
 
@@ -279,15 +304,20 @@ def plan_retrieval(constants: EffectorConstants, limits: MotionLimits, *, start:
     """Pick the four cups from the stand and bring them to neutral (phase "retrieving").
 
     start: where the devices are (default: at neutral, arms folded). If the arms are not folded
-    they fold first, together with the move to the stand.
+    they fold first, together with the move to the stand. From the park pose (the stand's
+    approach pose, `park_pose`) there is no move to the stand: the slow rise into contact is first.
+    Moves away from the cow (to the stand and back, in the aisle beside her and behind her rear
+    rail) are of the "transfer" class where the validator's zone rule allows it, else "fast"; the
+    lift is slow for its first `stand_lift_slow_mm` (the cups sliding out of their holders), then fast.
     """
     _check_inputs(constants, limits)
     t0 = as_finite_scalar("t0_s", t0_s)
     start = start or folded_state(constants, neutral_pose(limits))
     x_home, th_home = folded_joints(constants)
     contact = stand_contact_pose(limits)
-    below = _raised(contact, -limits.stand_approach_below_mm)
+    below = park_pose(limits)
     lifted = _raised(contact, limits.stand_lift_mm)
+    out_of_holders = _raised(contact, limits.stand_lift_slow_mm)
     steps: list[Step] = []
     fold_after: tuple[str, ...] = ()
     if np.any(np.abs(start.x_L_mm - x_home) > 1e-9):
@@ -298,20 +328,81 @@ def plan_retrieval(constants: EffectorConstants, limits: MotionLimits, *, start:
         fold_after += ("fold_servos",)
     # Behind the cow first, then along x beside her: a straight diagonal from neutral to the stand
     # would sweep the effector through her hind leg (the validator refuses it).
-    aisle_in = flange_pose([limits.neutral_xyz[0], below[1, 3], below[2, 3]], limits.stand_phi_rad)
     aisle_out = flange_pose([limits.neutral_xyz[0], lifted[1, 3], lifted[2, 3]], limits.stand_phi_rad)
-    via_in = (aisle_in,) if contact[0, 3] > limits.neutral_xyz[0] else ()
     via_out = (aisle_out,) if contact[0, 3] > limits.neutral_xyz[0] else ()
+    contact_after: tuple[str, ...] = fold_after
+    if not _at_pose(start.T_robot_flange, below):
+        steps.append(_to_stand_step("to_stand", "retrieving", start.T_robot_flange, limits, "transfer"))
+        contact_after = ("to_stand",) + fold_after
     steps += [
-        _robot_step("to_stand", "retrieving", start.T_robot_flange, below, "fast", limits, waypoints=via_in),
-        _robot_step("stand_contact", "retrieving", below, contact, "slow", limits, after=("to_stand",) + fold_after),
+        _robot_step("stand_contact", "retrieving", below if "to_stand" in contact_after else start.T_robot_flange,
+                    contact, "slow", limits, after=contact_after),
         Step("pads_on", "retrieving", SetOutputs({name: True for name in PAD_OUTPUTS}), limits.vacuum_on_s,
              ("stand_contact",)),
-        _robot_step("lift_cups", "retrieving", contact, lifted, "slow", limits, after=("pads_on",)),
-        _robot_step("to_neutral", "retrieving", lifted, neutral_pose(limits), "fast", limits, waypoints=via_out,
-                    after=("lift_cups",)),
+        _robot_step("lift_cups", "retrieving", contact, out_of_holders, "slow", limits, after=("pads_on",)),
     ]
+    lift_from = out_of_holders
+    if limits.stand_lift_mm - limits.stand_lift_slow_mm > 1e-9:
+        steps.append(_robot_step("lift_clear", "retrieving", out_of_holders, lifted, "fast", limits,
+                                 after=("lift_cups",)))
+        lift_from = lifted
+    steps.append(_robot_step("to_neutral", "retrieving", lift_from, neutral_pose(limits), "transfer", limits,
+                             waypoints=via_out, after=(steps[-1].name,)))
     plan = Plan("retrieval", resolve_start_times(steps, t0), start, t0, info={"schedule": "retrieval"})
+    plan = _fast_where_transfer_refused(plan, constants, limits)
+    return _refuse_if_invalid(plan, workspace, constants, limits)
+
+
+def _to_stand_step(name: str, phase: str, T_from: NDArray, limits: MotionLimits, speed: str,
+                   after: tuple[str, ...] = ()) -> Step:
+    """From behind the cow (neutral) to the stand's approach pose: sideways behind her, then along x
+    beside her, so the effector never sweeps through a hind leg."""
+    below = park_pose(limits)
+    aisle_in = flange_pose([limits.neutral_xyz[0], below[1, 3], below[2, 3]], limits.stand_phi_rad)
+    via_in = (aisle_in,) if below[0, 3] > limits.neutral_xyz[0] and np.asarray(T_from)[0, 3] < below[0, 3] else ()
+    return _robot_step(name, phase, T_from, below, speed, limits, waypoints=via_in, after=after)
+
+
+def _fast_where_transfer_refused(plan: Plan, constants: EffectorConstants, limits: MotionLimits) -> Plan:
+    """Every transfer-class move the zone rule refuses becomes a fast one (same path, re-timed)."""
+    from core.planning.transfer import transfer_violations  # noqa: PLC0415
+
+    refused = transfer_violations(plan, constants, limits)
+    if not refused:
+        return plan
+    steps = []
+    T = np.array(plan.initial.T_robot_flange)
+    for step in plan.steps:  # in plan order: each robot move's duration from the previous robot target
+        a = step.action
+        if isinstance(a, RobotMove) and step.name in refused:
+            step = _robot_step(step.name, step.phase, T, a.T_robot_flange, "fast", limits, waypoints=a.waypoints,
+                               after=step.after, delay_s=step.delay_s)
+        if isinstance(a, RobotMove):
+            T = np.array(a.T_robot_flange)
+        steps.append(step)
+    return Plan(plan.name, resolve_start_times(steps, plan.t0_s), plan.initial, plan.t0_s, plan.reasons, plan.envelope,
+                plan.ceiling_flange_z_mm, plan.info)
+
+
+def plan_park(constants: EffectorConstants, limits: MotionLimits, *, start: DeviceState | None = None,
+              t0_s: float = 0.0, workspace: Any = None) -> Plan:
+    """After a job whose cups have all left the pads: from where the devices are (neutral, arms
+    folded) to the park pose below the stand (phase "retracting"), at the transfer speed where the
+    zone rule allows. Off the cups-on path: the robot is idle while the platform brings the next cow,
+    and the next retrieval then starts with the rise into contact instead of the 4 s move to the stand.
+    Already parked: a plan with no steps and no reasons.
+    """
+    _check_inputs(constants, limits)
+    t0 = as_finite_scalar("t0_s", t0_s)
+    start = start or folded_state(constants, neutral_pose(limits))
+    x_home, th_home = folded_joints(constants)
+    if np.any(np.abs(start.x_L_mm - x_home) > 1e-6) or np.any(np.abs(start.theta_rad - th_home) > 1e-6):
+        return Plan("park", (), start, t0, ("park: the arms are not folded; fold them before parking",))
+    if _at_pose(start.T_robot_flange, park_pose(limits)):
+        return Plan("park", (), start, t0, info={"schedule": "park"})
+    steps = [_to_stand_step("to_park", "retracting", start.T_robot_flange, limits, "transfer")]
+    plan = Plan("park", resolve_start_times(steps, t0), start, t0, info={"schedule": "park"})
+    plan = _fast_where_transfer_refused(plan, constants, limits)
     return _refuse_if_invalid(plan, workspace, constants, limits)
 
 
@@ -396,7 +487,11 @@ def _pose_between(A: NDArray, B: NDArray, u: float) -> NDArray[np.float64]:
     """Position linear and yaw linear between two yaw-only poses (the planner's poses)."""
     yaw_a = math.atan2(A[1, 0], A[0, 0])
     yaw = yaw_a + u * math.remainder(math.atan2(B[1, 0], B[0, 0]) - yaw_a, 2.0 * math.pi)
-    return flange_pose(A[:3, 3] + u * (B[:3, 3] - A[:3, 3]), yaw)
+    # flange_pose(position, yaw) without its input checks (both poses are the planner's own)
+    c, s = math.cos(yaw), math.sin(yaw)
+    T = np.array([[c, -s, 0.0, 0.0], [s, c, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
+    T[:3, 3] = A[:3, 3] + u * (B[:3, 3] - A[:3, 3])
+    return T
 
 
 def _track_step(name: str, phase: str, T_from: NDArray, t_start: float, Q_to: NDArray, envelope: LegsEnvelope,
@@ -422,10 +517,11 @@ def _track_step(name: str, phase: str, T_from: NDArray, t_start: float, Q_to: ND
     def chain(n: int, D: float) -> list[TrackSegment] | None:
         tau = D / n
         segments, current = [], np.array(T_from)
+        stall = M(t_start + tau * np.arange(1, n + 1))  # (n, 4, 4): one call, not n
         for k in range(1, n + 1):
             t_k = t_start + k * tau
             Q_k = _pose_between(Q_from, Q_to, k / n)
-            P_k = M([t_k])[0] @ Q_k
+            P_k = stall[k - 1] @ Q_k
             length = segment_length_mm(current, P_k, limits.robot_rotation_radius_mm)
             speed = limits.robot_fast_speed_mm_s
             if length > 1e-9:
@@ -574,23 +670,42 @@ def _tracking_steps(targets: _Targets, start: DeviceState, limits: MotionLimits,
                              after=("retract_down",)))
     fold_after = ("fold_servos",) if schedule == "sequential" else ("retract_down",)
     steps.append(_linear_step("fold_linear", "retracting", x_target, x_home, limits, after=fold_after))
-    resolved = resolve_start_times(steps, t0)
-    fold_end = max(s.end_s for s in resolved if s.name in ("fold_servos", "fold_linear"))
-    leave_after: tuple[str, ...] = ("retract_down", "fold_servos", "fold_linear")
-    if fold_end - last("retract_down").end_s > 1e-3:
-        track("hold_fold", "retracting", ("retract_down",), Q_under,
-              min_duration_s=fold_end - last("retract_down").end_s)
-        leave_after = ("hold_fold", "fold_servos", "fold_linear")
     Q_exit = np.array(Q_entry)
     Q_exit[2, 3] = Q_under[2, 3]
-    track("leave", "retracting", leave_after, Q_exit, relative_speed_mm_s=u)
+    before_fold = list(steps)
+
+    def hold_then_leave(folded: tuple[str, ...]) -> None:
+        """Hold under the udder until the `folded` steps end, then leave through the gap."""
+        resolved = resolve_start_times(steps, t0)
+        fold_end = max(s.end_s for s in resolved if s.name in folded)
+        leave_after: tuple[str, ...] = ("retract_down",) + folded
+        if fold_end - last("retract_down").end_s > 1e-3:
+            track("hold_fold", "retracting", ("retract_down",), Q_under,
+                  min_duration_s=fold_end - last("retract_down").end_s)
+            leave_after = ("hold_fold",) + folded
+        track("leave", "retracting", leave_after, Q_exit, relative_speed_mm_s=u)
+
+    if schedule == "overlapped":
+        # The servos fold the cups in against the chassis first; the linear axes then only slide the
+        # folded arms along the centreline, so the robot may start leaving while they finish (every
+        # second under the cow is 100 mm of platform travel at 0.1 m/s). Kept only if the sampled
+        # plan keeps the legs band (moving with the stall); else the robot waits for the whole fold.
+        hold_then_leave(("fold_servos",))
+        probe = Plan("probe", resolve_start_times(steps, t0), start, t0, envelope=env)
+        if envelope_reasons(probe, constants, limits,
+                            window_s=(last("retract_down").start_s, last("leave").end_s)):
+            steps[:] = before_fold
+            hold_then_leave(("fold_servos", "fold_linear"))
+    else:
+        hold_then_leave(("fold_servos", "fold_linear"))
     out_from = steps[-1].action.T_robot_flange
     # Straight back to the neutral distance first, then sideways: the platform may have turned the
     # cow by several degrees, and a diagonal home could cut through her band.
     back = np.array(out_from)
     back[0, 3] = min(back[0, 3], limits.neutral_xyz[0])
     steps.append(_robot_step("retract_out", "retracting", out_from, neutral_pose(limits), "fast", limits,
-                             waypoints=(back,) if back[0, 3] < out_from[0, 3] - 1e-6 else (), after=("leave",)))
+                             waypoints=(back,) if back[0, 3] < out_from[0, 3] - 1e-6 else (),
+                             after=("leave", "fold_linear")))
     return resolve_start_times(steps, t0)
 
 
@@ -796,6 +911,61 @@ def _half_width_mm(limits: MotionLimits, hock_width_mm: float | None) -> float:
     return min(half, limits.legs_outer_half_width_mm - 1.0)
 
 
+# The arms' start delays found for a cow tracked on the platform, by (cow, start, band): the
+# executor plans the same cow several times within a second or two (a probe, the plan, a re-plan
+# when late), and the stall-relative geometry — hence the safe delays relative to t0 — hardly
+# changes. A remembered answer is used only if the sampled plan keeps the legs band (the
+# validator still proves it); else the search runs. Bounded; no I/O.
+_DELAY_HINTS: dict[tuple[Any, ...], dict[str, float]] = {}
+_DELAY_HINTS_MAX = 32
+
+
+def _tracked_overlap(targets: _Targets, start: DeviceState, limits: MotionLimits, constants: EffectorConstants,
+                     t0: float, name: str, info: dict[str, Any], predict: Callable[[float], NDArray],
+                     half_width: float) -> Plan:
+    """The overlapped tracking plan: the arms' delays from the hint for this cow if it still keeps
+    the band, else from the search (`_build`)."""
+    key = (np.round(predict(0.0), 3).tobytes(), np.round(start.T_robot_flange, 3).tobytes(),
+           tuple(np.round(start.x_L_mm, 3)), tuple(np.round(start.theta_rad, 4)), round(half_width, 3), id(limits))
+    hint = _DELAY_HINTS.get(key)
+    # The hint is kept relative to the start of the tracked entry (the arms move relative to the
+    # robot's path under the cow; the fast approach before it varies with t0).
+    latest = _build(targets, start, limits, constants, "overlapped", t0, name, info, search=False)
+    enter_s = latest.step("enter").start_s - t0
+    if hint is not None:
+        delays = {k: (max(0.0, d + enter_s) if k != "out" else d) for k, d in hint.items()}
+        hinted = _build(targets, start, limits, constants, "overlapped", t0, name, info, fixed_delays=delays)
+        if not envelope_reasons(hinted, constants, limits):
+            return hinted
+    # Just in time: every arm group ends as the tracked entry ends (the linear axes before the
+    # servos), so the rise starts at once. Later than the earliest safe start is no less safe (the
+    # arms unfold nearer the udder, past the legs band), and the sampled plan must keep the band;
+    # it costs two plans where the search costs about twenty (the stall moves on while we plan).
+    enter_end = latest.step("enter").end_s - t0
+    linear_s = latest.step("position_linear").duration_s
+    servo_s = {key: latest.step(f"position_servos_{key}").duration_s for key in ("front", "rear")}
+    jit = dict(latest.info.get("delays", {}))
+    jit.update(front=max(0.0, enter_end - servo_s["front"]), rear=max(0.0, enter_end - servo_s["rear"]),
+               linear=max(0.0, enter_end - max(servo_s.values()) - linear_s))
+    timed = _build(targets, start, limits, constants, "overlapped", t0, name, info, fixed_delays=jit)
+    if not envelope_reasons(timed, constants, limits) and \
+            timed.step("rise").start_s <= latest.step("enter").end_s + 1e-6:
+        plan = timed
+    else:
+        plan = _build(targets, start, limits, constants, "overlapped", t0, name, info)
+    if len(_DELAY_HINTS) >= _DELAY_HINTS_MAX:
+        _DELAY_HINTS.pop(next(iter(_DELAY_HINTS)))
+    _DELAY_HINTS[key] = {k: (d - enter_s if k != "out" else d) for k, d in plan.info.get("delays", {}).items()}
+    return plan
+
+
+def _band_text(limits: MotionLimits, hock_width_mm: float | None, half_width_mm: float) -> str:
+    """Which band between the hind legs a plan used (the figures state it)."""
+    if hock_width_mm is not None and limits.per_cow_hock_width:
+        return f"own hock width {float(hock_width_mm):.0f} mm: ±{half_width_mm:.1f} mm"
+    return f"worst case (Table 2.1, 115 mm at the hocks): ±{half_width_mm:.1f} mm"
+
+
 def plan_application(teats_robot_mm: ArrayLike, constants: EffectorConstants, limits: MotionLimits, *,
                      schedule: Schedule = "overlapped", start: DeviceState | None = None, t0_s: float = 0.0,
                      predict_tips_at: TipsPredictor | None = None, workspace: Any = None,
@@ -807,7 +977,9 @@ def plan_application(teats_robot_mm: ArrayLike, constants: EffectorConstants, li
     `teats_robot_mm` are the tips at t0_s and the targets are predicted at arrival. workspace: if
     given, the plan is validated and, if refused, returned with no steps and the reasons.
     An unreachable placement gives a Plan with no steps and the placement's reasons.
-    hock_width_mm: this cow's hock width from her record (used if `limits.per_cow_hock_width`).
+    hock_width_mm: this cow's hock width from her record (used if `limits.per_cow_hock_width`); if not
+    given, the predictor's `hock_width_mm` attribute when it has one (a StallPrediction with her record).
+    The plan's info says which band it used (`band`, `half_width_mm`).
     """
     _check_inputs(constants, limits)
     if schedule not in SCHEDULES:
@@ -826,6 +998,9 @@ def plan_application(teats_robot_mm: ArrayLike, constants: EffectorConstants, li
         def predict(t: float) -> NDArray[np.float64]:
             return as_array(f"predict_tips_at({t:.3f})", predict_tips_at(t), (4, 3))
     follow = predict_tips_at is not None and limits.rotary_follow_stall
+    if hock_width_mm is None and predict_tips_at is not None:
+        # The prediction of the cow in the stall may carry her record (core.tracking.platform.StallPrediction).
+        hock_width_mm = getattr(predict_tips_at, "hock_width_mm", None)
     half_width = _half_width_mm(limits, hock_width_mm)
 
     times = {key: t0 for key in ("entry", "arrive", "rise", "top", "released", "check", "down", "folded", "exit")}
@@ -886,7 +1061,7 @@ def plan_application(teats_robot_mm: ArrayLike, constants: EffectorConstants, li
         if converged:
             if follow and schedule == "overlapped":
                 try:
-                    plan = _build(targets, start, limits, constants, schedule, t0, name, info)
+                    plan = _tracked_overlap(targets, start, limits, constants, t0, name, info, predict, half_width)
                 except TrackingError as error:
                     return Plan(name, (), start, t0, (str(error),), targets.envelope, info=info)
             break
@@ -911,7 +1086,8 @@ def plan_application(teats_robot_mm: ArrayLike, constants: EffectorConstants, li
             f"times still move by {change_s:.3f} s); the platform is too fast for this plan",), plan.envelope,
             info=dict(plan.info, refused_steps=plan.steps))
     plan = Plan(plan.name, plan.steps, plan.initial, plan.t0_s, plan.reasons, plan.envelope,
-                plan.ceiling_flange_z_mm, dict(plan.info, key_times_s=times, half_width_mm=half_width))
+                plan.ceiling_flange_z_mm, dict(plan.info, key_times_s=times, half_width_mm=half_width,
+                                               band=_band_text(limits, hock_width_mm, half_width)))
     if follow and workspace is not None and plan.steps:
         plan = _fit_stall_in_workspace(plan, workspace, teats, constants, limits, schedule=schedule, start=start,
                                        predict=predict, hock_width_mm=hock_width_mm)

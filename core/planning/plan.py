@@ -9,7 +9,8 @@ waiting_for_teats, approaching, positioning, applying, releasing, retracting.
 Device targets (frames and units of core/effector.py):
 - `RobotMove`: the flange pose `T_robot_flange` (4, 4) to end at, through `waypoints` (each a
   (4, 4) pose, visited in order, one straight-line move each, rest to rest), at `speed_mm_s`
-  of the class `speed` ("fast" | "slow").
+  of the class `speed` ("fast" | "slow" | "transfer": only wholly outside the cow's zone,
+  core/planning/transfer.py).
 - `LinearMove`: linear travel x_Ln (4,) mm from home, one coordinated move of all four axes.
 - `ServoMove`: revolute angles θ_n (4,) rad of eq. 2.1 (the effector's joint angle, the same as
   `Placement.theta_rad`) for the axes in `axes` (0..3 = arm 1..4); the others keep theirs.
@@ -99,7 +100,7 @@ def _frozen_array(name: str, value: ArrayLike, shape: tuple[int | None, ...]) ->
 @dataclass(frozen=True, eq=False)
 class RobotMove:
     T_robot_flange: NDArray[np.float64]
-    speed: Literal["fast", "slow"]
+    speed: Literal["fast", "slow", "transfer"]
     speed_mm_s: float
     waypoints: tuple[NDArray[np.float64], ...] = ()
 
@@ -107,8 +108,8 @@ class RobotMove:
         T = as_transform("T_robot_flange", self.T_robot_flange).copy()
         T.flags.writeable = False
         object.__setattr__(self, "T_robot_flange", T)
-        if self.speed not in ("fast", "slow"):
-            raise ValueError(f"speed: expected 'fast' or 'slow', got {self.speed!r}")
+        if self.speed not in ("fast", "slow", "transfer"):  # transfer: away from the cow (core/planning/transfer.py)
+            raise ValueError(f"speed: expected 'fast', 'slow' or 'transfer', got {self.speed!r}")
         object.__setattr__(self, "speed_mm_s", as_finite_scalar("speed_mm_s", self.speed_mm_s, positive=True))
         points = []
         for i, W in enumerate(self.waypoints):
@@ -698,7 +699,8 @@ def validate(plan: Plan, workspace: Any, *, constants: EffectorConstants, limits
                 reason = _workspace_reason(workspace, pose[:3, 3], where)
                 if reason:
                     reasons.append(reason)
-            limit = limits.robot_fast_speed_mm_s if a.speed == "fast" else limits.robot_slow_speed_mm_s
+            limit = {"fast": limits.robot_fast_speed_mm_s, "slow": limits.robot_slow_speed_mm_s,
+                     "transfer": limits.robot_transfer_speed_mm_s}[a.speed]
             if a.speed_mm_s > limit + _TOL_MM:
                 reasons.append(f"step {step.name!r}: speed {a.speed_mm_s:.1f} mm/s exceeds the {a.speed} limit {limit:g} mm/s")
             T = np.array(a.T_robot_flange)
@@ -721,4 +723,7 @@ def validate(plan: Plan, workspace: Any, *, constants: EffectorConstants, limits
                 theta[n] = value
     if plan.steps:
         reasons += envelope_reasons(plan, constants, limits)
+        from core.planning.transfer import transfer_reasons  # noqa: PLC0415 - it samples plans with this module
+
+        reasons += transfer_reasons(plan, constants, limits)
     return PlanCheck(not reasons, tuple(reasons))

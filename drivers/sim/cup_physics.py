@@ -14,6 +14,12 @@ path (the world samples the path finely, see drivers/sim/world.py):
   tip `insertion_depth_mm` inside the opening); not engaged → DROPPED (it falls to the floor);
 - a pad switched on within `pick_tolerance_mm` of a cup standing on the stand picks it up (HELD).
   Cups are matched to pads by index (pad n holds cup n).
+
+Instrumentation (read-only, changes no rule): for each held cup c and its own teat c, `capture[c]`
+records the last rise through the tip height — the horizontal miss vector at the crossing
+(`miss_mm`, opening minus tip) and the largest horizontal distance to the tip seen from that
+crossing until the cup engaged or left the teat (`max_after_mm`) — so a benchmark can tell a cup
+aimed wrong at the crossing from one dragged off during the insertion.
 """
 
 from __future__ import annotations
@@ -74,6 +80,7 @@ class CupPhysics:
         self._last: NDArray[np.float64] | None = None  # last sample's pad openings (4, 3)
         self._last_tips: NDArray[np.float64] | None = None
         self._last_pads = np.zeros(4, dtype=bool)
+        self.capture: list[dict[str, float] | None] = [None] * 4  # see the module docstring
 
     def step(self, openings_mm: ArrayLike, pads_on: ArrayLike, teats: TeatGeometry) -> None:
         """Advance to the next path sample: where each pad's cup opening would be, and the pads' vacuum."""
@@ -116,6 +123,15 @@ class CupPhysics:
                 crossing = (before[:2] + u * (after[:2] - before[:2])) - (tips_before[j, :2]
                                                                           + u * (tips_after[j, :2] - tips_before[j, :2]))
                 self._entered[c, j] = float(np.linalg.norm(crossing)) <= r
+                if j == c:
+                    self.capture[c] = {"miss_x_mm": float(crossing[0]), "miss_y_mm": float(crossing[1]),
+                                       "miss_mm": float(np.linalg.norm(crossing)),
+                                       "max_after_mm": float(np.linalg.norm(crossing)), "open": True}
+            if j == c and h1 >= 0.0 and self.capture[c] is not None and self.capture[c]["open"]:
+                record = self.capture[c]
+                record["max_after_mm"] = max(record["max_after_mm"], d1)
+                if h1 >= self.insertion_depth_mm or self.engaged[c]:
+                    record["open"] = False
             if self._entered[c, j] and d1 > r:
                 self._entered[c, j] = False  # dragged sideways off the teat
             if self._entered[c, j] and h1 >= self.insertion_depth_mm and not self.engaged[c]:

@@ -75,8 +75,9 @@ def _wait_clock(lab: Any, t_s: float) -> None:
         time.sleep(0.001)
 
 
-def _clicked_tips(lab: Any, limits: MotionLimits, rng: np.random.Generator) -> np.ndarray | None:
-    pixels = lab.world.true_pixels(lab.clock.now_s())
+def _clicked_tips(lab: Any, limits: MotionLimits, rng: np.random.Generator,
+                  at_s: float | None = None) -> np.ndarray | None:
+    pixels = lab.world.true_pixels(lab.clock.now_s() if at_s is None else at_s)
     left = pixels["left"] + rng.normal(0.0, CLICK_SIGMA_PX, (4, 2))
     right = pixels["right"] + rng.normal(0.0, CLICK_SIGMA_PX, (4, 2))
     try:
@@ -101,7 +102,8 @@ def _run_cow(lab: Any, executor: JobExecutor, limits: MotionLimits, schedule: st
     watch = sim_teat_watch(world, lab.clock, sigma_mm=0.5, seed=cow)
     job_id = executor.start_job(schedule=schedule, teat_watch=watch)
     _wait_clock(lab, known_at)
-    tips = _clicked_tips(lab, limits, rng)
+    seen_at = lab.clock.now_s()  # the images the operator clicks in
+    tips = _clicked_tips(lab, limits, rng, seen_at)
     record: dict[str, Any] = {"cow": cow, "schedule": schedule, "job_id": job_id}
     predict = None
     if rotary and tips is not None:
@@ -115,7 +117,7 @@ def _run_cow(lab: Any, executor: JobExecutor, limits: MotionLimits, schedule: st
     try:
         if tips is None:
             raise NoValidPlanError(["the clicked pixels could not be triangulated"])
-        executor.provide_teats(job_id, tips, predict_tips_at=predict)
+        executor.provide_teats(job_id, tips, predict_tips_at=predict, observed_at_s=seen_at)
     except NoValidPlanError as error:
         executor.abort(job_id, "no valid plan")
         job = executor.wait(job_id, 120.0)

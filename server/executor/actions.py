@@ -51,10 +51,19 @@ class StepTimeout(DeviceTimeoutError):
 
 
 class SendGate:
-    """Closed by a latched E-stop; counts sends so the E-stop path can tell if one slipped through."""
+    """Closed by a latched E-stop; counts sends so the E-stop path can tell if one slipped through.
+
+    Sends to different devices run at the same time (each device has its own link and driver
+    lock; the arm-following threads, server/executor/following.py, send to five drives at once):
+    `send()` checks the latch and registers the send in one step, `held()` (the E-stop path)
+    waits until no send is in flight — so a send that passed the latch check before the E-stop
+    closed the gate has ended, and bumped `epoch`, before `held()` returns.
+    """
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
+        self._idle = threading.Condition(self._lock)
+        self._in_flight = 0
         self.latched_by: str | None = None
         self.epoch = 0
 
@@ -63,14 +72,21 @@ class SendGate:
         with self._lock:
             if self.latched_by is not None:
                 raise EstopLatchedError(self.latched_by)
-            try:
-                yield
-            finally:
+            self._in_flight += 1
+        try:
+            yield
+        finally:
+            with self._lock:
+                self._in_flight -= 1
                 self.epoch += 1
+                if self._in_flight == 0:
+                    self._idle.notify_all()
 
     @contextmanager
     def held(self) -> Iterator[None]:
         with self._lock:
+            while self._in_flight:
+                self._idle.wait(0.5)
             yield
 
 

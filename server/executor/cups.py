@@ -69,12 +69,21 @@ class WorldCups:
         joints = self.world.effector.joint_state(t)
         openings = cup_positions_robot(self.constants, joints.T_robot_flange, joints.x_L_mm, joints.theta_rad)
         tips = self.world.true_tips_robot(t)
+        captures = list(getattr(self.world.cups, "capture", None) or [None] * 4)
         out = []
         for n in range(4):
             d = openings[n] - tips[n]
-            out.append({"cup": n + 1, "dx_mm": round(float(d[0]), 3), "dy_mm": round(float(d[1]), 3),
-                        "horizontal_mm": round(float(np.hypot(d[0], d[1])), 3),
-                        "height_above_tip_mm": round(float(d[2]), 3)})
+            row = {"cup": n + 1, "dx_mm": round(float(d[0]), 3), "dy_mm": round(float(d[1]), 3),
+                   "horizontal_mm": round(float(np.hypot(d[0], d[1])), 3),
+                   "height_above_tip_mm": round(float(d[2]), 3)}
+            capture = captures[n] if n < len(captures) else None
+            # where the opening crossed the tip's height (what decides the capture) and the worst
+            # distance during the insertion after it (drivers/sim/cup_physics.py `capture`)
+            row["capture_miss_mm"] = None if capture is None else round(capture["miss_mm"], 3)
+            row["capture_miss_xy_mm"] = None if capture is None else [round(capture["miss_x_mm"], 3),
+                                                                      round(capture["miss_y_mm"], 3)]
+            row["capture_max_after_mm"] = None if capture is None else round(capture["max_after_mm"], 3)
+            out.append(row)
         return out
 
 

@@ -67,7 +67,7 @@ from core.effector import actuator_targets_from_joints, arm_inverse, joints_from
 from core.planning.durations import robot_segment_length_mm, speed_for_duration
 from core.motion_profile import TrapezoidalProfile
 from core.planning.limits import MotionLimits
-from core.planning.mothership import neutral_pose, plan_application, plan_retrieval
+from core.planning.mothership import neutral_pose, plan_application, plan_park, plan_retrieval
 from core.planning.plan import (
     PHASES,
     CheckAttachment,
@@ -98,6 +98,7 @@ from server.executor.errors import (
     TargetRefusedError,
 )
 from server.executor.estop import StopAll, StopReport
+from server.executor.following import ArmFollower, TeatTrack
 from server.executor.guard import TargetGuard
 from server.executor.job import FINAL_STATES, Job
 
@@ -114,6 +115,8 @@ OBSERVE_S = 0.02          # wall seconds between cup observations while nothing 
 KNOWN_ACTIONS = (RobotMove, RobotTrack, LinearMove, ServoMove, SetOutputs, CheckAttachment, Wait)
 ROBOT_ACTIONS = (RobotMove, RobotTrack)
 TRACK_LATE_S = 0.001      # a tracking segment sent later than this re-solves its speed to end on time
+TRACK_CATCH_UP_LINK_S = 0.01  # clock s assumed between solving a catch-up move and the robot starting it
+TRACK_MAX_FALL_BEHIND_S = 2.0  # a tracking step may run this much later than planned before the job aborts
 TRACK_MAX_END_LATE_S = 0.1  # ...and one that cannot, even flat out, ends at most this late, else the job aborts
 FOLLOW_PERIOD_S = 0.05   # clock seconds between arm-following updates during the rise
 FOLLOW_HISTORY = 5       # watch samples in the constant-velocity fit (0.25 s at 20 reads/s)
@@ -154,6 +157,8 @@ class _Run:
     threads: list[threading.Thread] = field(default_factory=list)
     lock: threading.Lock = field(default_factory=threading.Lock)
     thread: threading.Thread | None = None
+    track: TeatTrack | None = None         # the watch relative to the clicks (server/executor/following.py)
+    follower: ArmFollower | None = None    # the arms following the tracked teats (static plans)
 
     def expected_tips(self, t_s: float) -> NDArray[np.float64] | None:
         if self.predict is not None:
@@ -199,25 +204,37 @@ class JobExecutor:
 
     def start_job(self, *, teats_robot_mm: ArrayLike | None = None, schedule: str = "overlapped",
                   teat_watch: TeatWatch | None = None, predict_tips_at: TipsPredictor | None = None,
-                  cow_tag: str | None = None) -> str:
+                  cow_tag: str | None = None, observed_at_s: float | None = None) -> str:
         """Start a job: retrieval now (overlapped) or once the teats are known (sequential).
 
-        teats_robot_mm (4, 3): the teat tips if already known (else `provide_teats` later).
+        teats_robot_mm (4, 3): the teat tips if already known (else `provide_teats` later);
+        observed_at_s: the clock time of the images they were found in (default: now).
         teat_watch: returns the tracked tips (4, 3) now, or None when there is no new estimate.
         predict_tips_at(t_s) -> (4, 3): on a rotary platform, where the tips will be at clock time t_s.
         Raises JobBusyError, EstopLatchedError, NoValidPlanError (with reasons), ValueError.
         """
         if schedule not in SCHEDULES:
             raise ValueError(f"schedule: expected one of {', '.join(SCHEDULES)}, got {schedule!r}")
+        called_s = self.clock.now_s()
         teats = None if teats_robot_mm is None else as_array("teats_robot_mm", teats_robot_mm, (4, 3))
         with self._lock:
             self._refuse_if_busy_or_latched()
             job = Job(uuid.uuid4().hex[:12], schedule, created_s=self.clock.now_s(), cow_tag=cow_tag)
             run = _Run(job, schedule, teat_watch, predict_tips_at)
-            run.retrieval = self._checked(plan_retrieval(self.lab.effector, self.limits, start=self.device_state(),
-                                                         t0_s=0.0, workspace=self.lab.robot.workspace), "retrieval plan")
-            if teats is not None:
-                self._accept_teats(run, teats, predict_tips_at)
+            if teat_watch is not None:  # the tracker's view from the start (following.py TeatTrack)
+                run.track = TeatTrack(teat_watch, self.clock)
+                run.track.start()
+            try:
+                run.retrieval = self._checked(plan_retrieval(self.lab.effector, self.limits, start=self.device_state(),
+                                                             t0_s=0.0, workspace=self.lab.robot.workspace),
+                                              "retrieval plan")
+                if teats is not None:
+                    self._accept_teats(run, teats, predict_tips_at,
+                                       called_s if observed_at_s is None else observed_at_s)
+            except BaseException:
+                if run.track is not None:
+                    run.track.stop()
+                raise
             self._jobs[job.job_id] = job
             self._order.append(job.job_id)
             self._run = run
@@ -230,12 +247,17 @@ class JobExecutor:
             return job.job_id
 
     def provide_teats(self, job_id: str, tips_robot_mm: ArrayLike, *,
-                      predict_tips_at: TipsPredictor | None = None) -> dict[str, Any]:
+                      predict_tips_at: TipsPredictor | None = None,
+                      observed_at_s: float | None = None) -> dict[str, Any]:
         """Give the teat tips (4, 3) (robot frame, mm) to a job that waits for them (or is retrieving).
+
+        observed_at_s: the clock time of the images the tips were found in (default now): the teat
+        watch's motion is counted from there.
 
         Plans the application at once: NoValidPlanError with the reasons if it cannot be run (the
         job keeps waiting, so the operator can select again). Returns the plan summary.
         """
+        called_s = self.clock.now_s()
         tips = as_array("tips_robot_mm", tips_robot_mm, (4, 3))
         with self._lock:
             run = self._run
@@ -245,7 +267,8 @@ class JobExecutor:
                 raise JobNotFoundError(job_id)
             if run.job.state not in ("idle", "retrieving", "waiting_for_teats") or run.teats_event.is_set():
                 raise JobStateError(f"job {job_id} is {run.job.state}; teats are taken only before the approach")
-            self._accept_teats(run, tips, predict_tips_at if predict_tips_at is not None else run.predict)
+            self._accept_teats(run, tips, predict_tips_at if predict_tips_at is not None else run.predict,
+                               called_s if observed_at_s is None else observed_at_s)
             return dict(run.job.planned)
 
     def abort(self, job_id: str, reason: str = "operator abort") -> None:
@@ -458,18 +481,31 @@ class JobExecutor:
             retrieval_end = now + (run.retrieval.duration_s if run.retrieval is not None else 0.0)
         return max(now, retrieval_end)
 
-    def _accept_teats(self, run: _Run, tips: NDArray, predict: TipsPredictor | None) -> None:
+    def _accept_teats(self, run: _Run, tips: NDArray, predict: TipsPredictor | None,
+                      observed_at_s: float | None = None) -> None:
         known = self.clock.now_s()
         started = time.perf_counter()
-        t0 = self._application_t0(run) if predict is not None else 0.0
-        if predict is not None:  # leave room for the planning itself (it takes clock time too)
-            probe = self._plan_application_at(run, tips, predict, t0)
-            cost = (time.perf_counter() - started) * self._speed()
-            t0 = max(t0, known + 2.0 * cost + 0.05)
-            plan = self._plan_application_at(run, tips, predict, t0)
-            del probe
-        else:
-            plan = self._plan_application_at(run, tips, predict, t0)
+        if run.track is not None:
+            # the watch's motion counts from the images the tips came from; fixed before planning, which
+            # takes clock time too (the samples around that instant must still be there)
+            def expected(t: float, tips: NDArray = tips, predict: TipsPredictor | None = predict) -> NDArray:
+                return np.asarray(predict(t), float) if predict is not None else tips
+
+            run.track.set_reference(known if observed_at_s is None else float(observed_at_s), expected)
+        try:
+            t0 = self._application_t0(run) if predict is not None else 0.0
+            if predict is not None:  # leave room for the planning itself (it takes clock time too)
+                probe = self._plan_application_at(run, tips, predict, t0)
+                cost = (time.perf_counter() - started) * self._speed()
+                t0 = max(t0, known + 2.0 * cost + 0.05)
+                plan = self._plan_application_at(run, tips, predict, t0)
+                del probe
+            else:
+                plan = self._plan_application_at(run, tips, predict, t0)
+        except BaseException:
+            if run.track is not None:
+                run.track.clear_reference()  # not accepted: the next selection sets its own
+            raise
         run.application, run.teats, run.predict = plan, tips, predict
         job = run.job
         job.teats_known_s = known
@@ -503,6 +539,8 @@ class JobExecutor:
                 plan = self._application_now(run)
                 run.under_cow = True
                 self._run_plan(run, plan, "application")
+                run.under_cow = False
+                self._park(run)
             except _Estopped:
                 final, reason = "aborted", f"E-stop ({self._latched_by or self.gate.latched_by})"
                 job.retracted = False
@@ -529,6 +567,9 @@ class JobExecutor:
             except Exception:  # noqa: BLE001
                 pass
         finally:
+            self._stop_following(run)
+            if run.track is not None:
+                run.track.stop()
             job.cups = self._observe()
             self.cups.set_fine(True)
             job.reason = reason
@@ -538,6 +579,26 @@ class JobExecutor:
             self._emit("job_finished", run, result=final, reason=reason, cups=job.cups, cup_counts=counts,
                        cups_on_time_s=job.cups_on_time_s, placement_error_mm=job.placement_error_mm)
             job.done_event.set()
+
+    def _park(self, run: _Run) -> None:
+        """After the application (back at neutral, arms folded): wait at the park pose below the stand
+        (`limits.park_at_stand`), so the next retrieval starts with the rise into contact. Only when no
+        cup is on a pad (a held cup would hit the stand); a park plan the checks refuse is skipped
+        (the robot stays at neutral, said in `planned["park"]`)."""
+        if not self.limits.park_at_stand:
+            return
+        cups = self._observe()
+        if any(c["state"] == "held" for c in cups):
+            run.job.planned["park"] = "not parked: a cup is still on its pad"
+            return
+        plan = plan_park(self.lab.effector, self.limits, start=self.device_state(), workspace=self.lab.robot.workspace)
+        reasons = self.check_plan(plan) if plan.steps else list(plan.reasons)
+        if reasons:
+            run.job.planned["park"] = "not parked: " + "; ".join(reasons)
+            return
+        if plan.steps:
+            self._run_plan(run, plan, "park")
+        run.job.planned["park"] = "parked"
 
     def _wait_for_teats(self, run: _Run) -> None:
         if run.teats_event.is_set() and run.application is not None:
@@ -616,6 +677,8 @@ class JobExecutor:
                 self._emit("step_done", run, step=step.name, phase=step.phase, started_s=box["start_s"], ended_s=end)
                 if step.name == "release":
                     run.job.cups_released_s = end
+            if kind == "application":
+                self._follow_from_approach(run, plan, guard, ended)
             now = self.clock.now_s()
             held_robot: list[Step] = []  # robot steps due but waiting for their arms' drives
             for step in list(pending):
@@ -664,6 +727,54 @@ class JobExecutor:
                 last_observe = time.monotonic()
             time.sleep(0.001)
 
+    # -- following the swaying teats (static plans) -----------------------------------------
+
+    def _static_following(self, run: _Run, plan: Plan) -> bool:
+        """The arms follow the tracked teats from the end of the approach (server/executor/following.py)
+        on a static stall; a rotary plan keeps the robot-tracking path (`_follow_arms`, `_last_look`)."""
+        return (run.track is not None and run.predict is None and run.teats is not None
+                and not any(isinstance(s.action, RobotTrack) for s in plan.steps)
+                and any(s.name == "rise" for s in plan.steps) and any(s.name == "approach" for s in plan.steps))
+
+    def _follow_from_approach(self, run: _Run, plan: Plan, guard: TargetGuard, ended: dict[str, float]) -> None:
+        if run.follower is None and "approach" in ended and "rise" not in ended and self._static_following(run, plan):
+            groups: dict[Any, list[str]] = {}
+            for s in plan.steps:
+                if s.phase != "positioning":
+                    continue
+                if isinstance(s.action, LinearMove):
+                    groups.setdefault("linear", []).append(s.name)
+                elif isinstance(s.action, ServoMove):
+                    for axis in s.action.axes:
+                        groups.setdefault(axis, []).append(s.name)
+
+            def ready(device: Any, groups: dict[Any, list[str]] = groups) -> bool:
+                return all(name in ended for name in groups.get(device, ()))
+
+            placement = plan.info.get("arm_placement") or plan.info.get("placement")
+            rise = plan.step("rise").action
+            assert run.teats is not None and placement is not None
+            run.follower = ArmFollower(self, run.track, run.teats, np.asarray(rise.T_robot_flange, float),  # type: ignore[arg-type]
+                                       placement.x_L_mm, placement.theta_rad, guard, ready, run.cancel)
+            run.threads += run.follower.start()
+        elif run.follower is not None and "rise" in ended and not run.follower._stop.is_set():  # noqa: SLF001
+            self._stop_following(run, join=False)
+
+    def _stop_following(self, run: _Run, *, join: bool = True) -> None:
+        follower = run.follower
+        if follower is None:
+            return
+        stopping = not follower._stop.is_set()  # noqa: SLF001
+        if join:
+            follower.stop()
+        else:
+            follower._stop.set()  # noqa: SLF001 - the threads end within one send; joined at the job's end
+        if stopping or follower.stopped_s is None:
+            follower.stopped_s = self.clock.now_s()
+        summary = follower.summary()
+        run.job.planned["arm_follow"] = summary
+        run.job.planned["arm_follow_updates"] = int(sum(summary["updates"].values()))
+
     def _segment_offsets(self, plan: Plan) -> dict[str, tuple[float, ...]]:
         """Per robot step: planned start of each straight segment after the first, from the step start."""
         out: dict[str, tuple[float, ...]] = {}
@@ -693,10 +804,19 @@ class JobExecutor:
             a = step.action
             if isinstance(a, RobotMove):
                 shift = np.zeros(3)
-                with self._following(run, guard, step.name == "rise"):  # from the last look to the top
+                # static stall: the arms already follow the tracked teats (run.follower, from the end of
+                # the approach), so no last-look robot shift; otherwise the old rise-only loop
+                arms_follow = run.follower is not None
+                with self._following(run, guard, step.name == "rise" and not arms_follow):  # last look to the top
                     if step.name == "rise":
                         self.cups.set_fine(True)
-                        shift = self._last_look(run, guard)
+                        if arms_follow:
+                            run.follower.precise.set()  # type: ignore[union-attr]
+                            moved = run.track.movement_mm() if run.track is not None else None
+                            if moved is not None:  # the udder's tracked shift the arms absorb (no robot shift)
+                                run.job.planned["tracked_shift_mm"] = np.round(moved.mean(axis=0), 3).tolist()
+                        if not arms_follow:
+                            shift = self._last_look(run, guard)
                     for k, pose in enumerate(a.path):
                         target = np.array(pose)
                         target[:3, 3] += shift
@@ -748,18 +868,54 @@ class JobExecutor:
         """Follow the stall: each segment k, in order, as its own MOVEL (plan.py `RobotTrack`).
 
         Segment k is sent once the previous one's EVT DONE came back (robot_move blocks on it) and
-        not before step start + `start_offset_s`; one sent more than TRACK_LATE_S late gets the
-        speed that still ends it at its planned end (`speed_for_duration` on its length, within the
-        fast limit); if none can, flat out if that ends it at most TRACK_MAX_END_LATE_S late (a short
-        segment cannot absorb a few ms of link latency), else the job aborts (and retracts) — the
-        robot cannot catch the stall.
+        not before step start + `start_offset_s`; one sent more than TRACK_LATE_S late (or longer
+        than planned: the robot was not where the plan had it) gets the speed that still ends it at
+        its planned end (`speed_for_duration` on its length, within the fast limit); if none can,
+        flat out if that ends it at most TRACK_MAX_END_LATE_S late (a short segment cannot absorb a
+        few ms of link latency), else the job aborts (and retracts) — the robot cannot catch the stall.
         `shift` (the last look's correction, for `rise`) moves every segment.
+
+        On a moving platform (a rotary application plan: made for clock time t0 and run from t0 by
+        `_application_now`, so its step times are clock times, with a moving legs band) the targets
+        are where the stall WILL BE when each segment ends, not where the plan predicted it at the
+        planned time: a step that starts δ late (its predecessor ran long — servos a few tenths of
+        a second over their profile, the last look, a loaded host) runs its stall-relative path δ
+        later, segment k sent at its planned time + δ to T_robot_stall(stall_time_s + δ) ·
+        T_stall_flange (the plan's stall motion, `plan.envelope.T_robot_stall`); the first segment
+        catches up the distance the stall went on meanwhile. Sending the planned poses instead put
+        the cups where the teats had been — at 0.1 m/s, 100 mm upstream of them per second late.
+        The cow-relative path, hence the legs band, is the plan's; the guard checks every target
+        (workspace, ceiling) as it is sent. Early, a step waits for its planned time. Other plans
+        (no platform prediction; the unit tests' tracks) keep the step's own start and poses.
         """
         limits = self.limits
         current = np.asarray(self.lab.robot.pose(), float)
         ends = track_segment_ends_s(current, track, limits)
+        plan = run.application
+        stall_pose = None
+        delay = 0.0
+        if (run.predict is not None and plan is not None and any(s is step for s in plan.steps)
+                and plan.envelope is not None and plan.envelope.moving):
+            stall_pose = plan.envelope.T_robot_stall
+            delay = max(0.0, self.clock.now_s() - float(step.start_s))
+            # Can the first segment absorb the lateness (re-solved speed, at most TRACK_MAX_END_LATE_S
+            # over)? Else first catch the stall-relative start pose with one move of its own.
+            first = track.segments[0]
+            target0 = stall_pose([first.stall_time_s + delay])[0] @ np.asarray(first.T_stall_flange, float)
+            target0[:3, 3] += shift
+            span = ends[0][1] - first.start_offset_s
+            need = TrapezoidalProfile(robot_segment_length_mm(current, target0, limits.robot_rotation_radius_mm),
+                                      limits.robot_fast_speed_mm_s, limits.robot_acceleration_mm_s2).duration_s
+            if delay > TRACK_LATE_S and need > span + TRACK_MAX_END_LATE_S:
+                delay, current = self._track_catch_up(run, plan, step, guard, deadline, shift, current)
+                ends = track_segment_ends_s(current, track, limits)
+            step_start_s = float(step.start_s) + delay
+            run.job.planned.setdefault("track_delay_ms", {})[step.name] = round(delay * 1000.0, 1)
         for k, seg in enumerate(track.segments):
-            target = np.array(seg.T_robot_flange)
+            if stall_pose is not None:
+                target = stall_pose([seg.stall_time_s + delay])[0] @ np.asarray(seg.T_stall_flange, float)
+            else:
+                target = np.array(seg.T_robot_flange)
             target[:3, 3] += shift
             send_at = step_start_s + seg.start_offset_s
             while self.clock.now_s() < send_at:
@@ -769,8 +925,12 @@ class JobExecutor:
             now = self.clock.now_s()
             speed = float(seg.speed_mm_s)
             length = robot_segment_length_mm(current, target, limits.robot_rotation_radius_mm)
+            planned_length = robot_segment_length_mm(
+                np.asarray(track.segments[k - 1].T_robot_flange, float) if k > 0 else current,
+                np.asarray(seg.T_robot_flange, float), limits.robot_rotation_radius_mm)
             late = now - send_at
-            if late > TRACK_LATE_S and length > 1e-6:
+            longer = stall_pose is not None and length > planned_length + 0.5
+            if (late > TRACK_LATE_S or longer) and length > 1e-6:
                 remaining = step_start_s + ends[k][1] - now
                 solved = (speed_for_duration(length, remaining, limits.robot_acceleration_mm_s2,
                                              limits.robot_fast_speed_mm_s) if remaining > 0 else None)
@@ -779,16 +939,72 @@ class JobExecutor:
                                                  limits.robot_acceleration_mm_s2).duration_s
                     if now + fastest - (step_start_s + ends[k][1]) <= TRACK_MAX_END_LATE_S:
                         solved = limits.robot_fast_speed_mm_s
+                if solved is None and stall_pose is not None:
+                    # On the platform: fall further behind the plan's clock rather than give up — the rest
+                    # of the step runs `extra` later, to where the stall-relative targets will then be.
+                    extra = 0.0
+                    for _ in range(12):
+                        extra += max(0.02, now + fastest - (step_start_s + extra + ends[k][1]))
+                        target = stall_pose([seg.stall_time_s + delay + extra])[0] @ np.asarray(seg.T_stall_flange,
+                                                                                                float)
+                        target[:3, 3] += shift
+                        length = robot_segment_length_mm(current, target, limits.robot_rotation_radius_mm)
+                        fastest = TrapezoidalProfile(length, limits.robot_fast_speed_mm_s,
+                                                     limits.robot_acceleration_mm_s2).duration_s
+                        if now + fastest <= step_start_s + extra + ends[k][1] + 1e-6:
+                            break
+                    if extra <= TRACK_MAX_FALL_BEHIND_S and now + fastest <= step_start_s + extra + ends[k][1] + 1e-6:
+                        delay += extra
+                        step_start_s += extra
+                        remaining = step_start_s + ends[k][1] - now
+                        solved = (speed_for_duration(length, remaining, limits.robot_acceleration_mm_s2,
+                                                     limits.robot_fast_speed_mm_s) or limits.robot_fast_speed_mm_s)
+                        run.job.planned.setdefault("track_delay_ms", {})[step.name] = round(delay * 1000.0, 1)
                 if solved is None:
                     raise _Abort(f"step {step.name!r}: tracking segment {k + 1} is {late * 1000:.0f} ms late and the "
                                  f"robot cannot catch the stall within the fast limit "
-                                 f"({limits.robot_fast_speed_mm_s:g} mm/s)")
-                speed = max(speed, solved)
+                                 f"({limits.robot_fast_speed_mm_s:g} mm/s): {length:.1f} mm to go in "
+                                 f"{max(remaining, 0.0) * 1000:.0f} ms (the step started {delay * 1000:.0f} ms late)")
+                speed = max(speed, solved) if not longer else solved
             run.job.planned.setdefault("track_late_ms", {})[step.name] = round(max(
                 run.job.planned.get("track_late_ms", {}).get(step.name, 0.0), late * 1000.0), 2)
             self.actions.robot_move(target, speed, guard, run.cancel, deadline,
                                     on_start=(lambda k=k: on_segment(k - 1)) if k > 0 else None)
             current = target
+
+    def _track_catch_up(self, run: _Run, plan: Plan, step: Step, guard: TargetGuard, deadline: float,
+                        shift: NDArray[np.float64], current: NDArray[np.float64]) -> tuple[float, NDArray[np.float64]]:
+        """A tracking step that starts late: the robot stood still while the stall went on. One MOVEL
+        back to the step's stall-relative start pose where the stall will be when the move ends (the
+        shortest rest-to-rest move that gets there, solved by a few fixed-point rounds within the
+        fast limit); returns (the step's delay from then on, the robot's pose)."""
+        limits = self.limits
+        M = plan.envelope.T_robot_stall  # type: ignore[union-attr]
+        previous = [s for s in plan.steps if isinstance(s.action, (RobotMove, RobotTrack)) and s is not step
+                    and s.end_s <= step.start_s + 1e-6]
+        if not previous:
+            return max(0.0, self.clock.now_s() - float(step.start_s)), current
+        before = max(previous, key=lambda s: s.end_s)
+        if isinstance(before.action, RobotTrack):
+            Q_start = np.asarray(before.action.segments[-1].T_stall_flange, float)
+        else:
+            Q_start = np.linalg.solve(M([before.end_s])[0], np.asarray(before.action.T_robot_flange, float))
+        a, v_max = limits.robot_acceleration_mm_s2, limits.robot_fast_speed_mm_s
+        now = self.clock.now_s() + TRACK_CATCH_UP_LINK_S
+        tau, target, speed = 0.1, None, v_max
+        for _ in range(12):
+            target = M([now + tau])[0] @ Q_start
+            target[:3, 3] += shift
+            length = robot_segment_length_mm(current, target, limits.robot_rotation_radius_mm)
+            need = TrapezoidalProfile(length, v_max, a).duration_s
+            if need <= tau + 1e-3:
+                speed = speed_for_duration(length, tau, a, v_max) or v_max
+                break
+            tau = need
+        assert target is not None
+        run.job.planned.setdefault("track_catch_up_ms", {})[step.name] = round(tau * 1000.0, 1)
+        self.actions.robot_move(target, speed, guard, run.cancel, deadline)
+        return max(0.0, now + tau - float(step.start_s)), target
 
     @contextmanager
     def _following(self, run: _Run, guard: TargetGuard, active: bool) -> Iterator[None]:
@@ -997,6 +1213,21 @@ class JobExecutor:
                 self._check_teats(run)
 
     def _check_teats(self, run: _Run) -> None:
+        track = run.track
+        if track is not None and track.failed is not None:
+            error = track.failed
+            raise _Abort(f"the teat watch failed ({type(error).__name__}: {error}); cannot see the teats")
+        if track is not None and track.ready:
+            # the tracked displacement since the click (the click's own error is not a movement)
+            moved_mm = track.movement_mm()
+            if moved_mm is None:
+                return
+            moved = np.linalg.norm(moved_mm, axis=1)
+            worst = int(np.argmax(moved))
+            if moved[worst] > self.limits.teat_movement_abort_mm:
+                raise _Abort(f"teat {worst + 1} moved {moved[worst]:.1f} mm from where the plan put its cup "
+                             f"(> {self.limits.teat_movement_abort_mm:g} mm) while {run.phase}")
+            return
         try:
             seen = run.teat_watch()  # type: ignore[misc]
         except Exception as error:  # noqa: BLE001 - a broken tracker must not hide a moving cow

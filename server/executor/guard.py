@@ -21,7 +21,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from core.effector import EffectorConstants
-from core.planning.envelope import LegsEnvelope, folded_front_extent_mm
+from core.planning.envelope import LegsEnvelope, envelope_violations, folded_front_extent_mm
 from server.executor.errors import TargetRefusedError
 
 _TOL_MM = 1e-6
@@ -80,6 +80,20 @@ class TargetGuard:
             if not linear.travel_min_mm - _TOL_MM <= value <= linear.travel_max_mm + _TOL_MM:
                 raise TargetRefusedError(f"refused before sending: arm {n + 1} drive target {value:.2f} mm is outside "
                                          f"the axis travel [{linear.travel_min_mm:g}, {linear.travel_max_mm:g}] mm")
+
+    def check_arms(self, T_robot_flange: ArrayLike, x_L_mm: ArrayLike, theta_rad: ArrayLike,
+                   time_s: float | None = None) -> None:
+        """The whole effector with these joint values (x_L (4,), θ (4,)) at this flange pose keeps the
+        plan's legs band (the rule `validate` proves for the plan; run-time re-aiming must keep it too)."""
+        if self.envelope is None:
+            return
+        T = np.asarray(T_robot_flange, dtype=float).reshape(1, 4, 4)
+        bad, worst = envelope_violations(self.envelope, self.constants, T, np.asarray(x_L_mm, float).reshape(1, 4),
+                                         np.asarray(theta_rad, float).reshape(1, 4),
+                                         times_s=None if time_s is None else [float(time_s)])
+        if bad[0]:
+            raise TargetRefusedError(f"refused before sending: with these arm targets the effector pokes "
+                                     f"{worst[0]:.1f} mm outside ±{self.envelope.half_width_mm:g} mm between the hind legs")
 
     def check_servo(self, index: int, drive_rad: float, servo: Any) -> None:
         arm = self.constants.arms[index]

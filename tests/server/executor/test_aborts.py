@@ -72,7 +72,7 @@ def test_operator_abort_while_waiting_for_teats_retracts_and_keeps_the_cups(rig)
     recorder.check_cups_always_accounted()
 
 
-def test_last_look_before_the_rise_follows_a_small_shift_of_the_udder(rig):
+def test_a_small_shift_of_the_udder_is_followed_by_the_arms_not_the_robot(rig):
     lab, executor, recorder = rig
     tips = lab.world.true_tips_robot()
     watch = sim_teat_watch(lab.world, lab.clock, sigma_mm=0.3, seed=2)
@@ -83,8 +83,13 @@ def test_last_look_before_the_rise_follows_a_small_shift_of_the_udder(rig):
     lab.world.set_teats(moved)
     job = executor.wait(job_id, 20.0)
     assert job["state"] == "done", job["reason"]
-    shift = job["planned"]["last_look_shift_mm"]
+    assert "tracked_shift_mm" in job["planned"], job["planned"]
+    shift = job["planned"]["tracked_shift_mm"]  # the tracked displacement at the start of the rise
     assert abs(shift[0]) < 0.6 and abs(shift[1] - 4.0) < 0.6, shift
+    assert "last_look_shift_mm" not in job["planned"]  # the robot did not move sideways for it
+    follow = job["planned"]["arm_follow"]
+    assert follow["updates"]["linear"] >= 1 and min(follow["updates"][f"servo{n}"] for n in (2, 4)) >= 1, follow
+    assert follow["refused"] == 0, follow
     # the front cups (small device errors) land within the capture radius of the moved teats
     errors = {e["cup"]: e["horizontal_mm"] for e in job["placement_error_mm"]}
     assert errors[2] < 3.0 and errors[4] < 3.0, errors

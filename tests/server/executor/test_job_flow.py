@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from core.effector import folded_joints
-from core.planning.mothership import neutral_pose
+from core.planning.mothership import park_pose
 from server.executor import JobBusyError, JobNotFoundError, JobStateError
 from tests.server.executor.conftest import Recorder
 
@@ -45,21 +45,33 @@ def test_full_overlapped_job_runs_the_state_machine_and_puts_the_cups_on(rig):
     # compensated: all four cups go on the still rig.
     assert attached == 4, job["cups"]
     assert all(e["horizontal_mm"] < 5.0 for e in job["placement_error_mm"])
-    # the 3D view is told each plan as it starts (retrieval, then application)
-    assert [kind for kind, _ in drawn] == ["retrieval", "application"] and all(n > 0 for _, n in drawn)
+    # the 3D view is told each plan as it starts (retrieval, application, then the move to the park pose)
+    assert [kind for kind, _ in drawn] == ["retrieval", "application", "park"] and all(n > 0 for _, n in drawn)
     recorder.check_cups_always_accounted()
 
     # cycle time is measured and no shorter than the plan (devices cannot beat their profiles)
     assert job["cups_on_time_s"] >= job["planned"]["application_to_release_s"] - 0.05
-    # back at neutral with the arms folded
-    np.testing.assert_allclose(lab.robot.pose()[:3, 3], neutral_pose(executor.limits)[:3, 3], atol=0.5)
+    # parked below the stand (every cup left its pad) with the arms folded
+    assert job["planned"]["park"] == "parked"
+    np.testing.assert_allclose(lab.robot.pose()[:3, 3], park_pose(executor.limits)[:3, 3], atol=0.5)
     state = executor.device_state()
     x_home, th_home = folded_joints(lab.effector)
     np.testing.assert_allclose(state.x_L_mm, x_home, atol=0.05)
     np.testing.assert_allclose(state.theta_rad, th_home, atol=0.01)
     assert executor.state()["state"] == "idle"
     steps = {s["name"] for s in job["steps"]}
-    assert {"to_stand", "pads_on", "approach", "rise", "release", "retract_out"} <= steps
+    assert {"to_stand", "pads_on", "approach", "rise", "release", "retract_out", "to_park"} <= steps
+
+    # the next job starts from the park pose: no move to the stand, the rise into contact comes first
+    from server.executor import return_cups_to_stand  # noqa: PLC0415
+
+    return_cups_to_stand(lab)
+    job_id = executor.start_job(teats_robot_mm=tips, schedule="overlapped")
+    job = executor.wait(job_id, 30.0)
+    assert job["state"] == "done", job["reason"]
+    names = [s["name"] for s in job["steps"]]
+    assert "to_stand" not in names and names[0] == "stand_contact", names
+    assert sum(c["state"] == "attached" for c in job["cups"]) == 4, job["cups"]
 
 
 def test_sequential_job_waits_for_teats_before_retrieving(rig):
