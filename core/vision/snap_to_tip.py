@@ -34,8 +34,15 @@ class SnapResult:
 
 
 def snap_to_hole(image: ArrayLike, pixel: ArrayLike, *, search_radius_px: float = 12.0,
-                 min_area_px: int = 3, max_area_px: int = 400, min_contrast: float = 0.15) -> SnapResult:
-    """Refine `pixel` (u, v) in `image` (H, W) or (H, W, 3) uint8 to the nearest dark hole's centroid."""
+                 min_area_px: int = 3, max_area_px: int = 400, min_contrast: float = 0.15,
+                 exclude_border: bool = False, min_fill: float = 0.0, max_aspect: float = float("inf")
+                 ) -> SnapResult:
+    """Refine `pixel` (u, v) in `image` (H, W) or (H, W, 3) uint8 to the nearest dark hole's centroid.
+
+    exclude_border: ignore dark regions that touch the search window's edge (a dark background cut
+    by the window is not a hole; the calibration marker's snap uses this with a wide window).
+    min_fill, max_aspect: a dot seen at an angle is an ellipse — it fills π/4 of its bounding box
+    and is not much longer than wide; a dark edge or shadow band is neither."""
     img = np.asarray(image)
     if img.ndim == 3:
         img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
@@ -66,6 +73,12 @@ def snap_to_hole(image: ArrayLike, pixel: ArrayLike, *, search_radius_px: float 
     for label in range(1, count):
         area = int(stats[label, cv2.CC_STAT_AREA])
         if not min_area_px <= area <= max_area_px:
+            continue
+        x, y, w, h = (int(stats[label, k]) for k in (cv2.CC_STAT_LEFT, cv2.CC_STAT_TOP, cv2.CC_STAT_WIDTH,
+                                                   cv2.CC_STAT_HEIGHT))
+        if exclude_border and (x == 0 or y == 0 or x + w >= mask.shape[1] or y + h >= mask.shape[0]):
+            continue
+        if area < min_fill * w * h or max(w, h) > max_aspect * min(w, h):
             continue
         in_blob = labels == label
         distance = float(np.min(np.hypot(xx[in_blob] - click[0], yy[in_blob] - click[1])))

@@ -2,9 +2,12 @@
 
 Thesis §3.2.4 (eq. 3.19–3.28) and §6.3.2 (eq. 6.7–6.12). Three procedures, each driving a
 `drivers.robot.RobotArm` (the Nachi over the line protocol; its twin in simulation) and asking a
-`PointObserver` for the pixels of the marked point in both images (in the console: the operator's
-clicks or a snap to the marker; in simulation `SimPointObserver`: the true projection plus
-click noise):
+`PointObserver` for the pixels of the marked point in both images. The measurement is
+`SnapMarkerObserver`: it grabs an image pair and snaps to the marker's dark dot in each near the
+pixels predicted from the current calibration (or an operator's click), rejecting the pose when a
+snap fails or the two snaps are off each other's epipolar line; in simulation its images are
+rendered with the marker on the twin's true flange (server.calibration.sim_session.
+RenderedMarkerFeed). `SimPointObserver` (the true projection plus click noise) is a test oracle only.
 
 - `run_axis_method` (a): the thesis's method — the marker at a start pose, then moved `move_mm`
   (100 mm) along robot x, y, z in turn; T from the observed unit vectors, not orthogonalised, and
@@ -19,23 +22,29 @@ click noise):
   up parallel to the robot's axes). `register_microscribe_frame` finds that translation the way
   the thesis set the frame up — the marker probed at a few robot poses far apart.
 
-Which reference to use. The robot reference fits the cameras to the robot's OWN idea of where it
-is: its mean pose error (Table 5.4: −0.44, −0.45, 0.02 mm) is absorbed into T_robot_camera, so
-triangulated teats come out ~0.6 mm from their TRUE positions — but exactly where the robot has
-to be commanded to put a cup on them, because the application moves carry the same bias as the
-calibration moves and it cancels. For placing cups that is the figure that matters. The
+Which reference to use. The robot frame is defined by its controller: a point's ground truth "in
+the robot frame" is the command that puts the tool on it. The robot reference fits the cameras to
+exactly that frame: the robot's mean pose error (Table 5.4: −0.44, −0.45, 0.02 mm) is a constant
+offset between the simulated world's robot frame and the controller's, invisible to any
+robot-referenced calibration (thesis §6.1 after Table 5.4), so triangulated teats come out ~0.65 mm
+from their positions in the simulated WORLD frame but ~0.04 mm from the robot-realised truth — and
+the cups land where the robot-realised figure says (the application moves carry the same offset;
+benchmark `placement_*`). That is the acceptance figure. The
 microscribe reference ties the cameras to the probe instead: it can only be closer to the truth
 than the robot if the probe's frame is registered independently of the robot and the probe
 itself is unbiased. Neither holds in the thesis's lab: §2.1.5 set the probe's frame up FROM
 robot moves (so the registration inherits the robot's bias), and Tables 6.2–6.3 give the probe
 a mean error growing to (−1.2, 0.04, −1.25) mm 500 mm from its base. Measured by the calibration
-benchmark (`mothership bench --only calibration --seed 0`, 24 poses, tip medians over the volume):
-robot reference 0.65 mm from the truth, 0.14 mm from where the robot goes; microscribe with its
-frame registered from robot poses 0.84 / 0.25 mm; microscribe with the true frame 1.64 / 2.0 mm
-(its own bias); only a probe with Table 6.2's error at every reach AND its true frame reaches
-0.15 mm from the truth (0.59 mm from where the robot goes: the bias then hits the cups).
-What the probe does buy is repeatability: the robot's per-move noise (σ 0.19–0.34 mm) stays out
-of the fit (ten recalibrations agree to 0.22 mm against 0.50 mm with the robot reference).
+benchmark (`mothership bench --only calibration --seed 0`, 48 positions × 2 visits, marker snapped
+in rendered images, tip medians over the volume, robot-realised / world frame): robot reference
+0.04 / 0.65 mm; microscribe with its frame registered from robot poses 0.12 / 0.70 mm; microscribe
+with the true frame 2.0 / 1.66 mm (its own bias); only a probe with Table 6.2's error at every
+reach AND its true frame reaches 0.13 mm in the world frame (0.60 mm robot-realised: the offset
+then hits the cups). Repeatability (ten recalibrations from 15 of 20 views, each re-fitted, the
+largest tip distance over the volume): 0.40 mm (median run 0.15) with the robot reference, 0.18 mm
+with the microscribe; with the old 24 × 1 cloud 0.42 mm (median run 0.33). Both parts matter
+now: the stereo subsets alone (error-free robot) 0.18 mm, the re-fit's own robot noise (same
+stereo calibration re-fitted) 0.21 mm; the marker snap costs < 0.01 mm.
 Cost: the robot reference is automatic; the microscribe reference needs a person to put the
 probe tip on the marker and press the footswitch at every pose (and the registration poses).
 - `run_camera_on_effector` (c): cameras on the effector (eq. 3.26–3.28): a fixed point observed
@@ -126,7 +135,8 @@ class SnapMarkerObserver:
     def __init__(self, images: Callable[[], ImagePair], rig: StereoRig, *,
                  T_robot_camera_guess: ArrayLike | None = None,
                  click: Callable[[ImagePair], tuple[ArrayLike, ArrayLike]] | None = None,
-                 search_radius_px: float = 40.0, max_epipolar_px: float = 1.5, repeats: int = 1) -> None:
+                 search_radius_px: float = 40.0, max_epipolar_px: float = 1.5, repeats: int = 1,
+                 dot_diameter_mm: float = 3.0) -> None:
         from core.vision.snap_to_tip import snap_to_hole  # noqa: PLC0415 - cv2 only when used
 
         if T_robot_camera_guess is None and click is None:
@@ -143,6 +153,8 @@ class SnapMarkerObserver:
         self.search_radius_px = float(search_radius_px)
         self.max_epipolar_px = float(max_epipolar_px)
         self.repeats = int(repeats)
+        self.dot_diameter_mm = float(dot_diameter_mm)
+        self._area_px: tuple[int, int] = (3, 800)
         self.accepted = 0
         self.rejected: list[str] = []
         self.last_epipolar_px = float("nan")
@@ -150,12 +162,17 @@ class SnapMarkerObserver:
     def predict(self, expected_robot_mm: ArrayLike | None, pair: ImagePair) -> tuple[NDArray, NDArray]:
         if self.T_camera_robot is not None and expected_robot_mm is not None:
             point = transform_points(self.T_camera_robot, np.asarray(expected_robot_mm, dtype=np.float64)[None, :])
+            # The dot's expected size at that depth: blobs far smaller (noise, edges) or larger are not it.
+            radius_px = 0.5 * self.dot_diameter_mm * float(np.mean(self.rig.left.fc)) / max(float(point[0, 2]), 1.0)
+            area = np.pi * radius_px ** 2
+            self._area_px = (max(3, int(0.3 * area)), max(20, int(3.0 * area)))
             left = self.rig.left.project(point)[0]
             right = self.rig.right.project(point @ self.rig.R_right_left.T + self.rig.T)[0]
             return left, right
         if self.click is None:
             raise MarkerNotFound("no prediction of the marker's pixels (no pose, no camera→robot guess, no click)")
         left, right = self.click(pair)
+        self._area_px = (3, 800)
         return np.asarray(left, dtype=np.float64), np.asarray(right, dtype=np.float64)
 
     def _reject(self, reason: str) -> MarkerNotFound:
@@ -166,11 +183,14 @@ class SnapMarkerObserver:
         height, width = np.shape(image)[:2]
         if not (0 <= guess[0] <= width - 1 and 0 <= guess[1] <= height - 1):
             raise self._reject(f"the marker is predicted outside the {side} image at ({guess[0]:.0f}, {guess[1]:.0f})")
-        first = self._snap(image, guess, search_radius_px=self.search_radius_px, max_area_px=800)
+        low, high = self._area_px
+        first = self._snap(image, guess, search_radius_px=self.search_radius_px, min_area_px=low, max_area_px=high,
+                           exclude_border=True, min_fill=0.55, max_aspect=2.5)
         if not first.found:
             raise self._reject(f"{side}: no marker near the predicted pixel ({first.reason})")
         # again centred on what was found: the window then lies on the marker's face
-        again = self._snap(image, first.pixel, search_radius_px=8.0, max_area_px=800)
+        again = self._snap(image, first.pixel, search_radius_px=8.0, min_area_px=low, max_area_px=high,
+                           exclude_border=True, min_fill=0.55, max_aspect=2.5)
         if not again.found or np.hypot(*(again.pixel - guess)) > self.search_radius_px:
             raise self._reject(f"{side}: the marker snap did not settle within {self.search_radius_px:g} px "
                                "of the prediction")

@@ -113,3 +113,14 @@ def test_visits_average_the_robot_per_move_error(world):
     assert thrice.visits == 3 and rms[1] < rms[0]
     with pytest.raises(ValueError, match="visits"):
         run_point_cloud(None, None, world.true_rig, poses=poses, marker_flange_mm=DEFAULT_MARKER_FLANGE_MM, visits=0)
+
+
+def test_the_ground_truth_check_names_its_two_references_the_right_way_round(world):
+    """With the TRUE camera pose the world-frame figure is 0 and the robot-realised one is the
+    length of Table 5.4's mean error (0.63 mm); the check only evaluates, it fits nothing."""
+    from server.calibration.sim_session import sim_ground_truth_check
+
+    with sim_robot(seed=5) as (twin, _):
+        check = sim_ground_truth_check(world, twin, world.true_rig, world.camera_poses(0.0)[0])
+    assert check["world_mm"]["max"] < 1e-6
+    assert abs(check["robot_mm"]["median"] - np.linalg.norm([-0.44, -0.45, 0.02])) < 1e-6

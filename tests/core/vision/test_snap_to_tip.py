@@ -51,3 +51,23 @@ def test_bad_input_names_the_argument():
         snap_to_hole(image, (np.nan, 5))
     with pytest.raises(ValueError, match="image"):
         snap_to_hole(np.zeros(5), (1, 1))
+
+
+def test_shape_and_border_filters_pick_the_dot_over_a_nearer_edge_band():
+    """The calibration marker's wide search: a dark diagonal band (an edge, a shadow) nearer the
+    click than the dot wins by distance alone; the fill/aspect and border filters reject it."""
+    import cv2
+    import numpy as np
+
+    from core.vision.snap_to_tip import snap_to_hole
+
+    image = np.full((120, 120), 200, np.uint8)
+    cv2.circle(image, (80, 40), 4, 10, -1)                 # the dot, centre (80, 40)
+    cv2.line(image, (30, 70), (60, 90), 10, 3)             # a band inside the window, nearer the click
+    cv2.rectangle(image, (0, 110), (119, 119), 10, -1)      # a dark region cut by the window's edge
+    click = (55, 70)
+    plain = snap_to_hole(image, click, search_radius_px=45, max_area_px=800)
+    assert plain.found and np.hypot(*(plain.pixel - (80, 40))) > 10
+    filtered = snap_to_hole(image, click, search_radius_px=45, max_area_px=800, exclude_border=True,
+                            min_fill=0.55, max_aspect=2.5)
+    assert filtered.found and np.hypot(*(filtered.pixel - (80, 40))) < 0.3
