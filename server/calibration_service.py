@@ -533,10 +533,9 @@ class CalibrationService:
         against the ground truth as the robot realises it (the acceptance figure) and against the
         simulated world's frame (+ the robot's Table 5.4 mean error), computed after the fit."""
         world = getattr(self.services.lab, "world", None)
-        if world is None or not self.services.is_sim:
-            raise Busy("the guided camera→robot procedure needs the cameras' marker images: in this build only "
-                       "the simulated lab renders the marker (on hardware: snap-to-marker on the live frames is "
-                       "built — SnapMarkerObserver — but not wired to the console's camera hub yet)")
+        sim = world is not None and self.services.is_sim
+        if not sim:
+            return self._start_refit_live(points, seed, actor, visits)
         if points < 6:
             raise BadInput("points", "a point cloud needs at least 6 robot positions")
         self._busy_with_job("move the robot for the re-fit")
@@ -591,9 +590,81 @@ class CalibrationService:
 
         return self._start("camera_robot", work)
 
+    def _start_refit_live(self, points: int, seed: int, actor: str, visits: int) -> Task:
+        """On hardware: the same procedure, the marker snapped in the camera hub's live frames (each
+        pair grabbed after the robot stopped). Needs `[calibration] marker_flange_mm` (the marked
+        point on the effector, flange frame) and a current camera→robot transform to predict the
+        marker's pixels (the operator-click start is not in the API yet)."""
+        from server.calibration.camera_to_robot_procedure import (  # noqa: PLC0415
+            SnapMarkerObserver,
+            cloud_targets_camera,
+            poses_for_marker_targets,
+            run_point_cloud,
+            save_T_robot_camera,
+        )
+
+        lab = self.services.lab
+        marker = (lab.config.get("calibration") or {}).get("marker_flange_mm")
+        if marker is None or np.shape(marker) != (3,):
+            raise BadInput("marker_flange_mm", "set [calibration] marker_flange_mm = [x, y, z] (the marked point on "
+                                               "the effector in the flange frame, mm) in the lab config first")
+        rig = lab.rig
+        if rig.T_robot_camera is None:
+            raise BadInput("T_robot_camera", "the re-fit predicts the marker from the current camera→robot "
+                                             "transform and this calibration has none: import one that has it")
+        if points < 6:
+            raise BadInput("points", "a point cloud needs at least 6 robot positions")
+        self._busy_with_job("move the robot for the re-fit")
+        if self.services.estop_state().get("latched"):
+            raise Busy("E-stop is latched: POST /api/v1/reset first")
+        marker = np.asarray(marker, dtype=np.float64)
+
+        def work(task: Task, progress) -> dict:
+            observer = SnapMarkerObserver(LiveImages(self.services.hub), rig, T_robot_camera_guess=rig.T_robot_camera)
+            poses = poses_for_marker_targets(transform_points(rig.T_robot_camera, cloud_targets_camera(rig, points, seed)),
+                                             marker)
+            home = lab.robot.pose()
+            try:
+                cloud = run_point_cloud(lab.robot, observer, rig, poses=poses, marker_flange_mm=marker, speed="slow",
+                                        visits=visits, on_progress=lambda d, t, m: progress(0.9 * d / t, m))
+            finally:
+                lab.robot.move_linear(home, speed="slow", wait=True)
+            lab.rig = save_T_robot_camera(rig, cloud.rigid.T_robot_camera, self._active_user_path(),
+                                          comment=f"T_robot_camera re-fitted by {actor} (point cloud, "
+                                                  f"{len(cloud.points_camera)} points × {visits} visits, live frames)")
+            self._set_stale(False, f"re-fit by {actor}", actor=actor)
+            self.services.recorder.record("calibration", {"event": "refit", "name": self.active_name,
+                                                          "rms_mm": cloud.as_dict()["rigid"]["rms_mm"]}, actor=actor)
+            return {**cloud.as_dict(), "saved_as": self.active_name,
+                    "marker": {"accepted": observer.accepted, "rejected": len(observer.rejected)}}
+
+        return self._start("camera_robot", work)
+
     def _active_user_path(self) -> Path:
         """Where the active calibration is written: its user file (a user copy of a shipped one)."""
         return self.user_dir / f"{self._check_name(self.active_name)}.yaml"
+
+
+class LiveImages:
+    """The camera hub's next frame pair grabbed AFTER the call (the robot has stopped by then), as
+    (left, right) images for SnapMarkerObserver. MarkerNotFound-free errors: frozen feeds, no frame."""
+
+    def __init__(self, hub: Any, *, timeout_s: float = 5.0) -> None:
+        self.hub = hub
+        self.timeout_s = float(timeout_s)
+
+    def __call__(self) -> tuple[np.ndarray, np.ndarray]:
+        asked = time.monotonic()
+        deadline = asked + self.timeout_s
+        while True:
+            if self.hub.frozen is not None:
+                raise RuntimeError("the camera feeds are frozen: unfreeze them for the re-fit")
+            pair = self.hub.latest()
+            if pair is not None and pair.grabbed_monotonic_s > asked:
+                return pair.frame("left").image, pair.frame("right").image
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"no new camera frame within {self.timeout_s:g} s")
+            time.sleep(0.01)
 
 
 # -- pictures ---------------------------------------------------------------------------------

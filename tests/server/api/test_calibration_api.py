@@ -278,3 +278,31 @@ def test_export_and_import_yaml_and_bouguet_mat(console, calibration_run):
     assert garbage.status_code == 422
     names = {s["name"] for s in c.get("/api/v1/calibration/saved", headers=console.headers("viewer")).json()["saved"]}
     assert {"sim_lab", name, target} <= names and "other_res" not in names
+
+
+def test_live_images_for_the_hardware_refit_are_grabbed_after_the_call_and_refused_when_frozen(console):
+    """The hardware re-fit snaps the marker in the hub's frames: a pair grabbed after the robot
+    stopped (here: after the call), never a frozen or older one."""
+    import time as _time
+
+    from server.calibration_service import LiveImages
+
+    hub = console.services.hub
+    asked = _time.monotonic()
+    left, right = LiveImages(hub, timeout_s=30)()
+    assert hub.latest().grabbed_monotonic_s > asked
+    assert left.shape[:2] == (console.services.lab.rig.left.height_px, console.services.lab.rig.left.width_px)
+    hub.freeze(True)
+    try:
+        with pytest.raises(RuntimeError, match="frozen"):
+            LiveImages(hub, timeout_s=1)()
+    finally:
+        hub.freeze(False)
+
+
+def test_the_hardware_refit_needs_the_marker_offset_in_the_config(console):
+    from server.calibration_service import calibration_service
+    from server.services import BadInput
+
+    with pytest.raises(BadInput, match=r"\[calibration\] marker_flange_mm"):
+        calibration_service(console.services)._start_refit_live(8, 0, "test", 1)
