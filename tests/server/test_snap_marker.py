@@ -124,3 +124,20 @@ def test_the_ground_truth_check_names_its_two_references_the_right_way_round(wor
         check = sim_ground_truth_check(world, twin, world.true_rig, world.camera_poses(0.0)[0])
     assert check["world_mm"]["max"] < 1e-6
     assert abs(check["robot_mm"]["median"] - np.linalg.norm([-0.44, -0.45, 0.02])) < 1e-6
+
+
+def test_with_no_transform_to_predict_from_an_operator_click_starts_the_snap(world):
+    with sim_robot(seed=6, exact=True) as (twin, driver):
+        pose = poses_for_marker_targets(_targets(world, 6), DEFAULT_MARKER_FLANGE_MM)[2]
+        driver.move_linear(pose, speed="fast", wait=True)
+        true_left, true_right = marker_observer(world, twin).observe()
+        clicks = []
+
+        def click(pair):  # the operator clicks a few pixels off the dot in both images
+            clicks.append(pair)
+            return true_left + (4.0, -3.0), true_right + (-5.0, 2.0)
+
+        observer = SnapMarkerObserver(RenderedMarkerFeed(world, twin), world.true_rig, click=click)
+        left, right = observer.observe()  # no controller position needed either
+    assert len(clicks) == 1 and clicks[0][0].shape == (world.true_rig.left.height_px, world.true_rig.left.width_px)
+    assert np.linalg.norm(left - true_left) < 0.1 and np.linalg.norm(right - true_right) < 0.1
