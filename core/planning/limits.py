@@ -125,7 +125,7 @@ class MotionLimits:
     servo_speed_rad_s: float = math.pi
     servo_acceleration_rad_s2: float = 4.0 * math.pi
     clearance_mm: float = 30.0
-    stroke_mm: float = 60.0
+    stroke_mm: float = 65.0
     vacuum_on_s: float = 0.5
     vacuum_release_s: float = 0.3
     attachment_check_s: float = 0.1

@@ -2,7 +2,8 @@
 placement error per teat, E-stop latency, and attachment on a moving rotary platform.
 
 Everything runs through the real drivers on ptys to their wire-level twins (`build_lab()`), on an
-accelerated clock (RealTimeClock, default 10× — `MOTHERSHIP_BENCH_EXECUTOR_SPEED`), with the
+accelerated clock (RealTimeClock, default 4× — `MOTHERSHIP_BENCH_EXECUTOR_SPEED`; see DEFAULT_SPEED for
+why not 10×), with the
 default motion limits of config/motion.toml (printed to stderr and kept in each figure's `extra`).
 
 Per simulated cow (world.new_cow(seed), cow mode: the herd's udders, sway, stall on the deck):
@@ -14,7 +15,12 @@ Per simulated cow (world.new_cow(seed), cow mode: the herd's udders, sway, stall
   plus N(0, 1 px) per coordinate → `server.estimation.estimate_selection` (triangulation with the
   software's calibration, robot frame, placement) → `provide_teats`;
 - the devices carry the thesis's error models (robot Table 5.4, linear Table 5.1, revolute
-  Tables 5.2/5.3 — drivers/sim); a teat watch (world truth + 0.5 mm noise) guards the approach;
+  Tables 5.2/5.3 — drivers/sim); a teat watch (world truth 80 ms late + 0.5 mm noise, 20 Hz) stands
+  in for the camera tracker: the executor counts the udder's motion from the click instant with it
+  (relative to the clicks, so it never corrects the click's own error) and the arms follow that
+  motion from the end of the approach to the top of the rise (server/executor/following.py);
+- after each job whose cups left their pads the robot parks below the stand ([park]), so from the
+  second cow on a retrieval starts with the rise into contact;
 - figures: cups-on time ("teats known" → end of the release step) median and p95 for both
   schedules and the ratio of the medians; the same figure as planned (the profiles' durations)
   so the executor's own overhead is visible; attach success over all cups of both schedules;
@@ -56,6 +62,14 @@ from server.estimation import estimate_selection
 from server.executor import JobExecutor, NoValidPlanError, prepare_lab, return_cups_to_stand, sim_teat_watch
 
 BENCH = "executor"
+# 4× (it was 10×): at 10× on the shared 2-core host a servo command (three EPOS object writes, a dozen
+# pty handshakes with its twin) took 20–90 ms of wall time, i.e. 0.2–0.9 s of clock time, so the arm
+# following re-aimed each drive only 1–2 times per clock second and the cups were dragged off the
+# swaying teats during the insertion (77 % attached in a 6-cow run); at 4× the same command is
+# ~0.1 s of clock time (still several times a real RS-232 link's ~10 ms). Every millisecond of wall
+# time counts `speed` times in the executed figures, so a slower clock also shrinks the executor's
+# overhead towards what 1× would show — the planned figures, printed beside, do not change.
+DEFAULT_SPEED = 4.0
 CLICK_SIGMA_PX = 1.0
 ROTARY_SPEED_MM_S = 100.0
 ROTARY_RADIUS_MM = 8000.0
@@ -135,7 +149,9 @@ def _run_cow(lab: Any, executor: JobExecutor, limits: MotionLimits, schedule: st
     record.update(state=job["state"], reason=job["reason"], cups=job["cups"], cups_on_s=job["cups_on_time_s"],
                   planned_cups_on_s=planned_on, errors=job["placement_error_mm"], from_neutral_s=from_neutral,
                   planned_from_neutral_s=planned["application_to_release_s"],
-                  last_look_shift_mm=planned.get("last_look_shift_mm"))
+                  last_look_shift_mm=planned.get("last_look_shift_mm"), arm_follow=planned.get("arm_follow"),
+                  tracked_shift_mm=planned.get("tracked_shift_mm"), park=planned.get("park"),
+                  retrieval_steps=[s["name"] for s in job["steps"] if s["phase"] == "retrieving"])
     if job["state"] != "done" and executor.state()["latched_by"]:
         _recover(lab, executor, limits)
     return record
@@ -188,7 +204,7 @@ def run(context: BenchContext) -> list[Figure]:
     cows = int(_env("COWS", 20 if context.quick else 200))
     rotary_cows = int(_env("ROTARY_COWS", 5 if context.quick else 50))
     estops = int(_env("ESTOPS", 5 if context.quick else 20))
-    speed = _env("SPEED", 10.0)
+    speed = _env("SPEED", DEFAULT_SPEED)
     teats_known_s = _env("TEATS_KNOWN_S", 5.0)
     still_cows = int(_env("STILL_COWS", 5 if context.quick else 50))
     dump = os.environ.get("MOTHERSHIP_BENCH_EXECUTOR_DUMP")
@@ -327,6 +343,32 @@ def _attach_figures(records: dict[str, list[dict[str, Any]]], settings: dict[str
                           "mm", len(errors), f"teat {n + 1}: σ of the horizontal error (Table 5.5: σ 0.7–1.2 mm)"))
         out.append(Figure(BENCH, f"attach_rate_teat{n + 1}", 100.0 * teat_rate, "%", len(cups),
                           f"teat {n + 1}: cups attached"))
+    # what decides a capture: the horizontal miss where the opening rises through the tip's height,
+    # and the worst distance during the insertion after it (drivers/sim/cup_physics.py `capture`)
+    miss = [e.get("capture_miss_mm") for r in rows for e in (r.get("errors") or []) if e.get("capture_miss_mm") is not None]
+    after = [e.get("capture_max_after_mm") for r in rows for e in (r.get("errors") or [])
+             if e.get("capture_max_after_mm") is not None]
+    out.append(Figure(BENCH, "capture_miss_mean", float(np.mean(miss)) if miss else float("nan"), "mm", len(miss),
+                      "horizontal cup-to-tip distance where the opening rises through the tip height (mean; "
+                      "capture radius 5 mm)", extra={"sigma_mm": float(np.std(miss)) if miss else None,
+                                                     "p95_mm": _percentile(miss, 95), "p99_mm": _percentile(miss, 99),
+                                                     "over_5_mm": int(sum(m > 5.0 for m in miss))}))
+    out.append(Figure(BENCH, "capture_max_after_p95", _percentile(after, 95), "mm", len(after),
+                      "largest cup-to-tip distance from the crossing to the 20 mm insertion (95th percentile)",
+                      extra={"over_5_mm": int(sum(m > 5.0 for m in after))}))
+    follows = [r["arm_follow"] for r in rows if r.get("arm_follow")]
+    if follows:
+        per_s = [sum(f["updates"].values()) / max(f["span_s"], 1e-9) for f in follows]
+        link = [v for f in follows for v in f["link_ms"].values()]
+        out.append(Figure(BENCH, "arm_follow_updates_per_s_median", float(np.median(per_s)), "1/s", len(per_s),
+                          "arm-following commands per clock second, all five drives (median over jobs)",
+                          extra={"servo_link_ms_median": float(np.median(link)) if link else None,
+                                 "lead_ms_median": float(np.median([f["lead_ms_mean"] for f in follows
+                                                                    if f.get("lead_ms_mean") is not None] or [np.nan]))}))
+    reasons = [r.get("reason") or "" for r in rows if r.get("state") == "aborted"]
+    if reasons:
+        out.append(Figure(BENCH, "aborted_jobs", float(len(reasons)), "jobs", len(rows),
+                          "jobs aborted (both schedules): " + "; ".join(sorted(set(x[:60] for x in reasons)))[:300]))
     return out
 
 

@@ -197,6 +197,7 @@ class JobExecutor:
         self._latched_by: str | None = None
         self._last_stop: StopReport | None = None
         self._last_cups: list[dict[str, Any]] | None = None
+        self._observed_s = -math.inf  # clock time of the last cup observation (the world brought up to it)
 
     # ------------------------------------------------------------------------------------
     # Public API (any thread)
@@ -1362,8 +1363,17 @@ class JobExecutor:
     def _observe_quietly(self) -> None:
         self._observe()
 
+    def _observe_if_older(self, max_age_s: float) -> None:
+        """Bring the cups (the simulated world) up to now unless that was done within `max_age_s` of
+        clock time — the arm-following threads call it before each send: the first one updates the
+        world, the others find it fresh and skip (each update costs ms of CPU and holds the lock)."""
+        if self.clock.now_s() - self._observed_s <= max_age_s:
+            return
+        self._observe()
+
     def _observe(self) -> list[dict[str, Any]]:
         with self._observe_lock:
+            self._observed_s = self.clock.now_s()
             try:
                 cups = self.cups.observe()
             except Exception as error:  # noqa: BLE001 - accounting must not crash a move

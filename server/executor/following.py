@@ -76,6 +76,10 @@ FOLLOW_PERIOD_S = 0.1      # clock seconds between re-aims of one drive (10 Hz; 
 FOLLOW_MIN_MM = 0.2        # smaller corrections are not sent
 LINEAR_POLL_S = 0.005      # clock seconds between status reads while a linear correction ends
 DEFAULT_LINK_S = 0.01      # clock seconds assumed for a send before one was measured
+# Simulation only: before a send during the rise the world is brought up to within this much clock
+# time (the simulated drive replaces its profile; the path before the send must be sampled with the
+# old one). 20 ms of a following servo is ≤ 0.2 mm of path; one update serves all five threads.
+WORLD_MAX_AGE_S = 0.02
 
 
 class TeatTrack:
@@ -290,6 +294,7 @@ class ArmFollower:
 
     def start(self) -> list[threading.Thread]:
         self.started_s = self.clock.now_s()
+        self._cpu0 = (time.process_time(), time.perf_counter())
         targets: list[tuple[str, Callable[..., None], tuple]] = [("follow-linear", self._linear_loop, ())]
         targets += [(f"follow-servo{i + 1}", self._servo_loop, (i,)) for i in range(len(self.lab.servos))]
         for name, fn, args in targets:
@@ -311,7 +316,8 @@ class ArmFollower:
                 "link_ms": {("linear" if k == "linear" else f"servo{k + 1}"): round(1000.0 * v, 1)
                             for k, v in self.link_s.items()},
                 "lead_ms_mean": round(1000.0 * float(np.mean(self.lead_s)), 1) if self.lead_s else None,
-                "refused": self.refused}
+                "refused": self.refused,
+                "cpu_fraction": round((time.process_time() - self._cpu0[0]) / max(time.perf_counter() - self._cpu0[1], 1e-9), 2)}
 
     def _running(self) -> bool:
         return not self._stop.is_set() and not self.cancel.is_set() and self.ex._latched_by is None  # noqa: SLF001
@@ -328,8 +334,9 @@ class ArmFollower:
 
     # -- aiming --------------------------------------------------------------------------
 
-    def _joints_at(self, t_s: float) -> tuple[NDArray, NDArray] | None:
-        """The joint targets (x_L (4,), θ (4,)) putting each cup under its teat predicted at t_s."""
+    def _joints_at(self, t_s: float, arms: tuple[int, ...] = (0, 1, 2, 3)) -> tuple[NDArray, NDArray] | None:
+        """The joint targets (x_L (4,), θ (4,)) putting each cup of `arms` under its teat predicted at
+        t_s (the other arms keep the plan's targets)."""
         shift = self.track.predict_mm(t_s)
         if shift is None:
             return None
@@ -339,10 +346,13 @@ class ArmFollower:
         if norm > limit:  # never further from the plan than the abort threshold (the job aborts there)
             shift *= limit / norm
         aims = self.tips[:, :2] + shift - self.T_place[:2, 3]
-        sols = [arm_inverse(arm, self.phi, aims[n]) for n, arm in enumerate(self.lab.effector.arms)]
-        if not all(s.reachable for s in sols):
-            return None
-        return np.array([s.x_L_mm for s in sols]), np.array([s.theta_rad for s in sols])
+        x_L, th = self.x_plan.copy(), self.th_plan.copy()
+        for n in arms:
+            sol = arm_inverse(self.lab.effector.arms[n], self.phi, aims[n])
+            if not sol.reachable:
+                return None
+            x_L[n], th[n] = sol.x_L_mm, sol.theta_rad
+        return x_L, th
 
     def _check_state(self, x_L: NDArray, th: NDArray) -> bool:
         try:
@@ -370,14 +380,14 @@ class ArmFollower:
                 continue
             link = self.link_s.get(i, DEFAULT_LINK_S)
             lead = link
-            joints = self._joints_at(tick + lead)
+            joints = self._joints_at(tick + lead, (i,))
             if joints is not None:  # once more, for the drive's own profile time of this correction
                 with self._state_lock:
                     current = float(self.th_sent[i])
                 # ...and to the middle of the interval it stands for (the next re-aim comes a period later)
                 lead = (link + TrapezoidalProfile(abs(float(joints[1][i]) - current), speed, accel).duration_s
                         + 0.5 * FOLLOW_PERIOD_S)
-                joints = self._joints_at(tick + lead)
+                joints = self._joints_at(tick + lead, (i,))
             if joints is None:
                 self._sleep_clock(FOLLOW_PERIOD_S)
                 continue
@@ -420,7 +430,7 @@ class ArmFollower:
         # pad switch holds the observe lock while it waits for the gate, and this must not wait the
         # other way round
         if self.precise.is_set():
-            actions.observe()
+            self.ex._observe_if_older(WORLD_MAX_AGE_S)  # noqa: SLF001
         with actions.gate.send():
             servo.move_to_angle_rad(target)
         self._note_link(i, time.perf_counter() - started)
@@ -468,7 +478,7 @@ class ArmFollower:
             checked = linear.check_targets(d.linear_mm)
             started = time.perf_counter()
             if self.precise.is_set():
-                self.actions.observe()  # outside the gate (see _send_servo)
+                self.ex._observe_if_older(WORLD_MAX_AGE_S)  # noqa: SLF001 - outside the gate (see _send_servo)
             with self.actions.gate.send():
                 linear.move_to_mm(checked, feed_mm_min=feed)
             self._note_link("linear", time.perf_counter() - started)
