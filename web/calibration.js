@@ -323,15 +323,7 @@ let estopBar;
 
 async function start() {
   estopBar = wireEstop();
-  document.getElementById("signout").addEventListener("click", signOut);
-  try {
-    const health = await api("GET", "/health");
-    document.getElementById("mode").textContent = `${health.mode || "?"} · v${health.version || "?"}`;
-  } catch (e) { document.getElementById("mode").textContent = "server unreachable"; }
-  try {
-    const me = await api("GET", "/auth/me");
-    document.getElementById("role").textContent = `role: ${me.role}`;
-  } catch (e) { if (e.status === 401) return; }
+  if (!(await fillTopbar())) return;
   document.getElementById("capture").addEventListener("click", captureNow);
   document.getElementById("auto-capture").addEventListener("click", () => startTask("auto_capture", "/calibration/sim/auto-capture",
     { n_pairs: Number(document.getElementById("auto-n").value), seed: Number(document.getElementById("auto-seed").value) }));
@@ -354,11 +346,7 @@ async function start() {
   document.getElementById("save").addEventListener("click", saveRun);
   document.getElementById("saved-refresh").addEventListener("click", loadStatus);
   document.getElementById("import").addEventListener("click", importFile);
-  connectEvents(onEvent, (live) => {
-    const pill = document.getElementById("ws-status");
-    pill.textContent = live ? "events: live" : "events: offline";
-    pill.className = `pill ${live ? "good" : "off"}`;
-  });
+  connectEvents(onEvent, setEventsStatus);
   try { await loadStatus(); } catch (e) { say("run-status", `status: ${e.message}`, "bad"); }
   await loadCaptures();
   // a run still going (or just done) when the page opens
