@@ -1,5 +1,5 @@
-// Shared by the operator page, the dashboard and the sign-in page: REST calls, the event
-// WebSocket, the E-stop bar. Plain browser JavaScript, no build step.
+// Shared by every page (operator, dashboard, calibration, experiments, sign-in): REST calls, the
+// event WebSocket, the top bar with the E-stop. Plain browser JavaScript, no build step.
 // The session is an HttpOnly cookie set by POST /api/v1/auth/signin, so every same-origin
 // request (fetch and WebSocket) carries it; this code never sees the token after sign-in.
 "use strict";
@@ -106,6 +106,70 @@ function el(tag, attributes = {}, ...children) {
   }
   for (const child of children) node.append(child instanceof Node ? child : document.createTextNode(String(child)));
   return node;
+}
+
+// --- the top bar ------------------------------------------------------------------------------
+// A page asks for it with <header class="topbar" data-page="operator|dashboard|calibration|experiments">
+// </header> before its scripts; this file fills it in as it loads, so the page's own script finds
+// #estop, #reset, #estop-status, #mode, #role, #ws-status and #signout already there.
+
+const TOPBAR_PAGES = {
+  operator: {
+    href: "index.html", link: "Operator page", brand: "Mothership", extra: { id: "faults", class: "faults" },
+    reset: "Clear the E-stop latch once the cause is cleared", estop: "Stop every motion now (Esc)",
+  },
+  dashboard: { href: "dashboard.html", link: "Dashboard", brand: "Mothership · monitoring" },
+  calibration: { href: "calibration.html", link: "Calibration", brand: "Mothership · calibration", extra: { id: "active", class: "pill" } },
+  experiments: { href: "experiments.html", link: "Experiments", brand: "Mothership · experiments" },
+};
+
+function renderTopbar() {
+  const bar = document.querySelector("header.topbar[data-page]");
+  if (!bar) return null;
+  const page = TOPBAR_PAGES[bar.dataset.page];
+  if (!page) throw new Error(`topbar: data-page ${JSON.stringify(bar.dataset.page)} is not one of ${Object.keys(TOPBAR_PAGES).join(", ")}`);
+  const links = Object.values(TOPBAR_PAGES).map((p) => el("a", p === page ? { href: p.href, class: "here" } : { href: p.href }, p.link));
+  bar.replaceChildren(
+    el("span", { class: "brand" }, page.brand),
+    el("span", { id: "mode", class: "pill" }, "…"),
+    el("span", { id: "role", class: "pill" }),
+    el("span", { id: "ws-status", class: "pill off" }, "events: offline"),
+    ...(page.extra ? [el("span", page.extra)] : []),
+    el("span", { class: "spacer" }),
+    el("span", { id: "estop-status", class: "estop-status", role: "status" }),
+    el("button", { id: "reset", type: "button", title: page.reset || "Clear the E-stop latch (operator role)" }, "Reset"),
+    el("button", { id: "estop", type: "button", class: "estop", title: page.estop || "Stop every motion now" }, "E-STOP"),
+    el("nav", {}, ...links),
+    el("button", { id: "signout", type: "button" }, "Sign out"),
+  );
+  return bar;
+}
+
+renderTopbar();
+
+// The events pill: live or offline.
+function setEventsStatus(online) {
+  const pill = document.getElementById("ws-status");
+  pill.textContent = online ? "events: live" : "events: offline";
+  pill.className = `pill ${online ? "good" : "off"}`;
+}
+
+// Sign out, the server's mode and this session's role in the top bar. Returns {health, me} (either
+// null when its request failed), or null after a 401 (the page is on its way to the sign-in page).
+async function fillTopbar() {
+  document.getElementById("signout").addEventListener("click", signOut);
+  const mode = document.getElementById("mode");
+  let health = null;
+  let me = null;
+  try {
+    health = await api("GET", "/health");
+    mode.textContent = `${health.mode || "?"} · v${health.version || "?"}`;
+  } catch (e) { mode.textContent = "server unreachable"; }
+  try {
+    me = await api("GET", "/auth/me");
+    document.getElementById("role").textContent = `role: ${me.role}`;
+  } catch (e) { if (e.status === 401) return null; }
+  return { health, me };
 }
 
 // The E-stop bar every page shows: E-STOP (any signed-in role) and Reset after an E-stop.

@@ -270,25 +270,11 @@ function onEvent(message) {
   if (type === "reset") estopBar.show(false);
 }
 
-function setEventsStatus(online) {
-  const pill = document.getElementById("ws-status");
-  pill.textContent = online ? "events: live" : "events: offline";
-  pill.className = `pill ${online ? "good" : "off"}`;
-}
-
 async function start() {
-  document.getElementById("signout").addEventListener("click", signOut);
   document.getElementById("jobs-refresh").addEventListener("click", loadJobs);
   document.getElementById("trace-axis").addEventListener("change", redrawTracker);
   createPlots();
-  try {
-    const health = await api("GET", "/health");
-    document.getElementById("mode").textContent = `${health.mode || "?"} · v${health.version || "?"}`;
-  } catch (e) { document.getElementById("mode").textContent = "server unreachable"; }
-  try {
-    const me = await api("GET", "/auth/me");
-    document.getElementById("role").textContent = `role: ${me.role}`;
-  } catch (e) { if (e.status === 401) return; }
+  if (!(await fillTopbar())) return;
   try {
     const teats = await api("GET", "/teats");
     if (teats && Array.isArray(teats.teats) && teats.teats.length === 4) addTrace(teats.teats.map((t) => t.robot_mm), "selection");

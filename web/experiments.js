@@ -130,21 +130,9 @@ let estopBar;
 
 async function start() {
   estopBar = wireEstop();
-  document.getElementById("signout").addEventListener("click", signOut);
-  try {
-    const health = await api("GET", "/health");
-    document.getElementById("mode").textContent = `${health.mode || "?"} · v${health.version || "?"}`;
-  } catch (e) { document.getElementById("mode").textContent = "server unreachable"; }
-  try {
-    const me = await api("GET", "/auth/me");
-    document.getElementById("role").textContent = `role: ${me.role}`;
-  } catch (e) { if (e.status === 401) return; }
+  if (!(await fillTopbar())) return;
   document.getElementById("runs-refresh").addEventListener("click", () => api("GET", "/experiments").then((b) => renderRuns(b.runs)));
-  connectEvents(onEvent, (live) => {
-    const pill = document.getElementById("ws-status");
-    pill.textContent = live ? "events: live" : "events: offline";
-    pill.className = `pill ${live ? "good" : "off"}`;
-  });
+  connectEvents(onEvent, setEventsStatus);
   setProgress(0, "no run yet");
   await loadCatalogue();
 }

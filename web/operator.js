@@ -818,12 +818,6 @@ async function refreshState() {
   try { onState(await api("GET", "/state")); } catch (e) { /* offline: shown by the events pill */ }
 }
 
-function setEventsStatus(online) {
-  const pill = document.getElementById("ws-status");
-  pill.textContent = online ? "events: live" : "events: offline";
-  pill.className = `pill ${online ? "good" : "off"}`;
-}
-
 // --- the 3D view -----------------------------------------------------------------------------
 
 function viserUrl(health) {
@@ -874,7 +868,6 @@ async function start() {
   document.getElementById("undo").addEventListener("click", undo);
   document.getElementById("clear").addEventListener("click", () => clearPicks());
   document.getElementById("reset-view").addEventListener("click", () => CAMS.forEach(fitView));
-  document.getElementById("signout").addEventListener("click", signOut);
   document.getElementById("snap").addEventListener("change", (event) => {
     state.snap = event.target.checked;
     if (picksComplete()) submitSelection();
@@ -884,12 +877,11 @@ async function start() {
   }
   try { fillTags(JSON.parse(localStorage.getItem("mothership.cows") || "[]")); } catch (e) { /* ignore */ }
 
-  try {
-    state.health = await api("GET", "/health");
-    document.getElementById("mode").textContent = `${state.health.mode || "?"} · v${state.health.version || "?"}`;
-  } catch (e) {
-    document.getElementById("mode").textContent = "server unreachable";
-  }
+  const bar = await fillTopbar();
+  if (!bar) return;
+  state.health = bar.health;
+  state.role = (bar.me && bar.me.role) || state.role;
+  document.getElementById("role").textContent = state.role ? `role: ${state.role}` : "";
   try {
     const cameras = await api("GET", "/cameras");
     const list = Array.isArray(cameras) ? cameras : cameras.cameras || Object.entries(cameras).map(([name, c]) => Object.assign({ name }, c));
@@ -906,11 +898,6 @@ async function start() {
   } catch (e) {
     if (e.status === 401) return;
   }
-  try {
-    const me = await api("GET", "/auth/me");
-    state.role = me.role || state.role;
-  } catch (e) { if (e.status === 401) return; }
-  document.getElementById("role").textContent = state.role ? `role: ${state.role}` : "";
   for (const cam of CAMS) { wireFeed(cam); layoutOverlay(cam); }
   window.addEventListener("resize", () => CAMS.forEach(applyView));
   if (state.frozen) showFrozen(state.frameId); else showLive();

@@ -1,0 +1,137 @@
+"""The top bar every page shows (web/common.js builds it from <header class="topbar" data-page=...>),
+in a real browser against the real console: the same ids, titles and links on the operator page, the
+dashboard, the calibration and the experiments pages, and E-STOP latching the server from each of
+them — also when the events WebSocket cannot connect at all.
+"""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+
+from tests.browser.conftest import sign_in
+
+pytestmark = pytest.mark.browser
+
+# page -> (brand, the page's extra element in the bar, E-STOP's title, Reset's title)
+PAGES = {
+    "index.html": ("Mothership", "#faults.faults", "Stop every motion now (Esc)",
+                   "Clear the E-stop latch once the cause is cleared"),
+    "dashboard.html": ("Mothership · monitoring", None, "Stop every motion now", "Clear the E-stop latch (operator role)"),
+    "calibration.html": ("Mothership · calibration", "#active.pill", "Stop every motion now",
+                         "Clear the E-stop latch (operator role)"),
+    "experiments.html": ("Mothership · experiments", None, "Stop every motion now",
+                         "Clear the E-stop latch (operator role)"),
+}
+BAR_IDS = ["mode", "role", "ws-status", "estop-status", "reset", "estop", "signout"]
+NAV = ["index.html", "dashboard.html", "calibration.html", "experiments.html"]
+
+# A WebSocket that never connects: every attempt closes at once as a dropped connection would.
+NO_SOCKET = """
+window.__wsAttempts = 0;
+window.WebSocket = class {
+  constructor(url) { window.__wsAttempts += 1; setTimeout(() => this.onclose && this.onclose({ code: 1006 }), 0); }
+  send() {}
+  close() {}
+};
+"""
+
+
+def _latched(console) -> bool:
+    return bool(console.api("GET", "/state")["estop"].get("latched"))
+
+
+def _wait_latched(console, want: bool, timeout_s: float = 10.0) -> bool:
+    """GET /state is the monitor's latest snapshot (composed a few times a second): poll it."""
+    deadline = time.monotonic() + timeout_s
+    while _latched(console) != want and time.monotonic() < deadline:
+        time.sleep(0.1)
+    return _latched(console) == want
+
+
+def _clear_latch(console) -> None:
+    console.api("POST", "/reset")
+    assert _wait_latched(console, False), console.api("GET", "/state")["estop"]
+
+
+def _check_bar(page, name: str) -> None:
+    brand, extra, estop_title, reset_title = PAGES[name]
+    bar = page.locator("header.topbar")
+    assert bar.count() == 1
+    assert bar.get_attribute("data-page")
+    assert page.inner_text("header.topbar .brand") == brand
+    for element_id in BAR_IDS:
+        assert page.locator(f"header.topbar #{element_id}").count() == 1, f"{name}: no #{element_id} in the top bar"
+    assert page.inner_text("#estop") == "E-STOP"
+    assert page.get_attribute("#estop", "class") == "estop"
+    assert page.get_attribute("#estop", "title") == estop_title
+    assert page.get_attribute("#reset", "title") == reset_title
+    assert page.get_attribute("#estop-status", "role") == "status"
+    if extra:
+        assert page.locator(f"header.topbar {extra}").count() == 1, f"{name}: no {extra}"
+    links = page.locator("header.topbar nav a")
+    assert [links.nth(i).get_attribute("href") for i in range(links.count())] == NAV
+    assert page.locator("header.topbar nav a.here").get_attribute("href") == name
+    # the bar sits in view (sticky at the top) with E-STOP visible
+    assert page.locator("#estop").is_visible()
+
+
+def test_the_top_bar_on_every_page_and_estop_from_each(browser, console):
+    context, page = sign_in(browser, console, console.admin_token, "index.html")
+    errors: list[str] = []
+    page.on("pageerror", lambda error: errors.append(str(error)))
+    try:
+        for name in PAGES:
+            if _latched(console):
+                _clear_latch(console)
+            page.goto(f"{console.base_url}/{name}")
+            _check_bar(page, name)
+            page.wait_for_function("document.getElementById('role').textContent === 'role: admin'", timeout=10000)
+            page.wait_for_function("!document.getElementById('mode').textContent.includes('…')", timeout=10000)
+            assert "server unreachable" not in page.inner_text("#mode")
+            page.wait_for_function("document.getElementById('ws-status').textContent === 'events: live'", timeout=15000)
+            assert "good" in page.get_attribute("#ws-status", "class")
+
+            page.click("#estop")
+            page.wait_for_function("document.getElementById('estop-status').textContent.includes('latched')", timeout=5000)
+            assert _wait_latched(console, True), f"E-STOP on {name} did not latch the server"
+            page.wait_for_function("document.body.classList.contains('estopped')", timeout=5000)
+
+            page.click("#reset")
+            page.wait_for_function("!document.getElementById('estop-status').textContent.includes('latched')",
+                                   timeout=5000)
+            assert _wait_latched(console, False), f"Reset on {name}: page says {page.inner_text('#estop-status')!r}"
+        assert not errors, errors
+    finally:
+        if _latched(console):
+            _clear_latch(console)
+        context.close()
+
+
+def test_estop_works_from_the_top_bar_with_the_events_socket_down(browser, console):
+    viewer = console.token("viewer")
+    context, page = sign_in(browser, console, viewer, "dashboard.html")
+    context.add_init_script(NO_SOCKET)
+    errors: list[str] = []
+    page.on("pageerror", lambda error: errors.append(str(error)))
+    try:
+        for name in PAGES:
+            if _latched(console):
+                _clear_latch(console)
+            page.goto(f"{console.base_url}/{name}")
+            _check_bar(page, name)
+            page.wait_for_function("window.__wsAttempts >= 1", timeout=5000)
+            page.wait_for_function("document.getElementById('role').textContent === 'role: viewer'", timeout=10000)
+            assert page.inner_text("#ws-status") == "events: offline"
+
+            page.click("#estop")
+            page.wait_for_function("document.getElementById('estop-status').textContent === 'E-STOP latched'",
+                                   timeout=5000)
+            assert _wait_latched(console, True), f"E-STOP on {name} with no events socket did not latch the server"
+            assert page.inner_text("#ws-status") == "events: offline"
+        assert not errors, errors
+    finally:
+        if _latched(console):
+            _clear_latch(console)
+        context.close()
