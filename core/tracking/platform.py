@@ -16,6 +16,7 @@ to her stall), and predictions are mapped back with the rotation at the future t
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -26,7 +27,7 @@ from core.tracking.kalman import TeatEstimate, TeatTracker, as_measurement_cov
 from core.tracking.constant_velocity import TEAT_COUNT
 from core.validation import as_array, as_finite_scalar, as_points
 
-__all__ = ["RotaryPlatform", "PlatformTracker"]
+__all__ = ["RotaryPlatform", "PlatformTracker", "StallPrediction"]
 
 _UP = np.array([0.0, 0.0, 1.0])
 
@@ -67,10 +68,52 @@ class RotaryPlatform:
         c = self.centre_mm
         return make_transform(R, c - R @ c)
 
+    def carry(self, points_mm: ArrayLike, from_s: float, to_s: float) -> NDArray[np.float64]:
+        """(N, 3) points fixed to the platform, seen at clock time from_s, where they are at to_s
+        (rotation by ω (to_s − from_s) about the centre) — e.g. a camera reading `latency` old
+        brought to now with the platform's own angle."""
+        points = as_points("points_mm", points_mm)
+        a = self.omega_rad_s * (as_finite_scalar("to_s", to_s) - as_finite_scalar("from_s", from_s))
+        return (points - self.centre_mm) @ rotation_z(a).T + self.centre_mm
+
     def carried_velocity_mm_s(self, points_mm: ArrayLike) -> NDArray[np.float64]:
         """(N, 3) velocity of points fixed to the platform: ω ẑ × (p − c)."""
         points = as_points("points_mm", points_mm)
         return self.omega_rad_s * np.cross(_UP, points - self.centre_mm)
+
+
+@dataclass(frozen=True)
+class StallPrediction:
+    """Where the teats seen at one instant will be at another, carried by the turning platform.
+
+    `tips_mm` (4, 3) were measured (robot frame) at clock time `measured_at_s`, with the stall
+    wherever it then was (upstream, coming in); calling the prediction with a time t gives the
+    same stall-relative points at t: T_robot_stall(t) · T_robot_stall(measured_at_s)⁻¹ · tips.
+    The cow's own motion in her stall (sway) is not predicted. `hock_width_mm`: her record's width
+    at the hocks, if the herd records it (Table 2.1) — the planner's band between her legs uses it.
+    """
+
+    platform: RotaryPlatform
+    tips_mm: NDArray[np.float64]
+    measured_at_s: float
+    hock_width_mm: float | None = None
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "tips_mm", as_array("tips_mm", self.tips_mm, (TEAT_COUNT, 3)).copy())
+        object.__setattr__(self, "measured_at_s", as_finite_scalar("measured_at_s", self.measured_at_s))
+        if self.hock_width_mm is not None:
+            object.__setattr__(self, "hock_width_mm",
+                               as_finite_scalar("hock_width_mm", self.hock_width_mm, positive=True))
+        T = self.platform.T_robot_stall(self.measured_at_s)
+        object.__setattr__(self, "_tips_stall", transform_points(invert_transform(T), self.tips_mm))
+
+    def __call__(self, time_s: float) -> NDArray[np.float64]:
+        # Called hundreds of times per plan: plain numpy (the inputs were checked on construction).
+        p = self.platform
+        a = p.omega_rad_s * (float(time_s) - p.reference_time_s)
+        c, s = math.cos(a), math.sin(a)
+        R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        return (self._tips_stall - p.centre_mm) @ R.T + p.centre_mm  # type: ignore[attr-defined]
 
 
 @dataclass

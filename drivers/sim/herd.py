@@ -17,7 +17,12 @@ Motion (all functions of clock time, evaluated lazily):
   ~0.6 s); scheduled explicitly or drawn at a Poisson rate; `moving_at(t)` is true while one lasts
   (the world sets the robot's `cow_movement` input from it);
 - carousel: the stall turns about a vertical axis R mm ahead of the udder at ω rad/s (the cow
-  faces the platform's centre; the robot works from outside, between her hind legs).
+  faces the platform's centre; the robot works from outside, between her hind legs). It turns
+  continuously: the stall comes in from upstream, passes its origin at the carousel's
+  `reference_time_s` and goes on downstream (`Carousel.angle_rad` is negative before it).
+
+Each cow's record also carries her width at the hocks (Table 2.1: 184 ± 40 mm, 115–256 mm), what
+a parlour's herd records know and the planner uses for the band between her hind legs.
 
 Heights beyond Table 2.1 (gaps, distances, sizes) are plausible values, not thesis data.
 """
@@ -66,6 +71,17 @@ def draw_udder(rng: np.random.Generator) -> TeatGeometry:
     return TeatGeometry(tips, axes, lengths, diameters, hole_diameter_mm=2.0)
 
 
+TABLE_2_1_HOCK_WIDTH_MM = (184.0, 40.0, 115.0, 256.0)  # mean, σ, min, max
+
+
+def draw_hock_width_mm(seed: int, index: int) -> float:
+    """Cow `index`'s width at the hocks (Table 2.1: 184 ± 40 mm, clipped to the herd's 115–256 mm).
+
+    Her own stream (seed, index, 2): drawing it does not change her udder, sway or movements."""
+    mean, sigma, low, high = TABLE_2_1_HOCK_WIDTH_MM
+    return _clipped_normal(np.random.default_rng([int(seed), int(index), 2]), mean, sigma, low, high)
+
+
 @dataclass(frozen=True)
 class CowMovement:
     """A sudden movement: kind "step" (shift and stay) or "kick" (out and back), starting at t_s."""
@@ -99,14 +115,43 @@ class CowMovement:
 
 @dataclass(frozen=True)
 class Carousel:
-    """The rotary platform: radius_mm from its axis to the udder, omega_rad_s (0 = standing still)."""
+    """The rotary platform: radius_mm from its axis to the udder, omega_rad_s (0 = standing still).
+
+    A carousel turns continuously: the stall passes its origin (`stall_origin_robot_mm`, angle 0) at
+    clock time `reference_time_s`, so at t < reference_time_s the angle is negative and the stall is
+    still UPSTREAM, coming in (towards +y for ω > 0 with the centre ahead of the udder at +x: the
+    stall moves at −ω·R along y), and at t > reference_time_s it has gone on downstream. A stall
+    that waited at its origin and then left would make the robot chase it.
+    """
 
     radius_mm: float = 0.0
     omega_rad_s: float = 0.0
-    t_start_s: float = 0.0
+    reference_time_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("radius_mm", "omega_rad_s", "reference_time_s"):
+            value = float(getattr(self, name))
+            if not math.isfinite(value):
+                raise ValueError(f"{name}: must be finite, got {value}")
+            object.__setattr__(self, name, value)
+        if self.radius_mm < 0.0:
+            raise ValueError(f"radius_mm: must be >= 0 (0 = the stall stands still), got {self.radius_mm}")
+
+    @property
+    def stall_speed_mm_s(self) -> float:
+        """Speed of the udder on its circle (|ω|·R)."""
+        return abs(self.omega_rad_s) * self.radius_mm
 
     def angle_rad(self, t_s: float) -> float:
-        return self.omega_rad_s * max(0.0, t_s - self.t_start_s)
+        """Angle turned since the stall passed its origin: defined for every t, negative before."""
+        return self.omega_rad_s * (float(t_s) - self.reference_time_s)
+
+    def arriving(self, upstream_mm: float, at_s: float) -> "Carousel":
+        """The same platform timed so that at clock time `at_s` the stall is `upstream_mm` of arc
+        upstream of its origin (it reaches the origin upstream_mm / (ω R) seconds later)."""
+        if self.stall_speed_mm_s <= 0.0:
+            raise ValueError("arriving: the carousel stands still (radius_mm or omega_rad_s is 0)")
+        return Carousel(self.radius_mm, self.omega_rad_s, float(at_s) + float(upstream_mm) / self.stall_speed_mm_s)
 
 
 @dataclass
@@ -121,6 +166,8 @@ class Cow:
     movements: list[CowMovement] = field(default_factory=list)
     carousel: Carousel = field(default_factory=Carousel)
     seed: int | None = None
+    # Her record's width at the hocks (Table 2.1: 184 ± 40 mm, 115–256 mm); None: not recorded.
+    hock_width_mm: float | None = None
 
     def __post_init__(self) -> None:
         self.stall_origin_robot_mm = as_array("stall_origin_robot_mm", self.stall_origin_robot_mm, (3,))
@@ -179,7 +226,7 @@ class Herd:
         phase = rng.uniform(0.0, 2.0 * math.pi, size=3)
         movements = self._draw_movements(rng, horizon_s)
         return Cow(udder, self.stall_origin_robot_mm.copy(), amplitude, period, phase, movements,
-                   self.carousel, seed=int(index))
+                   self.carousel, seed=int(index), hock_width_mm=draw_hock_width_mm(self.seed, int(index)))
 
     def _draw_movements(self, rng: np.random.Generator, horizon_s: float) -> list[CowMovement]:
         if self.movement_rate_per_min <= 0:

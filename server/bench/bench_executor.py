@@ -1,5 +1,5 @@
 """Benchmark: the mothership routine EXECUTED on the twins (issue 5) — cups-on time, attach success,
-placement error per teat, E-stop latency, and attachment on a moving rotary platform.
+placement error per teat and E-stop latency (the rotary platform: server/bench/bench_rotary.py).
 
 Everything runs through the real drivers on ptys to their wire-level twins (`build_lab()`), on an
 accelerated clock (RealTimeClock, default 4× — `MOTHERSHIP_BENCH_EXECUTOR_SPEED`; see DEFAULT_SPEED for
@@ -29,10 +29,7 @@ Per simulated cow (world.new_cow(seed), cow mode: the herd's udders, sway, stall
 E-stop latency: jobs E-stopped during the approach (robot, linear axes and servos busy), from the
 request to the last of the six stop commands written (executor.estop's StopReport).
 
-Rotary: the herd's carousel turning so the stall moves ~0.1 m/s (radius 8 m), from the moment the
-teats are known; the prediction is the platform model (core.tracking.platform.RotaryPlatform with
-the true ω and centre, from the clicked tips) — the cow's own sway is not predicted — and the
-robot follows the stall during the rise and release (`rotary.follow_stall = true`, printed).
+Rotary: moved to server/bench/bench_rotary.py (`mothership bench --only rotary`).
 
 NOTE on the accelerated clock: every wall-clock millisecond the drivers and the executor spend
 between steps (serial round trips, thread wake-ups, planning) counts `speed` times in simulated
@@ -46,7 +43,6 @@ import json
 import os
 import sys
 import time
-from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -110,7 +106,7 @@ def _run_cow(lab: Any, executor: JobExecutor, limits: MotionLimits, schedule: st
     if rotary:
         omega = ROTARY_SPEED_MM_S / ROTARY_RADIUS_MM
         world.herd = Herd(world.herd.seed, stall_origin_robot_mm=world.herd.stall_origin_robot_mm,
-                          carousel=Carousel(ROTARY_RADIUS_MM, omega, t_start_s=known_at))
+                          carousel=Carousel(ROTARY_RADIUS_MM, omega, reference_time_s=known_at))
     world.new_cow(cow)
     return_cups_to_stand(lab)
     watch = sim_teat_watch(world, lab.clock, sigma_mm=0.5, seed=cow)
@@ -261,22 +257,7 @@ def run(context: BenchContext) -> list[Figure]:
                                   extra={"sigma_mm": float(np.std(errors)) if errors else None}))
         executor.close()
 
-        rotary_limits = replace(limits, rotary_follow_stall=True)
-        _log(f"rotary: stall at {ROTARY_SPEED_MM_S:g} mm/s (radius {ROTARY_RADIUS_MM:g} mm), rotary.follow_stall = true")
-        prepare_lab(lab, rotary_limits)
-        executor = JobExecutor(lab, rotary_limits)
-        rotary = [_safe_run_cow(lab, executor, rotary_limits, "overlapped", context.seed * 100000 + 50000 + i,
-                                teats_known_s, rng, rotary=True) for i in range(rotary_cows)]
-        executor.close()
-        attached, total = _attached(rotary)
-        rate = attached / total if total else float("nan")
-        refused = sum(r["state"] == "refused" for r in rotary)
-        figures.append(Figure(BENCH, "rotary_attach_success", 100.0 * rate, "%", total,
-                              f"cups attached with the stall moving {ROTARY_SPEED_MM_S:g} mm/s (overlapped, follow "
-                              f"stall; {refused} of {len(rotary)} cows refused by the planner)",
-                              target=">= 99 %", passed=rate >= 0.99,
-                              extra={**settings, "limits": rotary_limits.to_mapping(), "cows": rotary_cows,
-                                     "states": [r["state"] for r in rotary]}))
+        # The executed rotary figure moved to server/bench/bench_rotary.py (`mothership bench --only rotary`).
     finally:
         lab.close()
     return figures
@@ -398,5 +379,5 @@ def _estop_figures(lab: Any, executor: JobExecutor, limits: MotionLimits, count:
 
 
 BENCHMARKS = [Benchmark("executor", "mothership routine executed on the twins: cups-on time (sequential vs "
-                                    "overlapped), attach success, placement error per teat, E-stop latency, rotary",
+                                    "overlapped), attach success, placement error per teat, E-stop latency",
                         run)]
