@@ -1,9 +1,9 @@
 """Benchmark: cup application on a moving rotary platform, EXECUTED on the twins (issue 5, Rotary).
 
 Everything runs through the real drivers on ptys to their wire-level twins (`build_lab()`), on an
-accelerated clock (RealTimeClock, default 2× — `MOTHERSHIP_BENCH_ROTARY_SPEED`; planning and the
+real-time clock by default (RealTimeClock 1× — `MOTHERSHIP_BENCH_ROTARY_SPEED`: planning and the
 links' wall-clock time count × speed in simulated time, during which the stall moves on, so a
-faster clock is a harsher test), with the default motion limits of config/motion.toml and
+faster clock is a harsher test than the hardware would see), with the default motion limits of config/motion.toml and
 `rotary.follow_stall = true` (printed, and in each figure's `extra`).
 
 What a rotary installation does, per stall (`run_rotary_cow`):
@@ -273,9 +273,11 @@ def _figures(kind: str, rows: list[dict[str, Any]], extra: dict[str, Any], what_
 def run(context: BenchContext) -> list[Figure]:
     cows = int(_env("COWS", 6 if context.quick else 20))
     worst_cows = int(_env("WORST_COWS", 3 if context.quick else 6))
-    clock_speed = _env("SPEED", 2.0)
+    clock_speed = _env("SPEED", 1.0)
     stall_speed = _env("STALL_SPEED_MM_S", ROTARY_SPEED_MM_S)
     worst_speed = _env("WORST_STALL_SPEED_MM_S", 60.0)
+    slow_speed = _env("SLOW_STALL_SPEED_MM_S", 50.0)
+    slow_cows = int(_env("SLOW_COWS", 2 if context.quick else 6))
     rng = np.random.default_rng([context.seed, 91])
     lab = build_lab(clock=RealTimeClock(clock_speed), seed=context.seed)
     lab.connect()
@@ -298,7 +300,8 @@ def run(context: BenchContext) -> list[Figure]:
             runs = [("own_hock", True, stall_speed, cows, "the cow's own hock width"),
                     ("worst_band", False, stall_speed, worst_cows, "worst-case ±57.5 mm band"),
                     ("worst_band_slow", False, worst_speed, worst_cows,
-                     f"worst-case ±57.5 mm band at {worst_speed:g} mm/s")]
+                     f"worst-case ±57.5 mm band at {worst_speed:g} mm/s"),
+                    ("own_hock_slow", True, slow_speed, slow_cows, f"the cow's own hock width at {slow_speed:g} mm/s")]
             for kind, own, speed, n, what in runs:
                 if n <= 0:
                     continue
