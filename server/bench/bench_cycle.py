@@ -6,7 +6,9 @@ motion limits of config/motion.toml (printed, and carried in every figure's `ext
   known, then approach, linear axes, servos, rise, release, each after the last;
 - "overlapped": retrieval starts when the stall arrives (t = 0) and the arms move while the
   robot travels, as early as the legs envelope allows.
-Cups-on time = from "teats known" to "cups released" (end of the release step). The teats are
+Cups-on time = from "teats known" to "cups released" (end of the release step). `parked_*`: the steady
+state of the executor bench — the previous job parked the robot below the stand ([park]) and the
+teats are known 5 s after the stall arrives (TEATS_KNOWN_S). Otherwise the teats are
 taken as known when the overlapped retrieval ends (detection and clicking take at least that
 long: the operator has `retrieval_s` seconds); a second overlapped figure takes them as known at
 t = 0 (nothing left to hide the retrieval behind). These are PLANNED times from the trapezoidal
@@ -44,7 +46,7 @@ from core.effector import EffectorConstants
 from core.planning.limits import MotionLimits
 from dataclasses import replace
 
-from core.planning.mothership import cups_on_time_s, plan_application, plan_cycle, plan_retrieval
+from core.planning.mothership import cups_on_time_s, park_state, plan_application, plan_cycle, plan_retrieval
 from core.planning.plan import WorkspaceBox, tracking_lag_mm, validate
 from core.tracking.platform import RotaryPlatform
 from drivers.config_files import load_toml
@@ -56,6 +58,7 @@ CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"
 DEFAULT_STALL_ORIGIN_MM = (1660.0, 57.0, 250.0)
 DEFAULT_WORKSPACE = WorkspaceBox(200.0, 1900.0, -1200.0, 1200.0, 100.0, 1500.0)
 TARGET_MEDIAN_S = 10.0  # a human's time in a working rotary parlour (thesis §1.1)
+TEATS_KNOWN_S = 5.0     # the executor bench's "teats known" 5 s after the stall arrives (an operator clicking)
 ROTARY_SPEED_MM_S = 100.0  # "a typical speed (about 0.1 m/s at the stall)", issue 5
 ROTARY_RADIUS_MM = 6000.0
 ROTARY_UPSTREAM_MM = 1450.0  # teats known with the udder this far upstream (+y) of the stall origin
@@ -120,6 +123,8 @@ def run(context: BenchContext) -> list[Figure]:
 
     rng = np.random.default_rng([context.seed, 5])
     seq, ovl, ovl_at_zero, seq_app, retrieval = [], [], [], [], []
+    parked_ovl, parked_seq, parked_retrieval = [], [], []
+    parked = park_state(constants, limits) if limits.park_at_stand else None
     reachable, refused, not_slower = 0, [], 0
     for index in range(count):
         tips = random_cow_tips(rng, stall)
@@ -146,6 +151,14 @@ def run(context: BenchContext) -> list[Figure]:
         seq_app.append(plans["sequential"].step("release").end_s - plans["sequential"].step("approach").start_s)
         retrieval.append(known)
         not_slower += t_ovl <= t_seq + 1e-9
+        if parked is not None:
+            # the steady state: the last job parked below the stand; teats known 5 s after the stall arrives
+            cycles = {k: plan_cycle(tips, constants, limits, schedule=k, teats_known_s=TEATS_KNOWN_S, start=parked)
+                      for k in ("overlapped", "sequential")}
+            if all(c.ok and validate(c, workspace, constants=constants, limits=limits).ok for c in cycles.values()):
+                parked_ovl.append(cups_on_time_s(cycles["overlapped"], TEATS_KNOWN_S))
+                parked_seq.append(cups_on_time_s(cycles["sequential"], TEATS_KNOWN_S))
+                parked_retrieval.append(float(cycles["overlapped"].info["retrieval_s"]))
 
     for line in refused[:5]:
         print(f"cycle: refused {line}", file=sys.stderr)
@@ -160,7 +173,23 @@ def run(context: BenchContext) -> list[Figure]:
     ratio = m_ovl / m_seq if n else math.nan
     ratio_app = m_ovl / m_app if n else math.nan
     what = "planned, teats known → cups released"
-    return [
+    parked_figures = []
+    if parked is not None:
+        m_p, p_p = _stats(parked_ovl)
+        m_ps, p_ps = _stats(parked_seq)
+        m_pr, _ = _stats(parked_retrieval)
+        parked_what = f"{what}, robot parked below the stand, teats known {TEATS_KNOWN_S:g} s after the stall arrives"
+        parked_figures = [
+            Figure(BENCH, "parked_overlapped_median", m_p, "s", len(parked_ovl), f"{parked_what}, overlapped",
+                   target=f"≤ {TARGET_MEDIAN_S:g} s", passed=bool(m_p <= TARGET_MEDIAN_S), extra=extra),
+            Figure(BENCH, "parked_overlapped_p95", p_p, "s", len(parked_ovl), f"the same, 95th percentile", extra=extra),
+            Figure(BENCH, "parked_sequential_median", m_ps, "s", len(parked_seq), f"{parked_what}, sequential",
+                   extra=extra),
+            Figure(BENCH, "parked_sequential_p95", p_ps, "s", len(parked_seq), "the same, 95th percentile", extra=extra),
+            Figure(BENCH, "parked_retrieval_median", m_pr, "s", len(parked_retrieval),
+                   "retrieval from the park pose (rise into contact → neutral)", extra=extra),
+        ]
+    return parked_figures + [
         Figure(BENCH, "reachable_fraction", n / count, "", count, "cows whose cycle plans are reachable and valid",
                target="≥ 0.99", passed=n / count >= 0.99, extra=extra),
         Figure(BENCH, "overlapped_median", m_ovl, "s", n, f"{what}, overlapped (teats known as retrieval ends)",

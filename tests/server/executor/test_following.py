@@ -1,0 +1,113 @@
+"""The teat track (the watch relative to the clicks, predicted ahead) and the arm follower's aim."""
+
+import threading
+
+import numpy as np
+import pytest
+
+from core.effector import arm_inverse
+from core.planning.mothership import plan_application
+from drivers.sim.clock import ManualClock
+from server.executor.following import REFERENCE_S, WATCH_PERIOD_S, ArmFollower, TeatTrack
+
+TIPS = np.array([[1595.0, 102.0, 674.0], [1725.0, 142.0, 677.0], [1595.0, 12.0, 674.0], [1725.0, -28.0, 677.0]])
+VELOCITY = np.array([6.0, -4.0, 1.0])  # mm/s, the udder as one body
+LATENCY = 0.08
+
+
+def _moving_watch(clock, click_error_mm):
+    """World truth moving at VELOCITY from t = 0, seen LATENCY late (no noise: exact answers)."""
+
+    def watch():
+        return TIPS + VELOCITY * (clock.now_s() - LATENCY)
+
+    watch.latency_s = LATENCY
+    return watch, TIPS + click_error_mm  # the clicks at t = 0 carry their own error
+
+
+def _run_track(clock, track, until_s):
+    while clock.now_s() < until_s:
+        track.read_once()
+        clock.advance_s(WATCH_PERIOD_S)
+
+
+def test_the_track_counts_the_motion_from_the_click_and_never_the_clicks_own_error():
+    clock = ManualClock(0.0)
+    error = np.array([[3.0, -2.0, 4.0]] * 2 + [[-1.0, 2.5, -3.0]] * 2)  # several mm, as a 1 px click in depth
+    watch, clicked = _moving_watch(clock, error)
+    track = TeatTrack(watch, clock)
+    track.set_reference(0.0, lambda t: clicked)
+    _run_track(clock, track, REFERENCE_S + 0.3)
+    assert track.ready
+    np.testing.assert_allclose(track.bias_mm, -error, atol=1e-6)     # watch − clicks at the click instant
+    _run_track(clock, track, 3.0)
+    moved = track.movement_mm()  # what the teat-movement abort compares with its threshold
+    t_seen = clock.now_s() - 2 * WATCH_PERIOD_S - LATENCY            # the mean time of the last three reads
+    np.testing.assert_allclose(moved, np.tile(VELOCITY * t_seen, (4, 1)), atol=1e-6)
+
+
+def test_the_prediction_looks_past_the_watch_latency_to_when_a_command_takes_effect():
+    clock = ManualClock(0.0)
+    watch, clicked = _moving_watch(clock, np.zeros((4, 3)))
+    track = TeatTrack(watch, clock)
+    track.set_reference(0.0, lambda t: clicked)
+    _run_track(clock, track, 2.0)
+    now = clock.now_s()
+    for ahead in (0.0, 0.15, 0.4):  # the newest sample is LATENCY old; the aim is `ahead` in the future
+        np.testing.assert_allclose(track.predict_mm(now + ahead), VELOCITY * (now + ahead), atol=1e-6)
+    np.testing.assert_allclose(track.velocity_mm_s(), VELOCITY, atol=1e-6)
+    # a track that only held the last position would be VELOCITY · (LATENCY + ahead) behind
+    assert np.linalg.norm(track.movement_mm()[0] - VELOCITY * (now + 0.4)) > 2.0
+
+
+def test_a_failing_watch_is_reported_and_a_refused_selection_clears_the_reference():
+    clock = ManualClock(0.0)
+
+    def broken():
+        raise RuntimeError("camera gone")
+
+    track = TeatTrack(broken, clock)
+    track.start()
+    track._thread.join(1.0)  # noqa: SLF001 - the reader ends on the first failure
+    assert isinstance(track.failed, RuntimeError)
+    watch, clicked = _moving_watch(clock, np.zeros((4, 3)))
+    track = TeatTrack(watch, clock)
+    track.set_reference(0.0, lambda t: clicked)
+    _run_track(clock, track, 1.0)
+    assert track.ready
+    track.clear_reference()
+    assert not track.ready and track.movement_mm() is None
+
+
+def test_the_follower_aims_each_cup_at_its_teat_predicted_at_the_given_instant(rig):
+    lab, executor, _ = rig
+    clock = ManualClock(0.0)
+    watch, clicked = _moving_watch(clock, np.zeros((4, 3)))
+    track = TeatTrack(watch, clock)
+    track.set_reference(0.0, lambda t: clicked)
+    _run_track(clock, track, 1.0)
+    plan = plan_application(clicked, lab.effector, executor.limits, workspace=lab.robot.workspace)
+    assert plan.ok, plan.reasons
+    placement = plan.info["arm_placement"]
+    T = np.asarray(plan.step("rise").action.T_robot_flange)
+    follower = ArmFollower(executor, track, clicked, T, placement.x_L_mm, placement.theta_rad,
+                           executor.guard_for(plan), lambda device: True, threading.Event())
+    phi = float(np.arctan2(T[1, 0], T[0, 0]))
+    t_aim = clock.now_s() + 0.3
+    x_L, th = follower._joints_at(t_aim)  # noqa: SLF001
+    for n, arm in enumerate(lab.effector.arms):
+        sol = arm_inverse(arm, phi, clicked[n, :2] + VELOCITY[:2] * t_aim - T[:2, 3])
+        assert x_L[n] == pytest.approx(sol.x_L_mm, abs=1e-6) and th[n] == pytest.approx(sol.theta_rad, abs=1e-9)
+    # at the plan's own instant (no displacement) it is the plan's targets
+    x0, th0 = follower._joints_at(0.0)  # noqa: SLF001
+    np.testing.assert_allclose(x0, placement.x_L_mm, atol=1e-6)
+    np.testing.assert_allclose(th0, placement.theta_rad, atol=1e-9)
+    # never further from the plan than the abort threshold: a far prediction is clamped to it
+    x_far, th_far = follower._joints_at(100.0)  # noqa: SLF001  (≈ 720 mm of drift predicted)
+    limit = executor.limits.teat_movement_abort_mm
+    direction = VELOCITY[:2] / np.linalg.norm(VELOCITY[:2])
+    sol = arm_inverse(lab.effector.arms[1], phi, clicked[1, :2] + limit * direction - T[:2, 3])
+    assert x_far[1] == pytest.approx(sol.x_L_mm, abs=1e-6) and th_far[1] == pytest.approx(sol.theta_rad, abs=1e-9)
+    # each arm alone: the others keep the plan's targets
+    x1, th1 = follower._joints_at(t_aim, (2,))  # noqa: SLF001
+    assert th1[2] == pytest.approx(th[2]) and th1[0] == pytest.approx(placement.theta_rad[0])
