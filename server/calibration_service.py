@@ -56,6 +56,7 @@ from drivers.config_files import config_dir
 from server.calibration.store import CalibrationStore, NameExists, StoredCapture
 from server.camera_hub import SIDES
 from server.events import jsonable
+from server.per_console import one_per_console
 from server.services import BadInput
 
 __all__ = ["CalibrationService", "NotFound", "Busy", "STALE_MESSAGE", "calibration_service"]
@@ -114,17 +115,7 @@ class Task:
 
 def calibration_service(services: Any) -> CalibrationService:
     """The console's one CalibrationService (made on first use; kept on the Services object)."""
-    found = getattr(services, "calibration", None)
-    if found is None:
-        with _CREATE_LOCK:
-            found = getattr(services, "calibration", None)
-            if found is None:
-                found = CalibrationService(services)
-                services.calibration = found
-    return found
-
-
-_CREATE_LOCK = threading.Lock()
+    return one_per_console(services, "calibration", CalibrationService)
 
 
 class CalibrationService:

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from server.events import jsonable
+from server.per_console import one_per_console
 
 __all__ = ["ExperimentRuns", "experiment_runs", "REPORT_TYPES"]
 
@@ -56,17 +57,8 @@ class ExperimentRun:
 
 
 def experiment_runs(services: Any) -> ExperimentRuns:
-    found = getattr(services, "experiment_runs", None)
-    if found is None:
-        with _CREATE_LOCK:
-            found = getattr(services, "experiment_runs", None)
-            if found is None:
-                found = ExperimentRuns(services)
-                services.experiment_runs = found
-    return found
-
-
-_CREATE_LOCK = threading.Lock()
+    """The console's one ExperimentRuns (made on first use; kept on the Services object)."""
+    return one_per_console(services, "experiment_runs", ExperimentRuns)
 
 
 class ExperimentRuns:
