@@ -829,7 +829,11 @@ class JobExecutor:
                     self._emit("placement_error", run, cups=errors)
             elif isinstance(a, RobotTrack):
                 shift = np.zeros(3)
-                with self._following(run, guard, step.name == "rise"):
+                # No arm following on a tracked rise: `_follow_arms` solves the arms' IK for the robot's
+                # pose as read while the robot chases the stall segment by segment, and put the cups
+                # 6-34 mm off the teats (bench_rotary, 50-100 mm/s); without it 2-4 mm. The arms keep the
+                # plan's targets, predicted for the rise.
+                with self._following(run, guard, False):
                     if step.name == "rise":
                         self.cups.set_fine(True)
                         shift = self._last_look(run, guard)
