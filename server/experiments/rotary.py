@@ -63,7 +63,7 @@ def run(ctx: ExperimentContext) -> Report:
     stalls = int(ctx.param("stalls", 40))
     pitch = float(ctx.param("stall_pitch_mm", 900.0))
     speed = float(ctx.param("speed_mm_s", 100.0))
-    cows = int(ctx.param("cows", 2 if ctx.quick else 8))
+    cows = int(ctx.param("cows", 2 if ctx.quick else 6))
     teats_known_s = float(ctx.param("teats_known_s", 5.0))
     sigma_px = float(ctx.param("click_sigma_px", 1.0))
     lead = float(ctx.param("lead_s", LEAD_S))
