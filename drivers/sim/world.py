@@ -37,6 +37,7 @@ from drivers.sim.cup_physics import CupPhysics, CupReport
 from drivers.sim.effector_state import EffectorStateSource, JointState
 from drivers.sim.herd import Cow, Herd
 from drivers.sim.microscribe import Microscribe
+from drivers.sim.render.marker import MarkerMount
 from drivers.sim.render.primitives import GlintPatch
 from drivers.sim.render.renderer import Lighting, Scene
 from drivers.sim.scene import (
@@ -109,7 +110,8 @@ class World:
                  effector: EffectorStateSource | None = None, constants: EffectorConstants | None = None,
                  cups: CupPhysics | None = None, robot_io: Any = None, microscribe: Microscribe | None = None,
                  herd: Herd | None = None, layout: LabLayout | None = None, checkerboard: Checkerboard | None = None,
-                 render: RenderSettings | None = None, seed: int = 0, max_step_mm: float = 2.0) -> None:
+                 render: RenderSettings | None = None, seed: int = 0, max_step_mm: float = 2.0,
+                 marker: MarkerMount | None = None) -> None:
         if effector is not None and constants is None:
             raise ValueError("constants: an effector source needs the effector's kinematic constants")
         self.true_rig = true_rig
@@ -125,6 +127,9 @@ class World:
         self.layout = layout or LabLayout()
         self.checkerboard = checkerboard or Checkerboard()
         self.render_settings = render or RenderSettings()
+        # The calibration marker on the effector (drivers/sim/render/marker.py): drawn in every
+        # rendered frame when enabled and the world has an effector to carry it.
+        self.marker = marker if marker is not None else MarkerMount()
         self.seed = int(seed)
         self.max_step_mm = float(max_step_mm)
         self.cow: Cow | None = None
@@ -186,6 +191,17 @@ class World:
         return self.microscribe.measure_robot(self.true_tips_robot(t_s), in_hole=True)
 
     # --- calibration target -------------------------------------------------------------------
+
+    @property
+    def draws_marker(self) -> bool:
+        """Whether the rendered frames show the calibration marker (enabled, and an effector carries it)."""
+        return self.marker.enabled and self.effector is not None and self.constants is not None
+
+    def true_marker_robot(self, t_s: float | None = None) -> NDArray[np.float64]:
+        """(3,) the marker dot's centre on the TRUE flange at t_s, robot frame (ground truth, tests only)."""
+        if self.effector is None:
+            raise ValueError("this world has no effector to carry the calibration marker; give an effector source")
+        return self.marker.position_robot(self.effector.joint_state(self._t(t_s)).T_robot_flange)
 
     def place_checkerboard(self, T_robot_board: ArrayLike | None) -> None:
         """Hold the checkerboard at a pose (board frame: x, y along the squares, z its normal), or remove it."""
@@ -372,6 +388,8 @@ class World:
                                            cup_rim_height_mm=self.constants.cup_rim_height_mm,
                                            cup_length_mm=self.cups.cup_length_mm if self.cups else 150.0,
                                            chassis_half_width_mm=self.constants.chassis_half_width_mm)
+            if self.marker.enabled:
+                dynamic.append(self.marker.primitive(state.joints.T_robot_flange))
         if state.T_robot_board is not None:
             b = self.checkerboard
             dynamic.append(checkerboard_primitive(state.T_robot_board, square_mm=b.square_mm, squares=b.squares,

@@ -25,13 +25,14 @@ from drivers.sim.effector_state import EffectorStateSource
 from drivers.sim.herd import Carousel, Herd
 from drivers.sim.microscribe import Microscribe
 from drivers.sim.render.effects import Effects
+from drivers.sim.render.marker import MarkerMount
 from drivers.sim.render.renderer import Lighting
 from drivers.sim.teat_rig import TeatGeometry, TeatRig, vertical_axes
 from drivers.sim.world import CameraMount, Checkerboard, RenderSettings, World
 
 _SECTIONS = {
     "": ("mode", "seed", "max_step_mm", "effector_file", "cameras", "rig", "cow", "cup_stand", "cups", "microscribe",
-         "checkerboard", "render"),
+         "checkerboard", "render", "marker"),
     "cameras": ("true_calibration", "mount", "floor", "effector"),
     "cameras.floor": ("position_mm",),
     "cameras.effector": ("position_mm", "pitch_up_deg"),
@@ -164,10 +165,14 @@ def build_world(table: Mapping[str, Any], *, clock: SimClock, effector: Effector
     lighting = Lighting(tuple(float(v) for v in r.get("light_mm", (1250.0, 400.0, 150.0))),
                         float(r.get("ambient", 0.25)), float(r.get("diffuse", 0.75)))
     render = RenderSettings(float(r.get("glint_probability", 0.15)), lighting)
+    try:
+        marker = MarkerMount.from_table(table.get("marker"), f"{where}.marker")
+    except ValueError as error:
+        raise ConfigError(str(error)) from None
 
     world = World(true_rig=true_rig, clock=clock, rig=rig, mount=mount, effector=effector, constants=constants,
                   cups=cups, robot_io=robot_io, microscribe=microscribe, herd=herd, checkerboard=checkerboard,
-                  render=render, seed=seed, max_step_mm=float(table.get("max_step_mm", 2.0)))
+                  render=render, seed=seed, max_step_mm=float(table.get("max_step_mm", 2.0)), marker=marker)
     mode = table.get("mode", "rig")
     if mode == "cow":
         world.new_cow(int(cow_table.get("cow", 0)))
