@@ -23,19 +23,23 @@ Safety, checked every tick while a plan runs:
   recovered after a fault: the stop goes to every device at once (`StopAll`), the gate closes
   (nothing is sent until `reset()`), the job ends `aborted` without moving again.
 - Abort — the cow-movement input (while the effector is at or under the cow: approaching to
-  releasing), the tracked teats (`teat_watch() -> (4, 3) | None`) more than
-  `limits.teat_movement_abort_mm` from where the plan put the cups (approach to application),
+  releasing), the tracked teats (`teat_watch() -> (4, 3) | None`, read by a `TeatTrack`) more than
+  `limits.teat_movement_abort_mm` from where the plan put the cups (approach to application) —
+  the displacement since the click instant, averaged over three reads, so neither the click's own
+  error nor one frame's noise counts as movement (server/executor/following.py) —
   or `abort(job_id)`: stop everything, then retract (down first, then fold, then out through the
   entry point to neutral); the job ends `aborted`.
 - Device fault or timeout: stop everything, try to bring the devices back (robot reset, linear
   soft reset/unlock, servo fault reset/enable); if they come back, retract as for an abort; the
   job ends `fault` and the executor latches (source "fault: ...") until `reset()` — an operator
   must look at a fault before the next cow. If they do not come back, nothing moves.
-- Last look: just before the rise the executor reads the tracked teats once more and shifts
-  the robot horizontally by the udder's mean displacement (sway), see `_last_look`.
-- Arm following: from the last look to the top of the rise, every 50 ms, the arms are re-aimed at
-  the swaying tips (teat watch, constant-velocity prediction past its latency, IK for the current
-  flange pose, actuator correction with backlash compensation, guard), see `_follow_arms`.
+- Arm following (static stall): from the end of the approach to the top of the rise each drive
+  re-aims its cup at its teat predicted for when the command takes effect — one thread per drive,
+  `ArmFollower` in server/executor/following.py (the robot does not shift: no last look).
+- Rotary plans keep the older path: a last look before the rise shifts the robot by the udder's
+  mean displacement (`_last_look`), and one loop re-aims the arms during the rise (`_follow_arms`).
+- Park: after an application whose cups all left their pads the robot goes to the park pose
+  below the stand (`limits.park_at_stand`, `_park`); the next retrieval starts there.
 - RobotTrack (rotary): segments in order, each after its offset and the previous EVT DONE, late
   ones re-solve their speed, abort when the stall cannot be caught, see `_robot_track`. A plan
   with an action the executor does not know is refused (check_plan), never skipped.
