@@ -7,6 +7,11 @@ distance) — so a teat that really moves (world.set_teats, a cow's step or kick
 executor's threshold, and sway of a few mm does not. It stands in for camera tracking: world truth
 seen `latency_s` late, with the noise of one estimate (snap-to-tip on rendered frames would cost
 more CPU per read than the 2 shared cores allow at 20 reads/s during a 200-cow benchmark).
+
+Because it is world truth, the executor uses it only RELATIVELY (server/executor/following.py
+`TeatTrack`): the motion of the tips since the click instant, added to the clicked tips. A real
+tracker's estimates go through the same camera-to-robot calibration as the clicks, so it could not
+correct the click's absolute error either; this watch must not do it in simulation.
 """
 
 from __future__ import annotations
