@@ -514,80 +514,51 @@ class CalibrationService:
         if busy:
             raise Busy(f"a cup job is running: cannot {what} now")
 
-    def start_refit(self, points: int, seed: int, actor: str, visits: int = 2) -> Task:
-        """The point-cloud camera→robot procedure (issue 7 (b)) with the lab's robot: the marker is
-        measured by snapping to it in both cameras' images near the pixels the current calibration
-        predicts (server.calibration.camera_to_robot_procedure.SnapMarkerObserver); in simulation
-        the images are rendered from the world with the marker on the twin's true flange. Saves
-        into the active calibration (a user copy when the active one is shipped) and clears the
-        stale mark. In simulation the result carries `sim_check`: the tips over the working volume
-        against the ground truth as the robot realises it (the acceptance figure) and against the
-        simulated world's frame (+ the robot's Table 5.4 mean error), computed after the fit."""
-        world = getattr(self.services.lab, "world", None)
-        sim = world is not None and self.services.is_sim
-        if not sim:
-            return self._start_refit_live(points, seed, actor, visits)
-        if points < 6:
-            raise BadInput("points", "a point cloud needs at least 6 robot positions")
-        self._busy_with_job("move the robot for the re-fit")
-        if self.services.estop_state().get("latched"):
-            raise Busy("E-stop is latched: POST /api/v1/reset first")
+    def marker_flange_mm(self) -> np.ndarray:
+        """The marked point on the effector, flange frame, mm: `[calibration] marker_flange_mm` of the
+        lab config (measured on the real effector); in simulation without it, what the simulated
+        effector carries (`[world.marker] flange_mm`, config/world.toml)."""
         lab = self.services.lab
-        twin = lab.twins.get("robot")
-        if twin is None:
-            raise Busy("the simulated robot twin is not available")
-
-        def work(task: Task, progress) -> dict:
-            from server.calibration.camera_to_robot_procedure import (  # noqa: PLC0415
-                cloud_targets_camera,
-                poses_for_marker_targets,
-                run_point_cloud,
-                save_T_robot_camera,
-            )
-            from server.calibration.sim_session import (  # noqa: PLC0415
-                DEFAULT_MARKER_FLANGE_MM,
-                snap_marker_observer,
-                sim_ground_truth_check,
-            )
-
-            rig = lab.rig
-            # The prediction (where to look, where to go) comes from the current — possibly stale —
-            # transform; with none, from the configured mount.
-            guess = rig.T_robot_camera if rig.T_robot_camera is not None else world.mount.T
-            poses = poses_for_marker_targets(transform_points(guess, cloud_targets_camera(rig, points, seed)),
-                                             DEFAULT_MARKER_FLANGE_MM)
-            observer = snap_marker_observer(world, twin, rig, guess, seed=seed)
-            home = lab.robot.pose()
+        configured = (lab.config.get("calibration") or {}).get("marker_flange_mm")
+        if configured is not None:
             try:
-                cloud = run_point_cloud(lab.robot, observer, rig, poses=poses, marker_flange_mm=DEFAULT_MARKER_FLANGE_MM,
-                                        speed="fast", visits=visits,
-                                        on_progress=lambda d, t, m: progress(0.9 * d / t, m))
-            finally:
-                lab.robot.move_linear(home, speed="fast", wait=True)
-            progress(0.95, "saving into the active calibration")
-            path = self._active_user_path()
-            lab.rig = save_T_robot_camera(rig, cloud.rigid.T_robot_camera, path,
-                                          comment=f"T_robot_camera re-fitted by {actor} (point cloud, "
-                                                  f"{len(cloud.points_camera)} points × {visits} visits, marker "
-                                                  "snapped in both images)")
-            self._set_stale(False, f"re-fit by {actor}", actor=actor)
-            self.services.recorder.record("calibration", {"event": "refit", "name": self.active_name,
-                                                          "rms_mm": cloud.as_dict()["rigid"]["rms_mm"]}, actor=actor)
-            body = cloud.as_dict()
-            body["saved_as"] = self.active_name
-            body["marker"] = {"accepted": observer.accepted, "rejected": len(observer.rejected)}
-            body["sim_check"] = sim_ground_truth_check(world, twin, lab.rig, cloud.rigid.T_robot_camera)
-            return body
+                marker = np.asarray(configured, dtype=np.float64)
+            except (TypeError, ValueError):
+                marker = np.full(1, np.nan)
+            if marker.shape != (3,) or not np.all(np.isfinite(marker)):
+                raise BadInput("marker_flange_mm", f"[calibration] marker_flange_mm = {configured!r}: expected three "
+                                                   "finite numbers [x, y, z] (flange frame, mm)")
+            return marker
+        world = getattr(lab, "world", None)
+        if world is not None and self.services.is_sim and world.draws_marker:
+            return world.marker.flange
+        raise BadInput("marker_flange_mm", "set [calibration] marker_flange_mm = [x, y, z] (the marked point on the "
+                                           "effector in the flange frame, mm) in the lab config first"
+                       + ("; in simulation, or enable [world.marker] in config/world.toml" if world is not None else ""))
 
-        return self._start("camera_robot", work)
+    def start_refit(self, points: int, seed: int, actor: str, visits: int = 2, click: Any = None) -> Task:
+        """The point-cloud camera→robot procedure (issue 7 (b)) with the lab's robot, the same in
+        simulation as on hardware: at each pose, after the robot reports stopped, a pair is taken
+        from the lab's cameras (the camera hub: `LiveImages`) and the marker snapped in both images
+        near the pixels the current calibration predicts (server.calibration.camera_to_robot_procedure.
+        SnapMarkerObserver); poses where that fails (the teat rig hides the marker, the snaps
+        disagree) are dropped and named. In simulation the world draws the marker on the twin's
+        true flange in every frame.
 
-    def _start_refit_live(self, points: int, seed: int, actor: str, visits: int) -> Task:
-        """On hardware: the same procedure, the marker snapped in the camera hub's live frames (each
-        pair grabbed after the robot stopped). Needs `[calibration] marker_flange_mm` (the marked
-        point on the effector, flange frame) and a current camera→robot transform to predict the
-        marker's pixels (the operator-click start is not in the API yet)."""
+        click: {"left": [u, v], "right": [u, v]} — the operator's click on the marker in both images
+        at the robot's current pose; needed when no camera→robot transform is current (hardware
+        bring-up): the procedure then follows the marker from the click through small moves to a
+        rough transform first (bootstrap_from_click). Given while a transform is current, the
+        click is used all the same.
+
+        Saves into the active calibration (a user copy when the active one is shipped) and clears
+        the stale mark. In simulation the result carries `sim_check`: the tips over the working
+        volume against the ground truth as the robot realises it (the acceptance figure) and
+        against the simulated world's frame (+ the robot's Table 5.4 mean error), after the fit."""
         from server.calibration.camera_to_robot_procedure import (  # noqa: PLC0415
             SnapMarkerObserver,
+            bootstrap_from_click,
+            check_click,
             cloud_targets_camera,
             poses_for_marker_targets,
             run_point_cloud,
@@ -595,39 +566,71 @@ class CalibrationService:
         )
 
         lab = self.services.lab
-        marker = (lab.config.get("calibration") or {}).get("marker_flange_mm")
-        if marker is None or np.shape(marker) != (3,):
-            raise BadInput("marker_flange_mm", "set [calibration] marker_flange_mm = [x, y, z] (the marked point on "
-                                               "the effector in the flange frame, mm) in the lab config first")
-        rig = lab.rig
-        if rig.T_robot_camera is None:
-            raise BadInput("T_robot_camera", "the re-fit predicts the marker from the current camera→robot "
-                                             "transform and this calibration has none: import one that has it")
+        world = getattr(lab, "world", None)
+        sim = world is not None and self.services.is_sim
         if points < 6:
             raise BadInput("points", "a point cloud needs at least 6 robot positions")
+        marker = self.marker_flange_mm()
+        rig = lab.rig
+        if click is not None:
+            try:
+                check_click(click, self.image_size(), "click")
+            except ValueError as error:
+                field_name, _, message = str(error).partition(": ")
+                raise BadInput(field_name, message) from None
+        elif rig.T_robot_camera is None:
+            raise BadInput("click", "no camera→robot transform is current to predict the marker from: put the "
+                                    "marker in both cameras' view and click its dot in each image (click.left, "
+                                    "click.right), or import a calibration that has T_robot_camera")
         self._busy_with_job("move the robot for the re-fit")
         if self.services.estop_state().get("latched"):
             raise Busy("E-stop is latched: POST /api/v1/reset first")
-        marker = np.asarray(marker, dtype=np.float64)
+        twin = lab.twins.get("robot") if sim else None
+        if sim and twin is None:
+            raise Busy("the simulated robot twin is not available")
+        speed = "fast" if sim else "slow"
+        dot_mm = world.marker.dot_diameter_mm if sim else 3.0
 
         def work(task: Task, progress) -> dict:
-            observer = SnapMarkerObserver(LiveImages(self.services.hub), rig, T_robot_camera_guess=rig.T_robot_camera)
-            poses = poses_for_marker_targets(transform_points(rig.T_robot_camera, cloud_targets_camera(rig, points, seed)),
-                                             marker)
+            images = LiveImages(self.services.hub)
+            guess = rig.T_robot_camera
+            bootstrap = None
             home = lab.robot.pose()
             try:
-                cloud = run_point_cloud(lab.robot, observer, rig, poses=poses, marker_flange_mm=marker, speed="slow",
-                                        visits=visits, on_progress=lambda d, t, m: progress(0.9 * d / t, m))
+                start = 0.0
+                if click is not None:
+                    bootstrap = bootstrap_from_click(lab.robot, images, rig, marker_flange_mm=marker, click=click,
+                                                     speed=speed, observer_options={"dot_diameter_mm": dot_mm},
+                                                     on_progress=lambda d, t, m: progress(0.15 * d / t, m))
+                    guess, start = bootstrap.T_robot_camera, 0.15
+                observer = SnapMarkerObserver(images, rig, T_robot_camera_guess=guess, dot_diameter_mm=dot_mm)
+                poses = poses_for_marker_targets(transform_points(guess, cloud_targets_camera(rig, points, seed)),
+                                                 marker)
+                cloud = run_point_cloud(lab.robot, observer, rig, poses=poses, marker_flange_mm=marker, speed=speed,
+                                        visits=visits,
+                                        on_progress=lambda d, t, m: progress(start + (0.9 - start) * d / t, m))
             finally:
-                lab.robot.move_linear(home, speed="slow", wait=True)
+                lab.robot.move_linear(home, speed=speed, wait=True)
+            progress(0.95, "saving into the active calibration")
             lab.rig = save_T_robot_camera(rig, cloud.rigid.T_robot_camera, self._active_user_path(),
                                           comment=f"T_robot_camera re-fitted by {actor} (point cloud, "
-                                                  f"{len(cloud.points_camera)} points × {visits} visits, live frames)")
+                                                  f"{len(cloud.points_camera)} points × {visits} visits, marker "
+                                                  "snapped in both images of the lab's cameras"
+                                                  + (", started from a click)" if click is not None else ")"))
             self._set_stale(False, f"re-fit by {actor}", actor=actor)
             self.services.recorder.record("calibration", {"event": "refit", "name": self.active_name,
                                                           "rms_mm": cloud.as_dict()["rigid"]["rms_mm"]}, actor=actor)
-            return {**cloud.as_dict(), "saved_as": self.active_name,
-                    "marker": {"accepted": observer.accepted, "rejected": len(observer.rejected)}}
+            body = {**cloud.as_dict(), "saved_as": self.active_name,
+                    "marker": {"accepted": observer.accepted, "rejected": len(observer.rejected),
+                               "flange_mm": marker.tolist(), "pairs": images.pairs,
+                               "images": "the lab's cameras (camera hub), each pair grabbed after the robot stopped"}}
+            if bootstrap is not None:
+                body["click_start"] = bootstrap.as_dict()
+            if sim:
+                from server.calibration.sim_session import sim_ground_truth_check  # noqa: PLC0415
+
+                body["sim_check"] = sim_ground_truth_check(world, twin, lab.rig, cloud.rigid.T_robot_camera)
+            return body
 
         return self._start("camera_robot", work)
 
@@ -637,22 +640,30 @@ class CalibrationService:
 
 
 class LiveImages:
-    """The camera hub's next frame pair grabbed AFTER the call (the robot has stopped by then), as
-    (left, right) images for SnapMarkerObserver. MarkerNotFound-free errors: frozen feeds, no frame."""
+    """The camera hub's frames as (left, right) images for SnapMarkerObserver: a pair whose grab
+    STARTED after the call (the robot has stopped by then). The hub stamps a pair when its read
+    finishes, so the first pair finished after the call may have been exposed before it (while the
+    robot still moved): the pair after that one is taken. Errors: frozen feeds, no new frame."""
 
     def __init__(self, hub: Any, *, timeout_s: float = 5.0) -> None:
         self.hub = hub
         self.timeout_s = float(timeout_s)
+        self.pairs = 0
 
     def __call__(self) -> tuple[np.ndarray, np.ndarray]:
         asked = time.monotonic()
         deadline = asked + self.timeout_s
+        boundary: float | None = None   # when the first pair finished after the call
         while True:
             if self.hub.frozen is not None:
                 raise RuntimeError("the camera feeds are frozen: unfreeze them for the re-fit")
             pair = self.hub.latest()
             if pair is not None and pair.grabbed_monotonic_s > asked:
-                return pair.frame("left").image, pair.frame("right").image
+                if boundary is None:
+                    boundary = pair.grabbed_monotonic_s
+                elif pair.grabbed_monotonic_s > boundary:
+                    self.pairs += 1
+                    return pair.frame("left").image, pair.frame("right").image
             if time.monotonic() > deadline:
                 raise RuntimeError(f"no new camera frame within {self.timeout_s:g} s")
             time.sleep(0.01)

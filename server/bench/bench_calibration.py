@@ -63,7 +63,7 @@ from server.calibration.sim_session import (
     DEFAULT_MARKER_FLANGE_MM,
     SimMarkerProbe,
     marker_observer,
-    sim_robot,
+    sim_calibration_lab,
     snap_marker_observer,
     tips_in_robot_frame,
     true_tips_over_volume,
@@ -92,8 +92,9 @@ def cloud_targets(rig, T_robot_camera_guess, count: int, seed: int) -> np.ndarra
     return transform_points(T_robot_camera_guess, cloud_targets_camera(rig, count, seed))
 
 
-def _register_microscribe(world, twin, driver, rig, seed):
+def _register_microscribe(lab, rig, seed):
     """§2.1.5: the marker probed at six of the cloud's targets farthest apart (greedy), translation fitted."""
+    world, twin, driver = lab.world, lab.twin, lab.robot
     targets = cloud_targets(rig, guess_T(world), CLOUD_POINTS, seed + 500)
     chosen = [int(np.argmax(np.linalg.norm(targets - targets.mean(axis=0), axis=1)))]
     while len(chosen) < 6:
@@ -125,22 +126,33 @@ def _tip_figures(label, what, estimate, tips, reachable, target=True) -> list[Fi
     return out
 
 
-def _world(seed: int):
+def _table(seed: int) -> dict:
     table = load_world_table()
-    table = {**table, "seed": seed, "render": {**table.get("render", {}), "glint_probability": 0.0}}
-    return build_world(table, clock=ManualClock())
+    return {**table, "seed": seed, "render": {**table.get("render", {}), "glint_probability": 0.0}}
 
 
-def _fit_and_check(world, twin, driver, rig, tips, left, right, seed, T_robot_microscribe=None, *,
+def _world(seed: int):
+    """The ground-truth world for the truth side of the figures (tips, camera poses, probe)."""
+    return build_world(_table(seed), clock=ManualClock())
+
+
+def _lab(seed: int, twin_seed: int, **robot):
+    """The lab the procedure measures in: the robot twin carrying the world's effector and marker,
+    the world's stereo cameras (frames read after each stop), the teat rig in place."""
+    return sim_calibration_lab(_table(seed), seed=twin_seed, **robot)
+
+
+def _fit_and_check(lab, rig, tips, left, right, seed, T_robot_microscribe=None, *, probe_world=None,
                    points=CLOUD_POINTS, visits=CLOUD_VISITS, oracle=False):
-    """The point-cloud re-fit, the marker snapped in rendered images (oracle=True: the true
-    projections instead — a cross-check only); T_robot_microscribe given: against the probe."""
+    """The point-cloud re-fit, the marker snapped in a pair from the lab's cameras after each stop
+    (oracle=True: the true projections instead — a cross-check only); T_robot_microscribe given:
+    against the probe (of `probe_world`, default the lab's)."""
+    world, twin, driver = lab.world, lab.twin, lab.robot
     guess = guess_T(world)
-    observer = (marker_observer(world, twin, seed=seed) if oracle
-                else snap_marker_observer(world, twin, rig, guess, seed=seed))
+    observer = (marker_observer(world, twin, seed=seed) if oracle else snap_marker_observer(lab, rig, guess))
     targets = cloud_targets(rig, guess, points, seed)
     poses = poses_for_marker_targets(targets, DEFAULT_MARKER_FLANGE_MM)
-    probe = dict(reference="microscribe", probe=SimMarkerProbe(world, twin),
+    probe = dict(reference="microscribe", probe=SimMarkerProbe(probe_world or world, twin),
                  T_robot_microscribe=T_robot_microscribe) if T_robot_microscribe is not None else {}
     cloud = run_point_cloud(driver, observer, rig, poses=poses, marker_flange_mm=DEFAULT_MARKER_FLANGE_MM,
                             visits=visits, speed="fast", **probe)
@@ -148,9 +160,10 @@ def _fit_and_check(world, twin, driver, rig, tips, left, right, seed, T_robot_mi
     return cloud, estimate
 
 
-def _placement(twin, driver, estimate, tips, count: int):
+def _placement(lab, estimate, tips, count: int):
     """Command the marker onto each of the first `count` estimated tips (estimates are controller
     coordinates) and measure, in the simulated world, how far the TRUE marker lands from the TRUE tip."""
+    twin, driver = lab.twin, lab.robot
     poses = poses_for_marker_targets(estimate[:count], DEFAULT_MARKER_FLANGE_MM)
     landed = []
     for pose in poses:
@@ -191,17 +204,18 @@ def run(ctx: BenchContext) -> list[Figure]:
 
     tips, left, right = true_tips_over_volume(world)
     reachable = tips - np.asarray(TABLE_5_4_MEAN_MM)  # the commands that put the tool on the true tips
-    with sim_robot(seed=ctx.seed) as (twin, driver):
-        cloud, estimate = _fit_and_check(world, twin, driver, rig, tips, left, right, ctx.seed)
+    with _lab(ctx.seed, ctx.seed) as lab:
+        cloud, estimate = _fit_and_check(lab, rig, tips, left, right, ctx.seed)
         what = (f"reference robot, {len(cloud.points_camera)} positions × {CLOUD_VISITS} visits, marker snapped "
-                "in the rendered images")
+                "in pairs from the lab's cameras (the world draws it; teat rig in place)")
         figures += _tip_figures("", what, estimate, tips, reachable)
         figures.append(Figure("calibration", "marker_poses_rejected", len(cloud.rejected), "poses", CLOUD_POINTS,
-                              "cloud positions dropped because the marker snap or the epipolar check failed",
+                              "cloud positions dropped because the marker snap or the epipolar check failed "
+                              "(e.g. the teat rig hides the marker in the lab's frames)",
                               extra={"rejected": [list(r) for r in cloud.rejected]}))
         # Placement: what the cups would see. Predicted by the robot-realised figure plus the per-move scatter.
         count = min(len(tips), 12 if ctx.quick else 60)
-        placed = _placement(twin, driver, estimate, tips, count)
+        placed = _placement(lab, estimate, tips, count)
         predicted_vec = estimate[:count] - reachable[:count]
         rng = np.random.default_rng(ctx.seed + 3)
         scatter = rng.normal(0.0, 1.0, (2000, 1, 3)) * np.asarray(TABLE_5_4_SIGMA_MM)
@@ -214,8 +228,8 @@ def run(ctx: BenchContext) -> list[Figure]:
                               extra={"predicted_from_robot_truth_median_mm": predicted_median,
                                      "world_frame_median_mm": world_median,
                                      "p95_mm": float(np.percentile(placed, 95))}))
-    with sim_robot(seed=ctx.seed + 4, bias_only=True) as (twin_b, driver_b):
-        placed_b = _placement(twin_b, driver_b, estimate, tips, count)
+    with _lab(ctx.seed, ctx.seed + 4, bias_only=True) as lab_b:
+        placed_b = _placement(lab_b, estimate, tips, count)
         predicted_b = np.linalg.norm(estimate[:count] - reachable[:count], axis=1)
         figures.append(Figure("calibration", "placement_vs_robot_truth_prediction_max_mm",
                               float(np.max(np.abs(placed_b - predicted_b))), "mm", count,
@@ -224,7 +238,8 @@ def run(ctx: BenchContext) -> list[Figure]:
                               "placement error)", "< 0.01", bool(np.max(np.abs(placed_b - predicted_b)) < 0.01),
                               extra={"placement_median_mm": float(np.median(placed_b)),
                                      "world_frame_median_mm": world_median}))
-    with sim_robot(seed=ctx.seed) as (twin, driver):
+    with _lab(ctx.seed, ctx.seed) as lab:
+        twin, driver = lab.twin, lab.robot
         ortho = float(np.max(cloud.rigid.orthogonality_errors))
         figures.append(Figure("calibration", "point_cloud_orthogonality", ortho, "", 3,
                               "largest eq. 6.7–6.12 orthogonality error of the rigid point-cloud fit", "< 1e-9",
@@ -239,11 +254,10 @@ def run(ctx: BenchContext) -> list[Figure]:
                                      "tips_error_median_mm": float(np.median(np.linalg.norm(axis_tips - tips, axis=1))),
                                      "tips_error_max_mm": float(np.max(np.linalg.norm(axis_tips - tips, axis=1)))}))
         # Reference "microscribe": the probe on the marker at every pose of the same cloud.
-        registration = _register_microscribe(world, twin, driver, rig, ctx.seed)
+        registration = _register_microscribe(lab, rig, ctx.seed)
         T_registered = registration.T_robot_microscribe
-        _, probe_registered = _fit_and_check(world, twin, driver, rig, tips, left, right, ctx.seed, T_registered)
-        _, probe_known = _fit_and_check(world, twin, driver, rig, tips, left, right, ctx.seed,
-                                        world.microscribe.T_robot_microscribe)
+        _, probe_registered = _fit_and_check(lab, rig, tips, left, right, ctx.seed, T_registered)
+        _, probe_known = _fit_and_check(lab, rig, tips, left, right, ctx.seed, world.microscribe.T_robot_microscribe)
         figures += _tip_figures("microscribe_registered", f"reference microscribe, its frame registered from six "
                                 "robot poses (§2.1.5; registration − true base "
                                 f"{np.round(T_registered[:3, 3] - world.microscribe.base_robot_mm, 2).tolist()} mm)",
@@ -255,14 +269,14 @@ def run(ctx: BenchContext) -> list[Figure]:
         ideal_world = copy.copy(world)
         ideal_world.microscribe = Microscribe(world.microscribe.base_robot_mm, seed=ctx.seed + 7,
                                               near_distance_mm=1e6)
-        _, probe_ideal = _fit_and_check(ideal_world, twin, driver, rig, tips, left, right, ctx.seed,
-                                        world.microscribe.T_robot_microscribe)
+        _, probe_ideal = _fit_and_check(lab, rig, tips, left, right, ctx.seed, world.microscribe.T_robot_microscribe,
+                                        probe_world=ideal_world)
         figures += _tip_figures("microscribe_table_6_2_known", "reference microscribe, a probe with Table 6.2's "
                                 "error at every reach and the TRUE frame (what neither the sim nor the lab has)",
                                 probe_ideal, tips, reachable, target=False)
 
-    with sim_robot(seed=ctx.seed, exact=True) as (twin, driver):
-        _, exact_estimate = _fit_and_check(world, twin, driver, rig, tips, left, right, ctx.seed)
+    with _lab(ctx.seed, ctx.seed, exact=True) as lab:
+        _, exact_estimate = _fit_and_check(lab, rig, tips, left, right, ctx.seed)
         exact_error = np.linalg.norm(exact_estimate - tips, axis=1)
         figures.append(Figure("calibration", "tips_error_exact_robot_median_mm", float(np.median(exact_error)), "mm",
                               len(tips), "tips against the TRUE positions with an error-free robot twin (the "
@@ -270,31 +284,29 @@ def run(ctx: BenchContext) -> list[Figure]:
                               bool(np.median(exact_error) < 0.5)))
         figures.append(Figure("calibration", "tips_error_exact_robot_p95_mm", float(np.percentile(exact_error, 95)),
                               "mm", len(tips), "p95 of the same", "< 1.0", bool(np.percentile(exact_error, 95) < 1.0)))
-        _, oracle_estimate = _fit_and_check(world, twin, driver, rig, tips, left, right, ctx.seed, oracle=True)
+        _, oracle_estimate = _fit_and_check(lab, rig, tips, left, right, ctx.seed, oracle=True)
         figures.append(Figure("calibration", "marker_image_path_vs_oracle_max_mm",
                               float(np.max(np.linalg.norm(exact_estimate - oracle_estimate, axis=1))), "mm", len(tips),
-                              "error-free robot: tips after the re-fit measured by snapping the marker in the rendered "
-                              "images vs by the true projections (test oracle): what the image measurement costs"))
+                              "error-free robot: tips after the re-fit measured by snapping the marker in the lab's "
+                              "camera frames vs by the true projections (test oracle): what the image measurement costs"))
 
     # Repeatability: each recalibration gets its own camera→robot re-fit, once on an error-free robot
     # (what the image subsets alone change) and once on the Table 5.4 robot (plus its per-move noise).
-    with sim_robot(seed=ctx.seed + 1, exact=True) as (twin_x, driver_x), \
-            sim_robot(seed=ctx.seed + 2) as (twin_n, driver_n):
-        _, reference_exact = _fit_and_check(world, twin_x, driver_x, rig, tips, left, right, ctx.seed)
+    with _lab(ctx.seed, ctx.seed + 1, exact=True) as lab_x, _lab(ctx.seed, ctx.seed + 2) as lab_n:
+        _, reference_exact = _fit_and_check(lab_x, rig, tips, left, right, ctx.seed)
         runs = 3 if ctx.quick else 10
         rng = np.random.default_rng(ctx.seed + 1)
-        T_registered_n = _register_microscribe(world, twin_n, driver_n, rig, ctx.seed).T_robot_microscribe
-        _, probe_reference = _fit_and_check(world, twin_n, driver_n, rig, tips, left, right, ctx.seed, T_registered_n)
+        T_registered_n = _register_microscribe(lab_n, rig, ctx.seed).T_robot_microscribe
+        _, probe_reference = _fit_and_check(lab_n, rig, tips, left, right, ctx.seed, T_registered_n)
         exact_dev, noisy_dev, stale_dev, probe_dev = [], [], [], []
         for k in range(runs):
             subset = sorted(rng.choice(len(views), size=15, replace=False))
             again = calibrate_stereo([views[i] for i in subset], capture.board, size).rig
-            _, estimate_x = _fit_and_check(world, twin_x, driver_x, again, tips, left, right, ctx.seed + 10 + k)
+            _, estimate_x = _fit_and_check(lab_x, again, tips, left, right, ctx.seed + 10 + k)
             exact_dev.append(float(np.max(np.linalg.norm(estimate_x - reference_exact, axis=1))))
-            _, estimate_n = _fit_and_check(world, twin_n, driver_n, again, tips, left, right, ctx.seed + 10 + k)
+            _, estimate_n = _fit_and_check(lab_n, again, tips, left, right, ctx.seed + 10 + k)
             noisy_dev.append(float(np.max(np.linalg.norm(estimate_n - estimate, axis=1))))
-            _, estimate_p = _fit_and_check(world, twin_n, driver_n, again, tips, left, right, ctx.seed + 10 + k,
-                                           T_registered_n)
+            _, estimate_p = _fit_and_check(lab_n, again, tips, left, right, ctx.seed + 10 + k, T_registered_n)
             probe_dev.append(float(np.max(np.linalg.norm(estimate_p - probe_reference, axis=1))))
             stale = tips_in_robot_frame(again, cloud.rigid.T_robot_camera, left, right)
             stale_dev.append(float(np.max(np.linalg.norm(stale - estimate, axis=1))))
@@ -339,17 +351,17 @@ def _spread_sources(world, rig, views, capture, size, tips, left, right, estimat
     (the full calibration re-fitted `runs` times: no stereo change at all) and the old default
     (24 positions, one visit) against the new (CLOUD_POINTS × CLOUD_VISITS)."""
     out = []
-    with sim_robot(seed=seed + 2) as (twin, driver):
+    with _lab(seed, seed + 2) as lab:
         same = [float(np.max(np.linalg.norm(
-            _fit_and_check(world, twin, driver, rig, tips, left, right, seed + 10 + k)[1] - estimate, axis=1)))
+            _fit_and_check(lab, rig, tips, left, right, seed + 10 + k)[1] - estimate, axis=1)))
             for k in range(runs)]
         rng = np.random.default_rng(seed + 1)
         old = []
-        _, old_reference = _fit_and_check(world, twin, driver, rig, tips, left, right, seed, points=24, visits=1)
+        _, old_reference = _fit_and_check(lab, rig, tips, left, right, seed, points=24, visits=1)
         for k in range(runs):
             subset = sorted(rng.choice(len(views), size=15, replace=False))
             again = calibrate_stereo([views[i] for i in subset], capture.board, size).rig
-            _, e = _fit_and_check(world, twin, driver, again, tips, left, right, seed + 10 + k, points=24, visits=1)
+            _, e = _fit_and_check(lab, again, tips, left, right, seed + 10 + k, points=24, visits=1)
             old.append(float(np.max(np.linalg.norm(e - old_reference, axis=1))))
     out.append(Figure("calibration", "refit_only_spread_table_5_4_robot_max_mm", max(same), "mm", runs,
                       f"{runs} re-fits of the SAME stereo calibration ({CLOUD_POINTS} × {CLOUD_VISITS}, Table 5.4 "

@@ -3,11 +3,15 @@
 Thesis §3.2.4 (eq. 3.19–3.28) and §6.3.2 (eq. 6.7–6.12). Three procedures, each driving a
 `drivers.robot.RobotArm` (the Nachi over the line protocol; its twin in simulation) and asking a
 `PointObserver` for the pixels of the marked point in both images. The measurement is
-`SnapMarkerObserver`: it grabs an image pair and snaps to the marker's dark dot in each near the
-pixels predicted from the current calibration (or an operator's click), rejecting the pose when a
-snap fails or the two snaps are off each other's epipolar line; in simulation its images are
-rendered with the marker on the twin's true flange (server.calibration.sim_session.
-RenderedMarkerFeed). `SimPointObserver` (the true projection plus click noise) is a test oracle only.
+`SnapMarkerObserver`: it grabs an image pair from the lab's stereo cameras after the robot
+reported stopped (`StereoImages` on lab.stereo; the console's camera hub, server.calibration_service.
+LiveImages) and snaps to the marker's dark dot in each near the pixels predicted from the current
+calibration (or an operator's click), rejecting the pose when a snap fails or the two snaps are off
+each other's epipolar line. Simulation and hardware take the same path: in simulation the world
+draws the marker on the twin's true flange in every camera frame (drivers/sim/world.py), with the
+teat rig in place, so a pose where the rig hides the marker is dropped and named.
+`SimPointObserver` (the true projection plus click noise) and sim_session.RenderedMarkerFeed are
+test oracles only.
 
 - `run_axis_method` (a): the thesis's method — the marker at a start pose, then moved `move_mm`
   (100 mm) along robot x, y, z in turn; T from the observed unit vectors, not orthogonalised, and
@@ -115,12 +119,31 @@ def epipolar_error_px(rig: StereoRig, left_px: ArrayLike, right_px: ArrayLike) -
     return float(abs(xr @ line) / np.hypot(line[0], line[1]) * float(np.mean(rig.right.fc)))
 
 
+class StereoImages:
+    """The lab's stereo cameras as the procedure's image source: each call reads one pair
+    (`stereo.read_pair()` -> (Frame, Frame), e.g. drivers.lab.Lab.stereo) and returns the two
+    images. The procedure calls it only after the robot reported its move finished, so the pair
+    shows the marker at rest. A triggered pair (the simulated one) must deliver one instant."""
+
+    def __init__(self, stereo) -> None:
+        if not callable(getattr(stereo, "read_pair", None)):
+            raise ValueError("stereo: expected the lab's stereo cameras (an object with read_pair())")
+        self.stereo = stereo
+        self.pairs = 0
+
+    def __call__(self) -> tuple[NDArray[np.uint8], NDArray[np.uint8]]:
+        left, right = self.stereo.read_pair()
+        self.pairs += 1
+        return left.image, right.image
+
+
 class SnapMarkerObserver:
     """The marker measured from the IMAGES: grab a pair, snap to the marker's dark dot near a
     predicted pixel in each (core.vision.snap_to_tip.snap_to_hole), check the two agree.
 
-    images(): the current (left, right) images — the cameras' frames on hardware, the renderer's
-    in simulation (the same code either way; nothing here knows the true marker position).
+    images(): the current (left, right) images — a pair read from the lab's cameras (StereoImages,
+    or the console hub's LiveImages), in simulation as on hardware; nothing here knows the true
+    marker position.
     The predicted pixels come from `rig` (the believed calibration) and `T_robot_camera_guess`
     (the current, possibly stale, camera→robot transform or the configured mount: it only has to
     be good to the search radius) applied to the controller's marker position; or, with no guess,
@@ -439,6 +462,120 @@ def run_point_cloud(robot: RobotArm, observer: PointObserver, rig: StereoRig, *,
     rob = cmd if T_rm is None else np.array([np.mean(probed[k], axis=0) for k in kept])
     return PointCloudCalibration(rigid_fit_method(cam, rob), point_cloud_least_squares(cam, rob), cam, rob,
                                  reference, cmd, visits, rejected)
+
+
+def check_click(click, image_size_px: tuple[int, int], where: str = "click") -> tuple[NDArray, NDArray]:
+    """An operator's click on the marker in BOTH images: {"left": (u, v), "right": (u, v)} (or a
+    (left, right) pair), finite, inside a width × height image. ValueError naming the field."""
+    if isinstance(click, dict):
+        missing = [side for side in ("left", "right") if click.get(side) is None]
+        if missing:
+            raise ValueError(f"{where}.{missing[0]}: click the marker in both images (left and right)")
+        pair = (click["left"], click["right"])
+    else:
+        try:
+            pair = tuple(click)
+        except TypeError:
+            raise ValueError(f"{where}: expected {{'left': [u, v], 'right': [u, v]}}, got {click!r:.60}") from None
+        if len(pair) != 2:
+            raise ValueError(f"{where}: click the marker in both images (left and right)")
+    width, height = int(image_size_px[0]), int(image_size_px[1])
+    out = []
+    for side, value in zip(("left", "right"), pair):
+        try:
+            pixel = np.asarray(value, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ValueError(f"{where}.{side}: expected two numbers [u, v] (pixels), got {value!r:.60}") from None
+        if pixel.shape != (2,):
+            raise ValueError(f"{where}.{side}: expected two numbers [u, v] (pixels), got shape {pixel.shape}")
+        if not np.all(np.isfinite(pixel)):
+            raise ValueError(f"{where}.{side}: the pixel must be finite, got {value!r}")
+        if not (0.0 <= pixel[0] <= width - 1 and 0.0 <= pixel[1] <= height - 1):
+            raise ValueError(f"{where}.{side}: ({pixel[0]:g}, {pixel[1]:g}) is outside the {width}×{height} image; "
+                             "click on the marker's dot inside the picture")
+        out.append(pixel)
+    return out[0], out[1]
+
+
+@dataclass(frozen=True, eq=False)
+class ClickBootstrap:
+    """What the click start found: T_robot_camera (the rough transform the cloud is predicted
+    from), the points it was fitted to per stage, and the poses skipped."""
+
+    T_robot_camera: NDArray[np.float64]
+    stages: tuple[dict, ...]
+
+    def as_dict(self) -> dict:
+        return {"T_robot_camera": np.asarray(self.T_robot_camera).tolist(), "stages": list(self.stages)}
+
+
+def bootstrap_from_click(robot: RobotArm, images: Callable[[], ImagePair], rig: StereoRig, *,
+                         marker_flange_mm: ArrayLike, click, step_mm: float = 8.0, box_mm: float = 60.0,
+                         speed="slow", on_progress: ProgressCallback | None = None,
+                         observer_options: dict | None = None) -> ClickBootstrap:
+    """Hardware bring-up with no camera→robot transform: the operator clicked the marker in both
+    images at the robot's current pose. (1) Snap there (the click is only the start of the search);
+    (2) small moves of ±step_mm along each robot axis, each snapped near the start's pixels (the
+    marker moves ≤ 32 px in the image at 650 mm, inside the snap's search radius), fitted rigidly
+    → a rough transform; (3) the nine poses of a ±box_mm/2.5 box, then of a ±box_mm box, around
+    the start, each predicted from the rigid fit of every point measured so far. The result predicts
+    the cloud's marker pixels to a few pixels; poses whose snap fails are skipped."""
+    marker = as_array("marker_flange_mm", marker_flange_mm, (3,))
+    options = dict(observer_options or {})
+    progress = on_progress or (lambda done, total, message: None)
+    left0, right0 = check_click(click, (rig.left.width_px, rig.left.height_px))
+    start = robot.pose()
+    first = SnapMarkerObserver(images, rig, click=lambda pair: (left0, right0), **options)
+    start_l, start_r = first.observe()
+    camera = [triangulate(rig, start_l[None, :], start_r[None, :], method="optimal").points_mm[0]]
+    robot_points = [transform_points(start, marker[None, :])[0]]
+    progress(1, 3, "marker found at the clicked position")
+    # (2) small moves: predicted by the start's pixels (no transform yet)
+    near = SnapMarkerObserver(images, rig, click=lambda pair: (start_l, start_r), **options)
+    skipped = []
+    for k in range(3):
+        for sign in (1.0, -1.0):
+            try:
+                reported = _move(robot, _translated(start, sign * step_mm * np.eye(3)[k]), speed)
+                camera.append(measure_point_camera(rig, near))
+                robot_points.append(transform_points(reported, marker[None, :])[0])
+            except (MarkerNotFound, RobotWorkspaceError) as error:
+                skipped.append(f"{'+' if sign > 0 else '-'}{step_mm:g} mm along {'xyz'[k]}: {error}")
+    _move(robot, start, speed)
+    if len(camera) < 4:
+        raise ValueError(f"click: the marker was followed at only {len(camera)} of 7 small moves around the clicked "
+                         f"position (need 4): {'; '.join(skipped[:2])}; click the dot's centre in both images")
+    rough = rigid_fit_method(np.array(camera), np.array(robot_points))
+    stages = [{"step_mm": step_mm, "points": len(camera), "skipped": skipped,
+               "rms_mm": float(np.sqrt(np.mean(np.asarray(rough.residuals_mm) ** 2)))}]
+    progress(2, 3, f"rough transform from {len(camera)} small moves")
+    # (3) boxes of growing size around the start, each pose predicted from the fit of every point
+    # so far (the rotation's error shrinks as the points spread: ~1° from the small moves)
+    T_guess = rough.T_robot_camera
+    for half in (box_mm / 2.5, box_mm):
+        measured, box_skipped = 0, []
+        for k, pose in enumerate(point_cloud_poses(start, 9, half_extent_mm=(half, half, half))):
+            observer = SnapMarkerObserver(images, rig, T_robot_camera_guess=T_guess, **options)
+            try:
+                reported = _move(robot, pose, speed)
+                expected = transform_points(reported, marker[None, :])[0]
+                camera.append(measure_point_camera(rig, observer, expected_robot_mm=expected))
+                robot_points.append(expected)
+                measured += 1
+            except (MarkerNotFound, RobotWorkspaceError) as error:
+                box_skipped.append(f"±{half:g} mm box pose {k}: {error}")
+                continue
+            T_guess = rigid_fit_method(np.array(camera), np.array(robot_points)).T_robot_camera
+        fitted = rigid_fit_method(np.array(camera), np.array(robot_points))
+        stages.append({"box_mm": half, "points": measured, "skipped": box_skipped,
+                       "rms_mm": float(np.sqrt(np.mean(np.asarray(fitted.residuals_mm) ** 2)))})
+    _move(robot, start, speed)
+    if stages[-1]["points"] < MIN_CLOUD_POINTS:
+        raise ValueError(f"click: the marker was measured at only {stages[-1]['points']} of 9 poses of the "
+                         f"±{box_mm:g} mm box around the clicked position (need {MIN_CLOUD_POINTS}): "
+                         f"{'; '.join(stages[-1]['skipped'][:2])}")
+    progress(3, 3, f"transform from boxes up to ±{box_mm:g} mm ({len(camera)} points)")
+    return ClickBootstrap(np.asarray(fitted.T_robot_camera), tuple(stages))
 
 
 @dataclass(frozen=True, eq=False)

@@ -1,14 +1,20 @@
 """Simulation plumbing for the calibration procedures: the robot twin on a pty with its driver, the
-marker observer, and the ground-truth check of a calibration in the robot frame.
+lab the procedure measures in (`sim_calibration_lab`: the twin carrying the world's effector and
+marker, the world's stereo cameras), and the ground-truth check of a calibration in the robot frame.
 
-Used by the calibration benchmark and tests (and by the console in simulation). The twin runs
-on a fast real-time clock (`sim_speed`× the wall clock) so a dozen slow moves take a second.
+Used by the calibration benchmark, the CLI and tests (the console's simulated lab is built by
+drivers/lab.py and measured through its camera hub). The twin runs on a fast real-time clock
+(`sim_speed`× the wall clock) so a dozen slow moves take a second. The measurement is the
+hardware's: a pair read from the lab's cameras after the robot reported stopped, the marker
+snapped in both images. `RenderedMarkerFeed` and `marker_observer` are test oracles only.
 """
 
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import serial
@@ -19,6 +25,7 @@ from core.calibration.volume import working_volume_grid
 from core.frames import transform_points
 from core.stereo_rig import StereoRig
 from core.triangulation import triangulate
+from drivers.cameras.sim_camera import SimStereoPair
 from drivers.robot_line.driver import RobotLineDriver
 from drivers.sim.clock import RealTimeClock
 from drivers.sim.robot_physics import RobotPhysics, RobotPhysicsParams
@@ -26,16 +33,17 @@ from drivers.sim.robot_twin import RobotTwin
 from drivers.sim.transport import TwinEndpoint
 from drivers.sim.world import World
 from drivers.sim.render.effects import Effects
+from drivers.sim.render.marker import DEFAULT_MARKER_FLANGE_MM as DEFAULT_MARKER_MOUNT_FLANGE_MM
 from drivers.sim.render.marker import marker_primitive
 from drivers.sim.render.renderer import CameraRenderer, Scene
-from server.calibration.camera_to_robot_procedure import SimPointObserver, SnapMarkerObserver
+from server.calibration.camera_to_robot_procedure import SimPointObserver, SnapMarkerObserver, StereoImages
 
 # The marked point on the effector, in the flange frame: the centre of the dot on the calibration
-# marker's post (drivers/sim/render/marker.py), 120 mm up at the height where a teat tip sits when
-# the cups are applied (so it moves through the teats' working volume) and on a bracket 110 mm to
-# the side of the chassis, where the floor cameras see it past the chassis and the cups (at y = 0
-# the chassis hides it from both cameras).
-DEFAULT_MARKER_FLANGE_MM = np.array([60.0, 110.0, 120.0])
+# marker's post as the simulated world carries it ([world.marker] in config/world.toml,
+# drivers/sim/render/marker.py): 120 mm up at the height where a teat tip sits when the cups are
+# applied (so it moves through the teats' working volume) and on a bracket 110 mm to the side of
+# the chassis, where the floor cameras see it past the chassis and the cups.
+DEFAULT_MARKER_FLANGE_MM = np.array(DEFAULT_MARKER_MOUNT_FLANGE_MM)
 
 
 @contextlib.contextmanager
@@ -64,11 +72,12 @@ def sim_robot(*, seed: int = 0, sim_speed: float = 50.0, exact: bool = False, bi
 
 
 class RenderedMarkerFeed:
-    """The floor cameras' images with the calibration marker on the robot's TRUE flange (the twin's
-    physics), rendered through the world's TRUE camera models with its image effects (noise, blur):
-    what the cameras would deliver. The teat rig is taken down (as for the board: the marker goes
-    where the teats hang); the effector and its cups stay in the picture when the world draws them.
-    Calling it returns (left, right) uint8 images; the truth stays inside the renderer."""
+    """TEST ORACLE for the image path, not what the procedure measures with: images rendered apart
+    from the lab's cameras, the marker on the robot twin's TRUE flange and the teat rig taken down
+    (nothing can hide the marker). The procedures take their pairs from the lab's stereo cameras
+    (`SimCalibrationLab.images()`, the console's camera hub), where the world itself draws the
+    marker (drivers/sim/world.py). Tests use this feed to check the snap against an unoccluded view
+    and to doctor images (blanked frames). Calling it returns (left, right) uint8 images."""
 
     def __init__(self, world: World, twin: RobotTwin, *, marker_flange_mm: ArrayLike = DEFAULT_MARKER_FLANGE_MM,
                  effects: Effects | None = None, seed: int = 0, hide_rig: bool = True) -> None:
@@ -99,13 +108,79 @@ class RenderedMarkerFeed:
                      for side, T in (("left", T_robot_left), ("right", T_robot_right)))
 
 
-def snap_marker_observer(world: World, twin: RobotTwin, rig: StereoRig, T_robot_camera_guess: ArrayLike, *,
-                         marker_flange_mm: ArrayLike = DEFAULT_MARKER_FLANGE_MM, repeats: int = 1, seed: int = 0,
-                         effects: Effects | None = None) -> SnapMarkerObserver:
-    """The measurement the procedure uses in simulation: snap to the marker in the rendered images,
-    predicted from `rig` and `T_robot_camera_guess` (the believed calibration, never the truth)."""
-    feed = RenderedMarkerFeed(world, twin, marker_flange_mm=marker_flange_mm, effects=effects, seed=seed)
-    return SnapMarkerObserver(feed, rig, T_robot_camera_guess=T_robot_camera_guess, repeats=repeats)
+class _TwinFlangeJoints:
+    """EffectorStateSource for a world carried by a robot twin alone: its TRUE flange (physics, Table
+    5.4 error included) with the arms folded and the vacuum pads off (the calibration moves only the
+    robot; the console's lab composes all the twins' physics instead)."""
+
+    def __init__(self, physics: RobotPhysics, x_L_mm, theta_rad) -> None:
+        from drivers.sim.effector_state import JointState  # noqa: PLC0415
+
+        self._JointState = JointState
+        self.physics, self.x_L_mm, self.theta_rad = physics, np.asarray(x_L_mm, float), np.asarray(theta_rad, float)
+
+    def joint_state(self, t_s: float):
+        return self._JointState(self.physics.flange_pose(t_s), self.x_L_mm, self.theta_rad, np.zeros(4, bool))
+
+
+@dataclass
+class SimCalibrationLab:
+    """The lab the calibration needs, simulated: the robot twin on a pty behind its real driver
+    (`robot`), the world carried by the twin's TRUE flange (it draws the effector and the marker in
+    every frame) on the twin's clock, and the world's stereo cameras (`stereo`, read_pair())."""
+
+    twin: RobotTwin
+    robot: RobotLineDriver
+    world: World
+    stereo: SimStereoPair
+
+    @property
+    def marker_flange_mm(self) -> NDArray[np.float64]:
+        """The marked point as configured for this lab ([world.marker] flange_mm)."""
+        return self.world.marker.flange
+
+    def images(self) -> StereoImages:
+        """The image source the procedures snap in: a pair from the lab's cameras, read when asked."""
+        return StereoImages(self.stereo)
+
+
+@contextlib.contextmanager
+def sim_calibration_lab(table: Mapping[str, Any] | None = None, *, seed: int = 0, sim_speed: float = 50.0,
+                        exact: bool = False, bias_only: bool = False, fps: float | None = None
+                        ) -> Iterator[SimCalibrationLab]:
+    """A SimCalibrationLab from a [world] table (default config/world.toml; its seed, render
+    effects and [world.marker]); the robot twin as for `sim_robot`. fps: the cameras' frame rate
+    (default [world.render] fps) — a read waits for the next frame on the twin's clock."""
+    from core.effector import folded_joints  # noqa: PLC0415
+    from drivers.sim.world_config import build_world, load_world_table, render_effects  # noqa: PLC0415
+
+    table = load_world_table() if table is None else table
+    rate = float(table.get("render", {}).get("fps", 15.0)) if fps is None else float(fps)
+    with sim_robot(seed=seed, sim_speed=sim_speed, exact=exact, bias_only=bias_only) as (twin, driver):
+        from core.effector import EffectorConstants  # noqa: PLC0415
+        from drivers.config_files import load_toml  # noqa: PLC0415
+
+        constants = EffectorConstants.from_mapping(load_toml(table.get("effector_file", "effector.toml")))
+        x_L, theta = folded_joints(constants)
+        world = build_world(table, clock=twin.clock, effector=_TwinFlangeJoints(twin.physics, x_L, theta),
+                            constants=constants)
+        stereo = SimStereoPair(world, effects=render_effects(table), fps=rate, seed=seed)
+        for camera in (stereo.left, stereo.right):
+            camera.connect()
+        try:
+            yield SimCalibrationLab(twin, driver, world, stereo)
+        finally:
+            for camera in (stereo.left, stereo.right):
+                camera.disconnect()
+
+
+def snap_marker_observer(lab: SimCalibrationLab, rig: StereoRig, T_robot_camera_guess: ArrayLike | None = None, *,
+                         repeats: int = 1, click=None) -> SnapMarkerObserver:
+    """The measurement the procedure uses in simulation — the same as on hardware: a pair from the
+    lab's stereo cameras after the robot stopped, the marker snapped near the pixels predicted from
+    `rig` and `T_robot_camera_guess` (the believed calibration, never the truth) or an operator's click."""
+    return SnapMarkerObserver(lab.images(), rig, T_robot_camera_guess=T_robot_camera_guess, repeats=repeats,
+                              click=click, dot_diameter_mm=lab.world.marker.dot_diameter_mm)
 
 
 def marker_observer(world: World, twin: RobotTwin, *, marker_flange_mm: ArrayLike = DEFAULT_MARKER_FLANGE_MM,

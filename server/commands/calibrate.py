@@ -310,8 +310,7 @@ def run_camera_robot(args: argparse.Namespace) -> int:
     """`calibrate camera-robot --sim`: the point-cloud re-fit with the snapped marker, and the sim's
     ground-truth check reported both ways (robot-realised: acceptance; world frame: + Table 5.4)."""
     from drivers.errors import ConfigError  # noqa: PLC0415
-    from drivers.sim.clock import ManualClock  # noqa: PLC0415
-    from drivers.sim.world_config import build_world, load_world_table  # noqa: PLC0415
+    from drivers.sim.world_config import load_world_table  # noqa: PLC0415
     from core.frames import transform_points  # noqa: PLC0415
     from server.calibration.camera_to_robot_procedure import (  # noqa: PLC0415
         DEFAULT_CLOUD_POINTS,
@@ -322,9 +321,8 @@ def run_camera_robot(args: argparse.Namespace) -> int:
         save_T_robot_camera,
     )
     from server.calibration.sim_session import (  # noqa: PLC0415
-        DEFAULT_MARKER_FLANGE_MM,
+        sim_calibration_lab,
         sim_ground_truth_check,
-        sim_robot,
         snap_marker_observer,
     )
 
@@ -346,29 +344,35 @@ def run_camera_robot(args: argparse.Namespace) -> int:
         raise CliError(f"--calibration: {error}") from error
     table = load_world_table()
     table = {**table, "seed": args.seed, "render": {**table.get("render", {}), "glint_probability": 0.0}}
-    world = build_world(table, clock=ManualClock())
-    truth = world.true_rig
-    if rig.left.image_size != truth.left.image_size or rig.right.image_size != truth.right.image_size:
-        raise CliError(f"--calibration: it is for {rig.left.width_px}×{rig.left.height_px} images but the simulated "
-                       f"cameras are {truth.left.width_px}×{truth.left.height_px}; it is from another camera or resolution")
-    guess = rig.T_robot_camera if rig.T_robot_camera is not None else world.mount.T
-    guess_source = "the calibration's T_robot_camera" if rig.T_robot_camera is not None else "the configured mount"
-    poses = poses_for_marker_targets(transform_points(guess, cloud_targets_camera(rig, points, args.seed)),
-                                     DEFAULT_MARKER_FLANGE_MM)
-    with sim_robot(seed=args.seed) as (twin, driver):
-        observer = snap_marker_observer(world, twin, rig, guess, seed=args.seed)
+    # The simulated lab as the procedure meets it: the robot twin carrying the world's effector and
+    # marker, the teat rig in place, the pairs read from the world's stereo cameras after each stop.
+    with sim_calibration_lab(table, seed=args.seed) as lab:
+        world = lab.world
+        truth = world.true_rig
+        if rig.left.image_size != truth.left.image_size or rig.right.image_size != truth.right.image_size:
+            raise CliError(f"--calibration: it is for {rig.left.width_px}×{rig.left.height_px} images but the "
+                           f"simulated cameras are {truth.left.width_px}×{truth.left.height_px}; it is from another "
+                           "camera or resolution")
+        if not world.draws_marker:
+            raise CliError("world.marker.enabled: the simulated effector carries no calibration marker; enable it "
+                           "in config/world.toml")
+        marker = lab.marker_flange_mm
+        guess = rig.T_robot_camera if rig.T_robot_camera is not None else world.mount.T
+        guess_source = "the calibration's T_robot_camera" if rig.T_robot_camera is not None else "the configured mount"
+        poses = poses_for_marker_targets(transform_points(guess, cloud_targets_camera(rig, points, args.seed)), marker)
+        observer = snap_marker_observer(lab, rig, guess)
         try:
-            cloud = run_point_cloud(driver, observer, rig, poses=poses, marker_flange_mm=DEFAULT_MARKER_FLANGE_MM,
+            cloud = run_point_cloud(lab.robot, observer, rig, poses=poses, marker_flange_mm=marker,
                                     visits=visits, speed="fast",
                                     on_progress=None if args.json else ProgressBar("re-fit   "))
         except ValueError as error:
             raise CliError(f"camera-robot: {error}") from error
-        check = sim_ground_truth_check(world, twin, rig, cloud.rigid.T_robot_camera)
+        check = sim_ground_truth_check(world, lab.twin, rig, cloud.rigid.T_robot_camera)
     if out is not None:
         _check_out(out, args.force)
         save_T_robot_camera(rig, cloud.rigid.T_robot_camera, out,
                             comment=f"mothership calibrate camera-robot --sim: {len(cloud.points_camera)} positions x "
-                                    f"{visits} visits, marker snapped in both images")
+                                    f"{visits} visits, marker snapped in both images of the lab's cameras")
     body = cloud.as_dict()
     summary = {"calibration": args.calibration, "guess": guess_source, "positions": len(poses), "visits": visits,
                "measured": len(cloud.points_camera), "rejected": body["rejected"],

@@ -64,12 +64,23 @@ class SaveBody(BaseModel):
     overwrite: bool = Field(default=False, description="replace an existing calibration of that name")
 
 
+class MarkerClick(BaseModel):
+    """The operator's click on the marker's dot in BOTH images (pixels, u right, v down)."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    left: tuple[float, float] = Field(description="(u, v) in the left image")
+    right: tuple[float, float] = Field(description="(u, v) in the right image")
+
+
 class RefitBody(BaseModel):
     model_config = ConfigDict(extra="forbid")
     points: int = Field(default=48, ge=6, le=72, description="robot positions spread through the working volume")
     visits: int = Field(default=2, ge=1, le=4, description="passes through the cloud (averages the robot's "
                         "per-move error)")
     seed: int = Field(default=0, ge=0, le=2**31 - 1)
+    click: MarkerClick | None = Field(default=None, description="the marker's first position, clicked in both "
+                                      "images at the robot's current pose: needed when no camera→robot transform "
+                                      "is current (hardware bring-up); checked to lie inside the images")
 
 
 @router.get("")
@@ -182,7 +193,8 @@ def compare(principal: Viewer, calibration: CalibrationDep, a: Annotated[str, Qu
 @router.post("/camera-robot", status_code=202)
 def refit(principal: Operator, calibration: CalibrationDep, body: RefitBody | None = None) -> dict:
     body = body or RefitBody()
-    return _call(calibration.start_refit, body.points, body.seed, principal.name, body.visits).as_dict()
+    click = None if body.click is None else {"left": list(body.click.left), "right": list(body.click.right)}
+    return _call(calibration.start_refit, body.points, body.seed, principal.name, body.visits, click).as_dict()
 
 
 @router.post("/camera-robot/keep")

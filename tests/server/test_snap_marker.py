@@ -1,6 +1,8 @@
 """Snap-to-marker (issue 7): the camera→robot procedure measures the effector's marker from the
-IMAGES — rendered here with the marker on the robot twin's true flange — and rejects poses whose
-snap fails or whose two snaps disagree (epipolar check). The true projection is only the oracle."""
+IMAGES — a pair read from the lab's cameras after the robot stopped, the simulated world drawing
+the marker on the robot twin's true flange — and rejects poses whose snap fails or whose two snaps
+disagree (epipolar check). The true projection (and RenderedMarkerFeed, an unoccluded view with
+the rig taken down, for doctored images) is only the oracle."""
 
 import numpy as np
 import pytest
@@ -19,6 +21,7 @@ from server.calibration.sim_session import (
     DEFAULT_MARKER_FLANGE_MM,
     RenderedMarkerFeed,
     marker_observer,
+    sim_calibration_lab,
     sim_robot,
     snap_marker_observer,
 )
@@ -36,10 +39,12 @@ def _targets(world, count, seed=0):
 
 
 def test_the_snapped_marker_is_on_its_true_projection_to_a_tenth_of_a_pixel(world):
+    """In pairs from the lab's stereo cameras (the world draws the marker, the teat rig in place)."""
     guess = world.mount.T @ make_transform(np.eye(3), [3.0, -3.0, 3.0])  # a guess only chooses where to look
-    with sim_robot(seed=1, exact=True) as (twin, driver):
-        snap = snap_marker_observer(world, twin, world.true_rig, guess, seed=2)
-        oracle = marker_observer(world, twin)
+    with sim_calibration_lab(seed=1, exact=True) as lab:
+        driver = lab.robot
+        snap = snap_marker_observer(lab, world.true_rig, guess)
+        oracle = marker_observer(lab.world, lab.twin)
         for pose in poses_for_marker_targets(_targets(world, 6), DEFAULT_MARKER_FLANGE_MM)[:4]:
             driver.move_linear(pose, speed="fast", wait=True)
             expected = transform_points(driver.pose(), DEFAULT_MARKER_FLANGE_MM[None, :])[0]
@@ -47,6 +52,7 @@ def test_the_snapped_marker_is_on_its_true_projection_to_a_tenth_of_a_pixel(worl
             true_left, true_right = oracle.observe()
             assert np.linalg.norm(left - true_left) < 0.1 and np.linalg.norm(right - true_right) < 0.1
             assert snap.last_epipolar_px < 0.3
+        assert snap.images.pairs == 4  # one pair read from the lab's cameras per measurement
     assert snap.accepted == 4 and snap.rejected == []
 
 

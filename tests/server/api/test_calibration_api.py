@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import time
 
+import json
+
 import numpy as np
 import pytest
 
@@ -300,9 +302,84 @@ def test_live_images_for_the_hardware_refit_are_grabbed_after_the_call_and_refus
         hub.freeze(False)
 
 
-def test_the_hardware_refit_needs_the_marker_offset_in_the_config(console):
-    from server.calibration_service import calibration_service
-    from server.services import BadInput
+def test_the_refit_needs_the_marker_offset_when_the_effector_carries_no_marker(console):
+    """[calibration] marker_flange_mm (hardware), or in simulation the marker the world draws."""
+    from drivers.sim.render.marker import MarkerMount
 
-    with pytest.raises(BadInput, match=r"\[calibration\] marker_flange_mm"):
-        calibration_service(console.services)._start_refit_live(8, 0, "test", 1)
+    world = console.services.lab.world
+    world.marker = MarkerMount(enabled=False)
+    try:
+        refused = console.client.post("/api/v1/calibration/camera-robot", json={"points": 8, "visits": 1},
+                                      headers=console.headers("operator"))
+    finally:
+        world.marker = MarkerMount()
+    assert refused.status_code == 422
+    assert refused.json()["detail"][0]["loc"] == ["marker_flange_mm"]
+    assert "[calibration] marker_flange_mm" in refused.json()["message"]
+
+
+def _marker_click(console, offset=(0.0, 0.0)):
+    """TEST ORACLE: where the marker's dot is in the true cameras now (what an operator clicks)."""
+    world = console.services.lab.world
+    point = world.true_marker_robot()
+    out = {}
+    for side, T in zip(("left", "right"), world.camera_poses()):
+        from core.frames import invert_transform, transform_points
+
+        pixel = world.camera_model(side).project(transform_points(invert_transform(T), point[None, :]))[0]
+        out[side] = (pixel + np.asarray(offset)).tolist()
+    return out
+
+
+@pytest.mark.parametrize("click, field, says", [
+    ({"left": [400.0, 500.0]}, "click.right", "Field required"),
+    ('{"left": [400.0, NaN], "right": [300.0, 500.0]}', "click.left", "finite"),  # Python's JSON reads these
+    ('{"left": [400.0, 500.0], "right": [Infinity, 500.0]}', "click.right", "finite"),
+    ({"left": [400.0, 500.0, 1.0], "right": [300.0, 500.0]}, "click.left", "at most 2"),
+    ({"left": [1360.0, 500.0], "right": [300.0, 500.0]}, "click.left", "outside the 1360×1024 image"),
+    ({"left": [400.0, 500.0], "right": [300.0, -0.5]}, "click.right", "outside the 1360×1024 image"),
+])
+def test_the_operator_click_is_checked_at_the_boundary(console, click, field, says):
+    text = click if isinstance(click, str) else json.dumps(click)
+    answer = console.client.post("/api/v1/calibration/camera-robot",
+                                 content=f'{{"points": 8, "visits": 1, "click": {text}}}',
+                                 headers={**console.headers("operator"), "Content-Type": "application/json"})
+    assert answer.status_code == 422, answer.text
+    assert field in answer.json()["message"] and says in answer.json()["message"], answer.json()
+
+
+def test_with_no_transform_the_refit_starts_from_the_operators_click(console):
+    """Hardware bring-up, in simulation: no T_robot_camera is current, so the re-fit is refused
+    without a click; with the marker clicked (a few px off) in both live images it follows the
+    marker from there (small moves, a box) to a rough transform, then runs the cloud — all on the
+    camera hub's frames — and the fitted transform is right."""
+    from core.frames import transform_points
+    from server.calibration.camera_to_robot_procedure import poses_for_marker_targets
+
+    services = console.services
+    lab, world = services.lab, services.lab.world
+    before = lab.rig
+    target = transform_points(world.camera_poses()[0], np.array([[-60.0, 60.0, 700.0]]))
+    lab.robot.move_linear(poses_for_marker_targets(target, world.marker.flange)[0], speed="fast", wait=True)
+    lab.rig = before.with_T_robot_camera(None)
+    try:
+        refused = console.client.post("/api/v1/calibration/camera-robot", json={"points": 6, "visits": 1},
+                                      headers=console.headers("operator"))
+        assert refused.status_code == 422 and refused.json()["detail"][0]["loc"] == ["click"], refused.text
+        click = _marker_click(console, offset=(4.0, -3.0))
+        started = console.client.post("/api/v1/calibration/camera-robot",
+                                      json={"points": 8, "visits": 1, "click": click},
+                                      headers=console.headers("operator"))
+        assert started.status_code == 202, started.text
+        done = wait_run(console, f"/api/v1/calibration/runs/{started.json()['run_id']}", timeout_s=180)
+    finally:
+        fitted = lab.rig
+        lab.rig = before
+    assert done["status"] == "done", (done["error"], done["message"])
+    result = done["result"]
+    stages = result["click_start"]["stages"]
+    assert stages[0]["points"] >= 4 and stages[1]["points"] >= 6
+    assert result["points"] >= 6 and result["marker"]["pairs"] >= result["points"]
+    assert result["sim_check"]["robot_mm"]["median"] < 1.0, result["sim_check"]
+    assert fitted.T_robot_camera is not None
+    assert np.linalg.norm(fitted.T_robot_camera[:3, 3] - world.camera_poses()[0][:3, 3]) < 5.0
