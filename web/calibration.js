@@ -11,6 +11,7 @@ const cal = {
   tasks: {},            // run_id -> kind (auto_capture | stereo | camera_robot)
   lastRun: null,        // the last finished stereo run's JSON
   detectTimer: null,
+  clicks: { left: null, right: null },   // the operator's click on the marker, image pixels, per camera
 };
 window.mothershipCalibration = cal;
 
@@ -41,6 +42,10 @@ async function loadStatus() {
   document.getElementById("board").textContent = `board ${status.board} inner corners, ${status.square_mm} mm squares`;
   document.getElementById("stale-banner").hidden = !status.stale;
   document.getElementById("sim-tools").hidden = !status.sim;
+  // No camera→robot transform: the re-fit can only start from the operator's click on the marker.
+  const noTransform = status.T_robot_camera === null;
+  document.getElementById("refit-no-transform").hidden = !noTransform;
+  if (noTransform) document.getElementById("refit-click-mode").checked = true;
   renderSaved(status.saved, status.active);
   return status;
 }
@@ -87,6 +92,64 @@ function drawDetection(cam, detection) {
     pill.className = "det pill off";
     pill.title = detection.reason || "";
   }
+  drawClick(cam);
+}
+
+// --- the operator's click on the marker (camera→robot start with no transform) --------------------
+
+function clickMode() {
+  return document.getElementById("refit-click-mode").checked;
+}
+
+function imageSize() {
+  return (cal.status && cal.status.image_size_px) || [1360, 1024];
+}
+
+function drawClick(cam) {
+  const svg = document.querySelector(`#cal-${cam} svg`);
+  svg.querySelectorAll(".marker-click").forEach((node) => node.remove());
+  const click = cal.clicks[cam];
+  if (!click) return;
+  if (!svg.getAttribute("viewBox")) svg.setAttribute("viewBox", `0 0 ${imageSize()[0]} ${imageSize()[1]}`);
+  const ns = "http://www.w3.org/2000/svg";
+  const [u, v] = click;
+  for (const [x1, y1, x2, y2] of [[u - 18, v, u + 18, v], [u, v - 18, u, v + 18]]) {
+    const line = document.createElementNS(ns, "line");
+    line.setAttribute("class", "marker-click");
+    line.setAttribute("x1", x1); line.setAttribute("y1", y1); line.setAttribute("x2", x2); line.setAttribute("y2", y2);
+    line.setAttribute("stroke", "#ff4fd8"); line.setAttribute("stroke-width", "3");
+    svg.append(line);
+  }
+}
+
+function showClicks() {
+  const text = ["left", "right"].map((cam) => {
+    const c = cal.clicks[cam];
+    return `${cam} ${c ? `(${c[0].toFixed(1)}, ${c[1].toFixed(1)})` : "—"}`;
+  }).join(", ");
+  document.getElementById("refit-clicks").textContent = text;
+}
+
+function onFeedClick(cam, event) {
+  if (!clickMode()) return;
+  const img = event.currentTarget;
+  const rect = img.getBoundingClientRect();
+  const [w, h] = imageSize();
+  const u = Math.min(w - 1, Math.max(0, (event.clientX - rect.left) * (w / rect.width)));
+  const v = Math.min(h - 1, Math.max(0, (event.clientY - rect.top) * (h / rect.height)));
+  cal.clicks[cam] = [u, v];
+  drawClick(cam);
+  showClicks();
+}
+
+function refitBody() {
+  const body = { points: Number(document.getElementById("refit-points").value),
+    visits: Number(document.getElementById("refit-visits").value) };
+  if (clickMode()) {
+    if (!cal.clicks.left || !cal.clicks.right) return { error: "click the marker's dot in both images first" };
+    body.click = { left: cal.clicks.left, right: cal.clicks.right };
+  }
+  return body;
 }
 
 // --- captures ------------------------------------------------------------------------------------
@@ -334,9 +397,21 @@ async function start() {
   });
   document.getElementById("run").addEventListener("click", () => startTask("stereo", "/calibration/runs",
     { drop_outliers: document.getElementById("drop-outliers").checked }));
-  const refit = () => startTask("camera_robot", "/calibration/camera-robot", {
-    points: Number(document.getElementById("refit-points").value),
-    visits: Number(document.getElementById("refit-visits").value) });
+  const refit = () => {
+    const body = refitBody();
+    if (body.error) { say("refit-status", body.error, "bad"); return null; }
+    return startTask("camera_robot", "/calibration/camera-robot", body);
+  };
+  for (const cam of ["left", "right"]) {
+    document.querySelector(`#cal-${cam} img`).addEventListener("click", (event) => onFeedClick(cam, event));
+  }
+  document.getElementById("refit-click-mode").addEventListener("change", () => {
+    document.body.classList.toggle("clicking-marker", clickMode());
+  });
+  document.getElementById("refit-clear-clicks").addEventListener("click", () => {
+    cal.clicks = { left: null, right: null };
+    drawClick("left"); drawClick("right"); showClicks();
+  });
   document.getElementById("refit").addEventListener("click", refit);
   document.getElementById("stale-refit").addEventListener("click", () => { document.getElementById("refit-panel").scrollIntoView(); refit(); });
   document.getElementById("stale-keep").addEventListener("click", async () => {

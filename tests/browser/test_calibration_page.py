@@ -63,3 +63,41 @@ def test_auto_capture_calibrate_and_an_experiment_report(browser, console):
         assert errors == []
     finally:
         context.close()
+
+
+def test_the_refit_sends_the_operators_clicks_on_the_marker(browser, console):
+    """Click mode: a click on each live feed is drawn there and sent, in image pixels, with the
+    re-fit; the real console runs it. The robot stands at home with the marker out of view, so
+    the snap finds nothing near the clicks and the run fails saying so on the page."""
+    context, page = sign_in(browser, console, console.admin_token, "calibration.html")
+    errors: list[str] = []
+    page.on("pageerror", lambda error: errors.append(str(error)))
+    try:
+        page.wait_for_function("document.getElementById('ws-status').textContent.includes('live')", timeout=15000)
+        page.wait_for_selector("#cal-left img", state="visible")
+        page.check("#refit-click-mode")
+        page.fill("#refit-points", "6")
+        page.fill("#refit-visits", "1")
+        page.click("#refit")  # no clicks yet: refused on the page, nothing sent
+        assert "both images" in page.inner_text("#refit-status")
+        clicks = {}
+        for cam, (fx, fy) in (("left", (0.25, 0.5)), ("right", (0.75, 0.25))):
+            box = page.locator(f"#cal-{cam} img").bounding_box()
+            page.click(f"#cal-{cam} img", position={"x": fx * box["width"], "y": fy * box["height"]})
+            clicks[cam] = (fx * 1360, fy * 1024)
+            assert page.locator(f"#cal-{cam} svg line.marker-click").count() == 2
+        assert page.inner_text("#refit-clicks").startswith("left (3") and "right (10" in page.inner_text("#refit-clicks")
+        with page.expect_request(lambda r: r.url.endswith("/calibration/camera-robot") and r.method == "POST") as sent:
+            page.click("#refit")
+        body = sent.value.post_data_json
+        assert body["points"] == 6 and body["visits"] == 1
+        for cam in ("left", "right"):
+            assert abs(body["click"][cam][0] - clicks[cam][0]) < 2 and abs(body["click"][cam][1] - clicks[cam][1]) < 2
+        page.wait_for_function("document.getElementById('refit-status').textContent.startsWith('failed')",
+                               timeout=30000)
+        assert "no marker near the predicted pixel" in page.inner_text("#refit-status")
+        page.click("#refit-clear-clicks")
+        assert page.locator("#cal-left svg line.marker-click").count() == 0
+        assert errors == []
+    finally:
+        context.close()
