@@ -149,7 +149,9 @@ class SnapMarkerObserver:
     be good to the search radius) applied to the controller's marker position; or, with no guess,
     from `click()` (the operator clicks the marker in both images). A pose is rejected
     (MarkerNotFound) when a snap finds nothing, lands farther than `search_radius_px` from the
-    prediction, or the pair's epipolar error exceeds `max_epipolar_px`. `repeats` > 1 grabs that
+    prediction, the pair's epipolar error exceeds `max_epipolar_px`, or (with a prediction) the
+    triangulated point lies farther than `max_offset_mm` from the predicted one — both snaps on
+    another dot, e.g. a teat's hole in line with a hidden marker. `repeats` > 1 grabs that
     many pairs at the pose and averages the snapped pixels (the marker measurement's own noise
     goes down by √repeats; the robot's pose error at the pose does not).
     Counters: `accepted`, `rejected` [(reason)], `last_epipolar_px`.
@@ -159,7 +161,7 @@ class SnapMarkerObserver:
                  T_robot_camera_guess: ArrayLike | None = None,
                  click: Callable[[ImagePair], tuple[ArrayLike, ArrayLike]] | None = None,
                  search_radius_px: float = 40.0, max_epipolar_px: float = 1.5, repeats: int = 1,
-                 dot_diameter_mm: float = 3.0) -> None:
+                 dot_diameter_mm: float = 3.0, max_offset_mm: float = 25.0) -> None:
         from core.vision.snap_to_tip import snap_to_hole  # noqa: PLC0415 - cv2 only when used
 
         if T_robot_camera_guess is None and click is None:
@@ -177,6 +179,8 @@ class SnapMarkerObserver:
         self.max_epipolar_px = float(max_epipolar_px)
         self.repeats = int(repeats)
         self.dot_diameter_mm = float(dot_diameter_mm)
+        self.max_offset_mm = float(max_offset_mm)
+        self._predicted_camera: NDArray[np.float64] | None = None
         self._area_px: tuple[int, int] = (3, 800)
         self.accepted = 0
         self.rejected: list[str] = []
@@ -185,6 +189,7 @@ class SnapMarkerObserver:
     def predict(self, expected_robot_mm: ArrayLike | None, pair: ImagePair) -> tuple[NDArray, NDArray]:
         if self.T_camera_robot is not None and expected_robot_mm is not None:
             point = transform_points(self.T_camera_robot, np.asarray(expected_robot_mm, dtype=np.float64)[None, :])
+            self._predicted_camera = point[0]
             # The dot's expected size at that depth: blobs far smaller (noise, edges) or larger are not it.
             radius_px = 0.5 * self.dot_diameter_mm * float(np.mean(self.rig.left.fc)) / max(float(point[0, 2]), 1.0)
             area = np.pi * radius_px ** 2
@@ -196,6 +201,7 @@ class SnapMarkerObserver:
             raise MarkerNotFound("no prediction of the marker's pixels (no pose, no camera→robot guess, no click)")
         left, right = self.click(pair)
         self._area_px = (3, 800)
+        self._predicted_camera = None
         return np.asarray(left, dtype=np.float64), np.asarray(right, dtype=np.float64)
 
     def _reject(self, reason: str) -> MarkerNotFound:
@@ -235,6 +241,14 @@ class SnapMarkerObserver:
         if error > self.max_epipolar_px:
             raise self._reject(f"the left and right snaps are {error:.2f} px off the epipolar line "
                                f"(> {self.max_epipolar_px:g} px): not the same point")
+        if self._predicted_camera is not None:
+            # Both snaps on one OTHER dark dot (a teat's hole in line with a hidden marker) pass the
+            # epipolar check; its depth gives it away.
+            found = triangulate(self.rig, left[None, :], right[None, :], method="optimal").points_mm[0]
+            offset = float(np.linalg.norm(found - self._predicted_camera))
+            if offset > self.max_offset_mm:
+                raise self._reject(f"the snapped point is {offset:.0f} mm from where the marker should be "
+                                   f"(> {self.max_offset_mm:g} mm): another dark dot (a teat's hole?), not the marker")
         self.accepted += 1
         return left, right
 

@@ -147,3 +147,44 @@ def test_with_no_transform_to_predict_from_an_operator_click_starts_the_snap(wor
         left, right = observer.observe()  # no controller position needed either
     assert len(clicks) == 1 and clicks[0][0].shape == (world.true_rig.left.height_px, world.true_rig.left.width_px)
     assert np.linalg.norm(left - true_left) < 0.1 and np.linalg.norm(right - true_right) < 0.1
+
+
+def test_in_the_lab_a_pose_where_the_teat_rig_hides_the_marker_is_dropped_and_named(world):
+    """The lab's frames show the teat rig: the marker put 40 mm behind a teat tip (seen from between
+    the cameras) is hidden in both views, and the teat's own hole, near where the marker should be
+    in both images, passes the epipolar check — its depth refuses it. That pose is dropped with its
+    reason; the others fit."""
+    from server.calibration.camera_to_robot_procedure import StereoImages
+
+    T_left, T_right = world.camera_poses(0.0)
+    tip = world.true_tips_robot(0.0)[0]
+    middle = 0.5 * (T_left[:3, 3] + T_right[:3, 3])
+    ray = (tip - middle) / np.linalg.norm(tip - middle)
+    targets = np.vstack([_targets(world, 7)[:6], tip + 40.0 * ray])
+    with sim_calibration_lab(seed=7, exact=True) as lab:
+        observer = snap_marker_observer(lab, world.true_rig, world.mount.T)
+        assert isinstance(observer.images, StereoImages)
+        cloud = run_point_cloud(lab.robot, observer, world.true_rig,
+                                poses=poses_for_marker_targets(targets, lab.marker_flange_mm),
+                                marker_flange_mm=lab.marker_flange_mm, speed="fast")
+    reasons = dict(cloud.rejected)
+    assert 6 in reasons and len(cloud.points_camera) >= 6, cloud.rejected
+    assert "another dark dot (a teat's hole?)" in reasons[6], reasons[6]
+    assert np.allclose(cloud.rigid.T_robot_camera[:3, 3], T_left[:3, 3], atol=0.2)
+    with pytest.raises(ValueError, match="stereo: expected the lab's stereo cameras"):
+        StereoImages(object())
+
+
+def test_an_operator_click_is_checked_for_both_images_finite_and_inside():
+    from server.calibration.camera_to_robot_procedure import check_click
+
+    left, right = check_click({"left": [10, 20.5], "right": (1359, 1023)}, (1360, 1024))
+    assert np.allclose(left, [10, 20.5]) and np.allclose(right, [1359, 1023])
+    for click, match in (({"left": [1, 2]}, r"click\.right: click the marker in both images"),
+                         ({"left": [1, 2], "right": [np.nan, 2]}, r"click\.right: the pixel must be finite"),
+                         ({"left": [1, 2, 3], "right": [1, 2]}, r"click\.left: expected two numbers"),
+                         ({"left": [1360, 2], "right": [1, 2]}, r"click\.left: \(1360, 2\) is outside the 1360×1024"),
+                         ({"left": [1, -1], "right": [1, 2]}, r"click\.left: .* outside"),
+                         ("nonsense", r"click: click the marker in both images")):
+        with pytest.raises(ValueError, match=match):
+            check_click(click, (1360, 1024))
