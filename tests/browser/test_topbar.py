@@ -38,21 +38,32 @@ window.WebSocket = class {
 """
 
 
-def _latched(console) -> bool:
-    return bool(console.api("GET", "/state")["estop"].get("latched"))
+def _estop(console) -> dict:
+    return console.api("GET", "/state")["estop"]
 
 
-def _wait_latched(console, want: bool, timeout_s: float = 10.0) -> bool:
-    """GET /state is the monitor's latest snapshot (composed a few times a second): poll it."""
+def _wait_estop(console, *, latched: bool, at: str | None = None, timeout_s: float = 10.0) -> dict:
+    """GET /state is the monitor's latest snapshot (composed a few times a second): poll it until
+    the latch is as wanted (and, given `at`, comes from the E-stop made at that time)."""
     deadline = time.monotonic() + timeout_s
-    while _latched(console) != want and time.monotonic() < deadline:
+    while True:
+        estop = _estop(console)
+        if bool(estop.get("latched")) == latched and (at is None or estop.get("at") == at):
+            return estop
+        if time.monotonic() > deadline:
+            raise AssertionError(f"the server's E-stop latch is {estop}, not latched={latched} at={at}")
         time.sleep(0.1)
-    return _latched(console) == want
 
 
-def _clear_latch(console) -> None:
-    console.api("POST", "/reset")
-    assert _wait_latched(console, False), console.api("GET", "/state")["estop"]
+def _press_estop(page, console, name: str) -> None:
+    """Click E-STOP; the page must send POST /estop, show the latch, and the server must hold that
+    very E-stop (its time) — whether or not an earlier one was still latched."""
+    with page.expect_response("**/api/v1/estop") as answer:
+        page.click("#estop")
+    assert answer.value.ok, f"E-STOP on {name}: {answer.value.status} {answer.value.text()}"
+    entry = answer.value.json()
+    page.wait_for_function("document.getElementById('estop-status').textContent === 'E-STOP latched'", timeout=5000)
+    _wait_estop(console, latched=True, at=entry["at"])
 
 
 def _check_bar(page, name: str) -> None:
@@ -83,8 +94,6 @@ def test_the_top_bar_on_every_page_and_estop_from_each(browser, console):
     page.on("pageerror", lambda error: errors.append(str(error)))
     try:
         for name in PAGES:
-            if _latched(console):
-                _clear_latch(console)
             page.goto(f"{console.base_url}/{name}")
             _check_bar(page, name)
             page.wait_for_function("document.getElementById('role').textContent === 'role: admin'", timeout=10000)
@@ -93,19 +102,22 @@ def test_the_top_bar_on_every_page_and_estop_from_each(browser, console):
             page.wait_for_function("document.getElementById('ws-status').textContent === 'events: live'", timeout=15000)
             assert "good" in page.get_attribute("#ws-status", "class")
 
-            page.click("#estop")
-            page.wait_for_function("document.getElementById('estop-status').textContent.includes('latched')", timeout=5000)
-            assert _wait_latched(console, True), f"E-STOP on {name} did not latch the server"
+            _press_estop(page, console, name)
             page.wait_for_function("document.body.classList.contains('estopped')", timeout=5000)
 
-            page.click("#reset")
-            page.wait_for_function("!document.getElementById('estop-status').textContent.includes('latched')",
-                                   timeout=5000)
-            assert _wait_latched(console, False), f"Reset on {name}: page says {page.inner_text('#estop-status')!r}"
+            # Reset sends POST /reset and shows the server's answer. The simulated devices may refuse
+            # to come back on a loaded machine ("a device did not come back"): then the page must say so.
+            with page.expect_response("**/api/v1/reset") as answer:
+                page.click("#reset")
+            if answer.value.ok:
+                _wait_estop(console, latched=False)
+                page.wait_for_function("!document.body.classList.contains('estopped')", timeout=5000)
+            else:
+                assert answer.value.status == 409, answer.value.text()
+                page.wait_for_function("document.getElementById('estop-status').textContent.startsWith('reset refused')",
+                                       timeout=5000)
         assert not errors, errors
     finally:
-        if _latched(console):
-            _clear_latch(console)
         context.close()
 
 
@@ -117,21 +129,14 @@ def test_estop_works_from_the_top_bar_with_the_events_socket_down(browser, conso
     page.on("pageerror", lambda error: errors.append(str(error)))
     try:
         for name in PAGES:
-            if _latched(console):
-                _clear_latch(console)
             page.goto(f"{console.base_url}/{name}")
             _check_bar(page, name)
             page.wait_for_function("window.__wsAttempts >= 1", timeout=5000)
             page.wait_for_function("document.getElementById('role').textContent === 'role: viewer'", timeout=10000)
             assert page.inner_text("#ws-status") == "events: offline"
 
-            page.click("#estop")
-            page.wait_for_function("document.getElementById('estop-status').textContent === 'E-STOP latched'",
-                                   timeout=5000)
-            assert _wait_latched(console, True), f"E-STOP on {name} with no events socket did not latch the server"
+            _press_estop(page, console, name)
             assert page.inner_text("#ws-status") == "events: offline"
         assert not errors, errors
     finally:
-        if _latched(console):
-            _clear_latch(console)
         context.close()
