@@ -377,15 +377,14 @@ function onEvent(message) {
     if (data.event === "progress" || data.event === "finished") onTask(data);
     else if (data.event === "captured") loadCaptures();
     else if (data.event === "stale" || data.event === "fresh") loadStatus();
-  } else if (message.type === "estop" || message.type === "reset") {
-    estopBar.show(message.type === "estop");
+  } else {
+    estopBar.event(message);
   }
 }
 
-let estopBar;
+const estopBar = wireEstop();
 
 async function start() {
-  estopBar = wireEstop();
   if (!(await fillTopbar())) return;
   document.getElementById("capture").addEventListener("click", captureNow);
   document.getElementById("auto-capture").addEventListener("click", () => startTask("auto_capture", "/calibration/sim/auto-capture",

@@ -205,12 +205,19 @@ function wireEstop(onChange) {
       onChange && onChange();
     });
   }
+  function show(latched) {
+    if (latched === true) { status.textContent = "E-STOP latched"; status.className = "estop-status latched"; }
+    else if (latched === false && status.classList.contains("latched")) { status.textContent = "clear"; status.className = "estop-status"; }
+    document.body.classList.toggle("estopped", latched === true);
+  }
   return {
     press,
-    show(latched) {
-      if (latched === true) { status.textContent = "E-STOP latched"; status.className = "estop-status latched"; }
-      else if (latched === false && status.classList.contains("latched")) { status.textContent = "clear"; status.className = "estop-status"; }
-      document.body.classList.toggle("estopped", latched === true);
+    show,
+    // An "estop" or "reset" message from the event socket: shown; false for any other message.
+    event(message) {
+      if (message.type !== "estop" && message.type !== "reset") return false;
+      show(message.type === "estop");
+      return true;
     },
   };
 }

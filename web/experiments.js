@@ -121,15 +121,14 @@ function onEvent(message) {
     if (!exp.current || data.run_id !== exp.current.run_id) return;
     if (data.event === "progress") setProgress(data.progress, data.message);
     else if (data.event === "finished") finished(data);
-  } else if (message.type === "estop" || message.type === "reset") {
-    estopBar.show(message.type === "estop");
+  } else {
+    estopBar.event(message);
   }
 }
 
-let estopBar;
+const estopBar = wireEstop();
 
 async function start() {
-  estopBar = wireEstop();
   if (!(await fillTopbar())) return;
   document.getElementById("runs-refresh").addEventListener("click", () => api("GET", "/experiments").then((b) => renderRuns(b.runs)));
   connectEvents(onEvent, setEventsStatus);

@@ -6,6 +6,7 @@ them — also when the events WebSocket cannot connect at all.
 
 from __future__ import annotations
 
+import contextlib
 import time
 
 import pytest
@@ -88,17 +89,34 @@ def _check_bar(page, name: str) -> None:
     assert page.locator("#estop").is_visible()
 
 
-def test_the_top_bar_on_every_page_and_estop_from_each(browser, console):
-    context, page = sign_in(browser, console, console.admin_token, "index.html")
+@contextlib.contextmanager
+def _signed_in(browser, console, token: str, init_script: str | None = None):
+    """A signed-in page (init_script runs on every page opened after the sign-in); no page errors."""
+    context, page = sign_in(browser, console, token, "dashboard.html")
+    if init_script:
+        context.add_init_script(init_script)
     errors: list[str] = []
     page.on("pageerror", lambda error: errors.append(str(error)))
     try:
+        yield page
+        assert not errors, errors
+    finally:
+        context.close()
+
+
+def _open(page, console, name: str, role: str) -> None:
+    """Open a page: its top bar as every page has it, filled in with the server's mode and the role."""
+    page.goto(f"{console.base_url}/{name}")
+    _check_bar(page, name)
+    page.wait_for_function(f"document.getElementById('role').textContent === 'role: {role}'", timeout=10000)
+    page.wait_for_function("!document.getElementById('mode').textContent.includes('…')", timeout=10000)
+    assert "server unreachable" not in page.inner_text("#mode")
+
+
+def test_the_top_bar_on_every_page_and_estop_from_each(browser, console):
+    with _signed_in(browser, console, console.admin_token) as page:
         for name in PAGES:
-            page.goto(f"{console.base_url}/{name}")
-            _check_bar(page, name)
-            page.wait_for_function("document.getElementById('role').textContent === 'role: admin'", timeout=10000)
-            page.wait_for_function("!document.getElementById('mode').textContent.includes('…')", timeout=10000)
-            assert "server unreachable" not in page.inner_text("#mode")
+            _open(page, console, name, "admin")
             page.wait_for_function("document.getElementById('ws-status').textContent === 'events: live'", timeout=15000)
             assert "good" in page.get_attribute("#ws-status", "class")
 
@@ -107,6 +125,14 @@ def test_the_top_bar_on_every_page_and_estop_from_each(browser, console):
 
             # Reset sends POST /reset and shows the server's answer. The simulated devices may refuse
             # to come back on a loaded machine ("a device did not come back"): then the page must say so.
+            # (The operator page re-reads the state after either answer, so a refusal's text may be
+            # replaced by "E-STOP latched" at once: every text the status takes is recorded.)
+            page.evaluate("""() => {
+              const status = document.getElementById('estop-status');
+              window.__statusTexts = [];
+              new MutationObserver(() => window.__statusTexts.push(status.textContent))
+                .observe(status, { childList: true, characterData: true, subtree: true });
+            }""")
             with page.expect_response("**/api/v1/reset") as answer:
                 page.click("#reset")
             if answer.value.ok:
@@ -114,29 +140,16 @@ def test_the_top_bar_on_every_page_and_estop_from_each(browser, console):
                 page.wait_for_function("!document.body.classList.contains('estopped')", timeout=5000)
             else:
                 assert answer.value.status == 409, answer.value.text()
-                page.wait_for_function("document.getElementById('estop-status').textContent.startsWith('reset refused')",
-                                       timeout=5000)
-        assert not errors, errors
-    finally:
-        context.close()
+                page.wait_for_function("window.__statusTexts.some((t) => t.startsWith('reset refused'))", timeout=5000)
+                assert _estop(console)["latched"]
 
 
 def test_estop_works_from_the_top_bar_with_the_events_socket_down(browser, console):
-    viewer = console.token("viewer")
-    context, page = sign_in(browser, console, viewer, "dashboard.html")
-    context.add_init_script(NO_SOCKET)
-    errors: list[str] = []
-    page.on("pageerror", lambda error: errors.append(str(error)))
-    try:
+    with _signed_in(browser, console, console.token("viewer"), NO_SOCKET) as page:
         for name in PAGES:
-            page.goto(f"{console.base_url}/{name}")
-            _check_bar(page, name)
+            _open(page, console, name, "viewer")
             page.wait_for_function("window.__wsAttempts >= 1", timeout=5000)
-            page.wait_for_function("document.getElementById('role').textContent === 'role: viewer'", timeout=10000)
             assert page.inner_text("#ws-status") == "events: offline"
 
             _press_estop(page, console, name)
             assert page.inner_text("#ws-status") == "events: offline"
-        assert not errors, errors
-    finally:
-        context.close()
