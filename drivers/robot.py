@@ -23,6 +23,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from core.frames import transform_from_xyz_rpy
+from core.workspace import Workspace
 from core.validation import as_array, as_transform
 from drivers.base import Device
 from drivers.errors import DeviceError, DeviceFaultError
@@ -68,43 +69,6 @@ class RobotBusyError(DeviceError):
 
 class RobotFaultError(DeviceFaultError):
     """The controller is in a fault or E-stop state and refuses moves: clear it, then reset()."""
-
-
-@dataclass(frozen=True)
-class Workspace:
-    """An axis-aligned box in the robot frame (mm) that the flange must stay inside.
-
-    The box is convex, so a straight-line move between two poses inside it stays inside it.
-    """
-
-    x_min_mm: float
-    x_max_mm: float
-    y_min_mm: float
-    y_max_mm: float
-    z_min_mm: float
-    z_max_mm: float
-
-    def __post_init__(self) -> None:
-        for axis in AXES:
-            low, high = self.bounds(axis)
-            if not (math.isfinite(low) and math.isfinite(high) and low < high):
-                raise ValueError(f"workspace {axis}: need finite {axis}_min_mm < {axis}_max_mm, got {low}, {high}")
-
-    def bounds(self, axis: str) -> tuple[float, float]:
-        return getattr(self, f"{axis}_min_mm"), getattr(self, f"{axis}_max_mm")
-
-    def violation(self, xyz_mm: Sequence[float]) -> tuple[str, str, float, float] | None:
-        """None if inside, else (axis, "min"|"max", limit_mm, value_mm) of the first axis out."""
-        for axis, value in zip(AXES, xyz_mm):
-            low, high = self.bounds(axis)
-            if not value >= low:  # also catches NaN
-                return axis, "min", low, float(value)
-            if not value <= high:
-                return axis, "max", high, float(value)
-        return None
-
-    def contains(self, xyz_mm: Sequence[float]) -> bool:
-        return self.violation(xyz_mm) is None
 
 
 @dataclass(frozen=True)

@@ -72,7 +72,6 @@ __all__ = [
     "Step",
     "DeviceState",
     "Plan",
-    "WorkspaceBox",
     "PlanCheck",
     "validate",
     "sample_states",
@@ -496,27 +495,6 @@ def sample_states(plan: Plan, times_s: ArrayLike, limits: MotionLimits) -> tuple
 
 
 @dataclass(frozen=True)
-class WorkspaceBox:
-    """The robot's workspace: an axis-aligned box for the flange (mm), as the robot driver's config.
-
-    `validate` accepts this or any object with the same six attributes (e.g. drivers.robot.Workspace).
-    """
-
-    x_min_mm: float
-    x_max_mm: float
-    y_min_mm: float
-    y_max_mm: float
-    z_min_mm: float
-    z_max_mm: float
-
-    def __post_init__(self) -> None:
-        for axis in "xyz":
-            low, high = getattr(self, f"{axis}_min_mm"), getattr(self, f"{axis}_max_mm")
-            if not (math.isfinite(low) and math.isfinite(high) and low < high):
-                raise ValueError(f"workspace {axis}: need finite {axis}_min_mm < {axis}_max_mm, got {low}, {high}")
-
-
-@dataclass(frozen=True)
 class PlanCheck:
     ok: bool
     reasons: tuple[str, ...]
@@ -659,7 +637,7 @@ def validate(plan: Plan, workspace: Any, *, constants: EffectorConstants, limits
         raise ValueError(f"plan: expected a Plan, got {type(plan).__name__}")
     for attr in ("x_min_mm", "x_max_mm", "y_min_mm", "y_max_mm", "z_min_mm", "z_max_mm"):
         if not hasattr(workspace, attr):
-            raise ValueError(f"workspace: expected a box with {attr} (WorkspaceBox or drivers.robot.Workspace)")
+            raise ValueError(f"workspace: expected a box with {attr} (core.workspace.Workspace)")
     reasons: list[str] = list(plan.reasons)
     names: dict[str, Step] = {}
     for step in plan.steps:

@@ -32,6 +32,7 @@ import serial
 from numpy.typing import NDArray
 
 from core.frames import transform_from_xyz_rpy, xyz_rpy_from_transform
+from core.workspace import Workspace
 from drivers.digital_io import DEFAULT_INPUT_BITS, DEFAULT_OUTPUT_BITS, DigitalIO, IOChannels
 from drivers.errors import ConfigError, DeviceNotConnectedError, DeviceProtocolError, DeviceTimeoutError
 from drivers.registry import register_device
@@ -42,7 +43,6 @@ from drivers.robot import (
     RobotMoveError,
     RobotWorkspaceError,
     SpeedLimits,
-    Workspace,
 )
 from drivers.robot_line import protocol as p
 

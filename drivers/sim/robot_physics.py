@@ -38,7 +38,7 @@ from scipy.spatial.transform import Rotation, Slerp
 from core.motion_profile import TrapezoidalProfile
 from core.validation import as_finite_scalar, as_transform
 from drivers.digital_io import INPUT_NAMES, OUTPUT_NAMES
-from drivers.robot import Workspace
+from core.workspace import Workspace
 
 TABLE_5_4_MEAN_MM = (-0.44, -0.45, 0.02)
 TABLE_5_4_SIGMA_MM = (0.25, 0.186, 0.34)

@@ -47,7 +47,8 @@ from core.planning.limits import MotionLimits
 from dataclasses import replace
 
 from core.planning.mothership import cups_on_time_s, park_state, plan_application, plan_cycle, plan_retrieval
-from core.planning.plan import WorkspaceBox, tracking_lag_mm, validate
+from core.planning.plan import tracking_lag_mm, validate
+from core.workspace import Workspace
 from core.tracking.platform import RotaryPlatform
 from drivers.config_files import load_toml
 from server.bench.registry import BenchContext, Benchmark, Figure
@@ -56,7 +57,7 @@ BENCH = "cycle"
 ROTARY_BENCH = "cycle_rotary"
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"
 DEFAULT_STALL_ORIGIN_MM = (1660.0, 57.0, 250.0)
-DEFAULT_WORKSPACE = WorkspaceBox(200.0, 1900.0, -1200.0, 1200.0, 100.0, 1500.0)
+DEFAULT_WORKSPACE = Workspace(200.0, 1900.0, -1200.0, 1200.0, 100.0, 1500.0)
 TARGET_MEDIAN_S = 10.0  # a human's time in a working rotary parlour (thesis §1.1)
 TEATS_KNOWN_S = 5.0     # the executor bench's "teats known" 5 s after the stall arrives (an operator clicking)
 ROTARY_SPEED_MM_S = 100.0  # "a typical speed (about 0.1 m/s at the stall)", issue 5
@@ -73,13 +74,13 @@ def _stall_origin_mm() -> np.ndarray:
     return np.asarray(DEFAULT_STALL_ORIGIN_MM)
 
 
-def _workspace() -> WorkspaceBox:
+def _workspace() -> Workspace:
     path = CONFIG_DIR / "default.toml"
     if path.exists():
         robot = load_toml(path).get("devices", {}).get("robot", {})
         keys = ("x_min_mm", "x_max_mm", "y_min_mm", "y_max_mm", "z_min_mm", "z_max_mm")
         if all(k in robot for k in keys):
-            return WorkspaceBox(*(float(robot[k]) for k in keys))
+            return Workspace(*(float(robot[k]) for k in keys))
     return DEFAULT_WORKSPACE
 
 

@@ -10,7 +10,7 @@ import pytest
 
 from core.effector import EffectorConstants
 from core.planning.limits import MotionLimits
-from core.planning.plan import WorkspaceBox
+from core.workspace import Workspace
 
 CONFIG = Path(__file__).resolve().parents[3] / "config"
 STALL = np.array([1660.0, 57.0, 250.0])  # config/world.toml [world.cow] stall_origin_mm
@@ -32,8 +32,8 @@ def limits() -> MotionLimits:
 
 
 @pytest.fixture(scope="session")
-def workspace() -> WorkspaceBox:
-    return WorkspaceBox(200.0, 1900.0, -1200.0, 1200.0, 100.0, 1500.0)  # config/default.toml [devices.robot]
+def workspace() -> Workspace:
+    return Workspace(200.0, 1900.0, -1200.0, 1200.0, 100.0, 1500.0)  # config/default.toml [devices.robot]
 
 
 def cow_tips(rear_gap=90.0, front_gap=170.0, front_rear=130.0, height=426.0, yaw_deg=0.0, centre=STALL[:2]):

@@ -27,13 +27,13 @@ from core.planning.plan import (
     Plan,
     RobotTrack,
     SetOutputs,
-    WorkspaceBox,
     resolve_start_times,
     sample_states,
     tracking_lag_mm,
     validate,
 )
 from core.tracking.platform import RotaryPlatform
+from core.workspace import Workspace
 from tests.core.planning.conftest import STALL, cow_tips
 
 
@@ -91,7 +91,7 @@ def test_teats_too_close_to_the_legs_for_the_unfolded_arms_are_unreachable(limit
 
 
 def test_workspace_refusal_gives_a_plan_with_the_reason(limits, constants):
-    small = WorkspaceBox(200.0, 1500.0, -1200.0, 1200.0, 100.0, 1500.0)
+    small = Workspace(200.0, 1500.0, -1200.0, 1200.0, 100.0, 1500.0)
     plan = plan_application(cow_tips(), constants, limits, workspace=small)
     assert not plan.ok and plan.steps == ()
     assert any("x_max_mm = 1500.0" in r and "approach" in r for r in plan.reasons)
@@ -391,7 +391,7 @@ def test_rotary_workspace_downstream_is_refused_with_how_much_earlier(limits, co
     lo = min(p[1, 3] for s in plan.info["refused_steps"] if hasattr(s.action, "path") for p in s.action.path)
     assert lo < workspace.y_min_mm
     # a wider workspace takes the same cow
-    wide = WorkspaceBox(200.0, 1900.0, -2500.0, 1200.0, 100.0, 1500.0)
+    wide = Workspace(200.0, 1900.0, -2500.0, 1200.0, 100.0, 1500.0)
     assert plan_application(tips0, constants, follow, schedule="sequential", predict_tips_at=predict,
                             workspace=wide).ok
 

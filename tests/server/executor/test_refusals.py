@@ -9,7 +9,7 @@ from core.effector import EffectorConstants, flange_pose
 from core.planning.envelope import LegsEnvelope
 from core.planning.plan import DeviceState, Plan, RobotMove, Step
 from drivers.config_files import load_toml
-from drivers.robot import Workspace
+from core.workspace import Workspace
 from server.executor import NoValidPlanError, TargetGuard, TargetRefusedError
 from tests.server.executor.conftest import movel_count
 
