@@ -18,10 +18,14 @@ Table 5.4 offset. `placement_*` shows which one matters: the robot is commanded 
 on each estimated tip and the true distance from the true tip is measured — it is what the
 robot-realised figure predicts (exactly so on a robot with the bias but no per-move scatter).
 
-Measurement: the marker (drivers/sim/render/marker.py) is snapped in both rendered images
+Measurement — the hardware's path: at each pose, after the robot twin reports stopped, a pair is
+read from the lab's stereo cameras (drivers/cameras/sim_camera.SimStereoPair on the twin's clock;
+the world draws the effector and the marker, drivers/sim/render/marker.py, on the twin's TRUE
+flange, with the teat rig in place) and the marker is snapped in both images
 (server.calibration.camera_to_robot_procedure.SnapMarkerObserver) near the pixels predicted from
-the calibration under test and a camera→robot guess ~5 mm / 0.3° off the mount (~20 px in the images); the true marker
-position is used only by the oracle cross-check (`marker_image_path_vs_oracle_max_mm`).
+the calibration under test and a camera→robot guess ~5 mm / 0.3° off the mount (~20 px in the
+images). A pose where the rig hides the marker is dropped and named (`marker_poses_rejected`). The
+true marker position is used only by the oracle cross-check (`marker_image_path_vs_oracle_max_mm`).
 
 Two references for the point-cloud re-fit (server/calibration/camera_to_robot_procedure.py):
 "robot" (the controller's positions; automatic) and "microscribe" (the simulated probe on the

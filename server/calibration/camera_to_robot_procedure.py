@@ -40,15 +40,16 @@ itself is unbiased. Neither holds in the thesis's lab: §2.1.5 set the probe's f
 robot moves (so the registration inherits the robot's bias), and Tables 6.2–6.3 give the probe
 a mean error growing to (−1.2, 0.04, −1.25) mm 500 mm from its base. Measured by the calibration
 benchmark (`mothership bench --only calibration --seed 0`, 48 positions × 2 visits, marker snapped
-in rendered images, tip medians over the volume, robot-realised / world frame): robot reference
-0.04 / 0.65 mm; microscribe with its frame registered from robot poses 0.12 / 0.70 mm; microscribe
-with the true frame 2.0 / 1.66 mm (its own bias); only a probe with Table 6.2's error at every
-reach AND its true frame reaches 0.13 mm in the world frame (0.60 mm robot-realised: the offset
-then hits the cups). Repeatability (ten recalibrations from 15 of 20 views, each re-fitted, the
-largest tip distance over the volume): 0.40 mm (median run 0.15) with the robot reference, 0.18 mm
-with the microscribe; with the old 24 × 1 cloud 0.42 mm (median run 0.33). Both parts matter
-now: the stereo subsets alone (error-free robot) 0.18 mm, the re-fit's own robot noise (same
-stereo calibration re-fitted) 0.21 mm; the marker snap costs < 0.01 mm.
+in pairs from the lab's cameras with the teat rig in place — 4 of the 48 positions dropped, the rig
+hiding the marker in one view — tip medians over the volume, robot-realised / world frame): robot
+reference 0.05 / 0.66 mm; microscribe with its frame registered from robot poses 0.12 / 0.70 mm;
+microscribe with the true frame 2.0 / 1.66 mm (its own bias); only a probe with Table 6.2's error
+at every reach AND its true frame reaches 0.13 mm in the world frame (0.61 mm robot-realised: the
+offset then hits the cups). Repeatability (ten recalibrations from 15 of 20 views, each re-fitted,
+the largest tip distance over the volume): 0.36 mm (median run 0.15) with the robot reference,
+0.17 mm with the microscribe; with the old 24 × 1 cloud 0.42 mm. Both parts matter: the stereo
+subsets alone (error-free robot) 0.18 mm, the re-fit's own robot noise (same stereo calibration
+re-fitted) 0.23 mm; the marker snap costs < 0.01 mm (0.007 mm against the true projections).
 Cost: the robot reference is automatic; the microscribe reference needs a person to put the
 probe tip on the marker and press the footswitch at every pose (and the registration poses).
 - `run_camera_on_effector` (c): cameras on the effector (eq. 3.26–3.28): a fixed point observed
