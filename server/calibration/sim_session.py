@@ -164,6 +164,10 @@ def sim_calibration_lab(table: Mapping[str, Any] | None = None, *, seed: int = 0
         x_L, theta = folded_joints(constants)
         world = build_world(table, clock=twin.clock, effector=_TwinFlangeJoints(twin.physics, x_L, theta),
                             constants=constants)
+        # Only the robot moves here and the pads stay off, so the cups cannot leave their stand
+        # (out of the floor cameras' view): the world need not sample the cup physics along every
+        # move (half the cost of a frame). The console's lab keeps them.
+        world.cups = None
         stereo = SimStereoPair(world, effects=render_effects(table), fps=rate, seed=seed)
         for camera in (stereo.left, stereo.right):
             camera.connect()
