@@ -43,6 +43,14 @@ Safety, checked every tick while a plan runs:
 - RobotTrack (rotary): segments in order, each after its offset and the previous EVT DONE, late
   ones re-solve their speed, abort when the stall cannot be caught, see `_robot_track`. A plan
   with an action the executor does not know is refused (check_plan), never skipped.
+- Stall drift (rotary, tracked plans): whenever the robot stands still (between two MOVELs, or
+  waiting for late arms) with part of the effector between the hind legs, the plan's stall motion
+  says where it is relative to the cow; the job aborts as soon as the drift by the time its next
+  move can start (link + the abort's own reaction) would exceed the slack the plan leaves beside
+  the effector in the band over the next move, less DRIFT_MARGIN_MM (`_stall_drift_check`; the
+  reason names both in mm). The retract then follows the stall (`_retract_with_stall`: down by the
+  stroke, hold while the arms fold, leave to the exit behind the legs, out to neutral).
+- A late rotary start whose re-plan finds no valid plan aborts with the planner's reasons.
 - Cups: every state change of any cup is an event; each job reports its four cups at the end,
   with their placement errors at the top of the stroke where the world (ground truth) is known.
 
@@ -68,10 +76,16 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from core.effector import actuator_targets_from_joints, arm_inverse, joints_from_actuators
-from core.planning.durations import robot_segment_length_mm, speed_for_duration
+from core.planning.durations import (
+    linear_move_duration_s,
+    robot_segment_length_mm,
+    servo_move_duration_s,
+    speed_for_duration,
+)
 from core.motion_profile import TrapezoidalProfile
 from core.planning.limits import MotionLimits
-from core.planning.mothership import neutral_pose, plan_application, plan_park, plan_retrieval
+from core.planning.envelope import envelope_violations
+from core.planning.mothership import _track_step, neutral_pose, plan_application, plan_park, plan_retrieval
 from core.planning.plan import (
     PHASES,
     CheckAttachment,
@@ -84,6 +98,8 @@ from core.planning.plan import (
     SetOutputs,
     Step,
     Wait,
+    sample_states,
+    sample_times,
     track_segment_ends_s,
     validate,
 )
@@ -120,7 +136,14 @@ KNOWN_ACTIONS = (RobotMove, RobotTrack, LinearMove, ServoMove, SetOutputs, Check
 ROBOT_ACTIONS = (RobotMove, RobotTrack)
 TRACK_LATE_S = 0.001      # a tracking segment sent later than this re-solves its speed to end on time
 TRACK_CATCH_UP_LINK_S = 0.01  # clock s assumed between solving a catch-up move and the robot starting it
-TRACK_MAX_FALL_BEHIND_S = 2.0  # a tracking step may run this much later than planned before the job aborts
+# Stall drift (a tracked plan, the effector between the legs): while the robot stands still the stall
+# carries the cow sideways past it; `_stall_drift_check` aborts once the drift by the time the next
+# move can start would use up the band's slack (no fixed allowed lateness: slack / stall speed).
+DRIFT_MARGIN_MM = 1.0        # kept free beside the effector beyond the plan's own excursions
+DRIFT_LINK_S = 0.02          # clock s from deciding to the robot moving (a MOVEL's link + its start)
+DRIFT_REACTION_WALL_S = 0.03  # wall s an abort takes to stop, recover and start the retract (× clock speed)
+DRIFT_WINDOW_S = 0.1         # clock s before a rest's planned time whose arm states count (arms run late)
+DRIFT_CHECK_WALL_S = 0.005   # wall s between drift checks from the plan loop (numpy holds the GIL)
 TRACK_MAX_END_LATE_S = 0.1  # ...and one that cannot, even flat out, ends at most this late, else the job aborts
 FOLLOW_PERIOD_S = 0.05   # clock seconds between arm-following updates during the rise
 FOLLOW_HISTORY = 5       # watch samples in the constant-velocity fit (0.25 s at 20 reads/s)
@@ -136,6 +159,30 @@ class _Estopped(Exception):
 
 class _Abort(Exception):
     pass
+
+
+@dataclass
+class _StallRest:
+    """Where the robot stands relative to the moving stall, between two moves of a tracked plan.
+
+    `pose` (4, 4): the robot frame pose it stands at since clock `since_s` (None: moving);
+    `slack_mm`: the room the plan leaves beside the effector in the legs band over the next move
+    (its own excursions and DRIFT_MARGIN_MM taken off); `base_mm`: the worst excess (≤ 0) of the
+    standing effector at `since_s`; `x_L` / `theta` (K, 4): the arm states that may be there;
+    `next_s`: when the next move is due (None: as soon as possible)."""
+
+    plan: Plan
+    pose: NDArray[np.float64] | None = None
+    since_s: float = 0.0
+    slack_mm: float = math.inf
+    base_mm: float = -math.inf
+    x_L: NDArray[np.float64] | None = None
+    theta: NDArray[np.float64] | None = None
+    next_s: float | None = None
+    lateral_mm_s: float = 0.0
+    plan_time_s: float = 0.0
+    ready: bool = False
+    where: str = ""
 
 
 class _Failure(Exception):
@@ -631,11 +678,23 @@ class JobExecutor:
                     time.sleep(0.001)
                 return plan
             # late: the targets were predicted for an earlier start — plan again from now
-            started = time.perf_counter()
-            probe_t0 = now + 0.05
-            plan = self._plan_application_at(run, run.teats, run.predict, probe_t0)
-            cost = (time.perf_counter() - started) * self._speed()
-            plan = self._plan_application_at(run, run.teats, run.predict, self.clock.now_s() + 2.0 * cost + 0.05)
+            late_ms = (now - plan.t0_s) * 1000.0
+            try:
+                started = time.perf_counter()
+                probe_t0 = now + 0.05
+                plan = self._plan_application_at(run, run.teats, run.predict, probe_t0)
+                cost = (time.perf_counter() - started) * self._speed()
+                plan = self._plan_application_at(run, run.teats, run.predict, self.clock.now_s() + 2.0 * cost + 0.05)
+            except NoValidPlanError as error:
+                # the stall went on while the retrieval ran late: refuse this cow (abort, cups held, the
+                # robot back to neutral), never a fault — nothing failed, the plan is just gone
+                run.job.planned["replan_refused"] = list(error.reasons)
+                raise _Abort(f"the application started {late_ms:.0f} ms late and the re-plan found no valid "
+                             f"plan: " + "; ".join(error.reasons)) from error
+            except ValueError as error:  # the planner's own refusal of its inputs (e.g. TrackingError)
+                run.job.planned["replan_refused"] = [str(error)]
+                raise _Abort(f"the application started {late_ms:.0f} ms late and the re-plan found no valid "
+                             f"plan: {error}") from error
             run.application = plan
         return plan
 
@@ -909,6 +968,8 @@ class JobExecutor:
             delay = max(0.0, self.clock.now_s() - float(step.start_s))
             # Can the first segment absorb the lateness (re-solved speed, at most TRACK_MAX_END_LATE_S
             # over)? Else first catch the stall-relative start pose with one move of its own.
+            # standing where the previous step left it: has the stall already carried it too far?
+            self._stall_drift_check(run, force=True)
             first = track.segments[0]
             target0 = stall_pose([first.stall_time_s + delay])[0] @ np.asarray(first.T_stall_flange, float)
             target0[:3, 3] += shift
@@ -916,7 +977,9 @@ class JobExecutor:
             need = TrapezoidalProfile(robot_segment_length_mm(current, target0, limits.robot_rotation_radius_mm),
                                       limits.robot_fast_speed_mm_s, limits.robot_acceleration_mm_s2).duration_s
             if delay > TRACK_LATE_S and need > span + TRACK_MAX_END_LATE_S:
+                self._note_moving(run)
                 delay, current = self._track_catch_up(run, plan, step, guard, deadline, shift, current)
+                self._note_rest(run, plan, current, float(step.start_s), f"before {step.name!r}")
                 ends = track_segment_ends_s(current, track, limits)
             step_start_s = float(step.start_s) + delay
             run.job.planned.setdefault("track_delay_ms", {})[step.name] = round(delay * 1000.0, 1)
@@ -927,6 +990,10 @@ class JobExecutor:
                 target = np.array(seg.T_robot_flange)
             target[:3, 3] += shift
             send_at = step_start_s + seg.start_offset_s
+            if stall_pose is not None:
+                rest = getattr(run, "_stall_rest", None)
+                if rest is not None and rest.plan is plan:
+                    rest.next_s = send_at  # the robot stands (at least) until then: planned, not drift
             while self.clock.now_s() < send_at:
                 if run.cancel.is_set():
                     raise Cancelled("tracking")
@@ -950,7 +1017,11 @@ class JobExecutor:
                         solved = limits.robot_fast_speed_mm_s
                 if solved is None and stall_pose is not None:
                     # On the platform: fall further behind the plan's clock rather than give up — the rest
-                    # of the step runs `extra` later, to where the stall-relative targets will then be.
+                    # of the step runs `extra` later, to where the stall-relative targets will then be —
+                    # as long as the robot, standing until it can move, keeps within the band's slack
+                    # (the drift check), and by no more than that slack lasts at the stall's speed.
+                    self._stall_drift_check(run, force=True)
+                    allowed_s = self._allowed_late_s(run)
                     extra = 0.0
                     for _ in range(12):
                         extra += max(0.02, now + fastest - (step_start_s + extra + ends[k][1]))
@@ -962,7 +1033,7 @@ class JobExecutor:
                                                      limits.robot_acceleration_mm_s2).duration_s
                         if now + fastest <= step_start_s + extra + ends[k][1] + 1e-6:
                             break
-                    if extra <= TRACK_MAX_FALL_BEHIND_S and now + fastest <= step_start_s + extra + ends[k][1] + 1e-6:
+                    if extra <= allowed_s and now + fastest <= step_start_s + extra + ends[k][1] + 1e-6:
                         delay += extra
                         step_start_s += extra
                         remaining = step_start_s + ends[k][1] - now
@@ -977,8 +1048,18 @@ class JobExecutor:
                 speed = max(speed, solved) if not longer else solved
             run.job.planned.setdefault("track_late_ms", {})[step.name] = round(max(
                 run.job.planned.get("track_late_ms", {}).get(step.name, 0.0), late * 1000.0), 2)
-            self.actions.robot_move(target, speed, guard, run.cancel, deadline,
-                                    on_start=(lambda k=k: on_segment(k - 1)) if k > 0 else None)
+            if stall_pose is None:
+                self.actions.robot_move(target, speed, guard, run.cancel, deadline,
+                                        on_start=(lambda k=k: on_segment(k - 1)) if k > 0 else None)
+            else:
+                def started(k: int = k) -> None:  # the MOVEL is accepted: the robot moves, no longer drifts
+                    self._note_moving(run)
+                    if k > 0:
+                        on_segment(k - 1)
+
+                self.actions.robot_move(target, speed, guard, run.cancel, deadline, on_start=started)
+                self._note_rest(run, plan, target, float(seg.stall_time_s),  # type: ignore[arg-type]
+                                f"{step.name!r} segment {k + 1}/{len(track.segments)}")
             current = target
 
     def _track_catch_up(self, run: _Run, plan: Plan, step: Step, guard: TargetGuard, deadline: float,
@@ -1014,6 +1095,244 @@ class JobExecutor:
         run.job.planned.setdefault("track_catch_up_ms", {})[step.name] = round(tau * 1000.0, 1)
         self.actions.robot_move(target, speed, guard, run.cancel, deadline)
         return max(0.0, now + tau - float(step.start_s)), target
+
+    # -- the robot relative to the moving stall (a tracked plan, the effector between the legs) --------
+
+    def _note_rest(self, run: _Run, plan: Plan, pose: NDArray[np.float64], plan_time_s: float, where: str = "") -> None:
+        """The robot stands at `pose` from now (its EVT DONE came back); `plan_time_s`: the clock time
+        the plan has it there. Cheap (the step thread's): the drift check completes it."""
+        run._stall_rest = _StallRest(plan, np.array(pose, float), self.clock.now_s(),  # type: ignore[attr-defined]
+                                     plan_time_s=float(plan_time_s), where=where)
+
+    def _note_moving(self, run: _Run) -> None:
+        rest = getattr(run, "_stall_rest", None)
+        if rest is not None:
+            rest.pose = None
+
+    def _drift_samples(self, plan: Plan) -> dict[str, NDArray[np.float64]]:
+        """The plan sampled every envelope_sample_dt_s (once per plan): times, arm states and the
+        worst excess over the moving legs band of the planned effector (≤ 0 inside, −inf outside)."""
+        cached = getattr(self, "_drift_cache", None)
+        if cached is not None and cached[0] is plan:
+            return cached[1]
+        t = sample_times(plan, self.limits.envelope_sample_dt_s)
+        T, x_L, theta = sample_states(plan, t, self.limits)
+        _, worst = envelope_violations(plan.envelope, self.lab.effector, T, x_L, theta, times_s=t)
+        out = {"t": t, "x_L": x_L, "theta": theta, "worst": worst}
+        self._drift_cache = (plan, out)
+        return out
+
+    def _rest_excess(self, rest: _StallRest, pose: NDArray[np.float64], times_s: list[float]) -> NDArray[np.float64]:
+        """(len(times_s),) worst excess over the band of the effector standing at `pose` (robot frame)
+        at those clock times, over the arm states `rest` allows (−inf: no part between the legs)."""
+        assert rest.x_L is not None and rest.theta is not None
+        k, n = rest.x_L.shape[0], len(times_s)
+        T = np.broadcast_to(pose, (n * k, 4, 4))
+        _, worst = envelope_violations(rest.plan.envelope, self.lab.effector, T, np.tile(rest.x_L, (n, 1)),  # type: ignore[arg-type]
+                                       np.tile(rest.theta, (n, 1)), times_s=np.repeat(np.asarray(times_s, float), k))
+        return worst.reshape(n, k).max(axis=1)
+
+    def _complete_rest(self, rest: _StallRest, pose: NDArray[np.float64]) -> None:
+        """The rest's slack (the plan's own room beside the effector over the next move, its excursions
+        and DRIFT_MARGIN_MM taken off), the standing effector's excess when it stopped, and how fast
+        the stall carries it sideways."""
+        data = self._drift_samples(rest.plan)
+        t = data["t"]
+        lo, hi = rest.plan_time_s - DRIFT_WINDOW_S, rest.plan_time_s + self.limits.track_segment_s + DRIFT_WINDOW_S
+        sel = (t >= lo) & (t <= hi)
+        if not sel.any():
+            sel = np.zeros(t.size, bool)
+            sel[int(np.argmin(np.abs(t - rest.plan_time_s)))] = True
+        states = np.unique(np.round(np.hstack([data["x_L"][sel], data["theta"][sel]]), 4), axis=0)
+        if len(states) > 8:
+            states = states[np.linspace(0, len(states) - 1, 8).round().astype(int)]
+        rest.x_L, rest.theta = states[:, :4], states[:, 4:]
+        base, later = self._rest_excess(rest, pose, [rest.since_s, rest.since_s + 1.0])
+        planned = float(np.max(data["worst"][sel]))
+        room = min(-planned if math.isfinite(planned) else math.inf, -float(base))
+        rest.base_mm = float(base)
+        rest.slack_mm = room - DRIFT_MARGIN_MM
+        rest.lateral_mm_s = max(float(later - base), 0.0) if math.isfinite(base) else 0.0
+        rest.ready = True
+
+    def _drift_reaction_s(self) -> float:
+        """Clock s from a drift abort to the retract moving: the link, plus stop/recover/plan at this clock's speed."""
+        speed = self._speed()
+        wall = DRIFT_REACTION_WALL_S + DRIFT_CHECK_WALL_S
+        return DRIFT_LINK_S + (wall * speed if math.isfinite(speed) else 0.0)
+
+    def _allowed_late_s(self, run: _Run) -> float:
+        """How much longer than planned the robot may stand still where it stands: the slack over the
+        stall's sideways speed, less the reaction time (inf when nothing of it is between the legs)."""
+        rest = getattr(run, "_stall_rest", None)
+        pose = rest.pose if rest is not None else None
+        if rest is None or pose is None:
+            return math.inf
+        if not rest.ready:
+            self._complete_rest(rest, pose)
+        if not math.isfinite(rest.base_mm) or rest.lateral_mm_s <= 1e-9:
+            return math.inf
+        return max(0.0, rest.slack_mm / rest.lateral_mm_s - self._drift_reaction_s())
+
+    def _stall_drift_check(self, run: _Run, *, force: bool = False) -> None:
+        """Abort if the robot, standing still with part of the effector between the hind legs, would be
+        carried (relative to the cow) out of the band's slack by the time its next move can start.
+
+        The stall-relative position is the plan's prediction (the legs band's motion,
+        `plan.envelope.T_robot_stall`: the StallPrediction's carried teats) applied to where the robot
+        stands since its last EVT DONE (`_StallRest`, set by `_robot_track`); the next move can start
+        at max(now, its planned send) + the link + the abort's own reaction (`_drift_reaction_s`)."""
+        rest = getattr(run, "_stall_rest", None)
+        if rest is None or not run.under_cow:
+            return
+        pose = rest.pose
+        if pose is None:  # moving: the plan's (re-solved) segment is running
+            return
+        wall = time.monotonic()
+        if not force and wall - getattr(run, "_drift_checked", 0.0) < DRIFT_CHECK_WALL_S:
+            return
+        run._drift_checked = wall  # type: ignore[attr-defined]
+        if not rest.ready:
+            self._complete_rest(rest, pose)
+        if not math.isfinite(rest.base_mm):  # no part of the effector between the legs
+            return
+        now = self.clock.now_s()
+        due = rest.next_s if rest.next_s is not None else now
+        t_next = max(now, due) + self._drift_reaction_s()
+        drift = float(self._rest_excess(rest, pose, [t_next])[0]) - rest.base_mm
+        planned = run.job.planned
+        planned["stall_drift_max_mm"] = round(max(planned.get("stall_drift_max_mm", 0.0), drift), 2)
+        if drift > rest.slack_mm:
+            envelope = rest.plan.envelope
+            drift_now = float(self._rest_excess(rest, pose, [now])[0]) - rest.base_mm
+            planned["stall_drift_abort"] = {
+                "drift_now_mm": round(drift_now, 2), "drift_at_next_move_mm": round(drift, 2),
+                "slack_mm": round(rest.slack_mm, 2), "margin_mm": DRIFT_MARGIN_MM,
+                "stood_s": round(now - rest.since_s, 3), "reaction_s": round(t_next - max(now, due), 3),
+                "where": rest.where, "band_half_width_mm": round(float(envelope.half_width_mm), 2)}  # type: ignore[union-attr]
+            allowed = (rest.slack_mm / rest.lateral_mm_s if rest.lateral_mm_s > 1e-9 else math.inf)
+            raise _Abort(
+                f"stall drift: the robot stands still between the hind legs (after {rest.where or 'a move'}, "
+                f"{run.phase}) and the stall would carry the cow "
+                f"{drift:.1f} mm sideways relative to it by the time its next move can start "
+                f"({(t_next - rest.since_s) * 1000:.0f} ms after it stopped), more than the {rest.slack_mm:.1f} mm "
+                f"slack beside the effector (band ±{envelope.half_width_mm:g} mm, the plan's own excursions and "  # type: ignore[union-attr]
+                f"{DRIFT_MARGIN_MM:g} mm margin kept; at {rest.lateral_mm_s:.0f} mm/s that allows "
+                f"{allowed * 1000:.0f} ms)")
+
+    def _retract_with_stall(self, run: _Run) -> bool:
+        """After an abort of a tracked plan with the effector between the legs: retract as the plan's
+        own retract does, following the stall — down by the stroke (back onto the plan's stall-relative
+        path), hold under the udder while the arms fold, leave to the exit behind the legs, then out to
+        neutral. False (nothing done) when the plan is not a tracked one or nothing is between the legs."""
+        rest = getattr(run, "_stall_rest", None)
+        run._stall_rest = None  # type: ignore[attr-defined]
+        plan = run.application
+        if (not run.under_cow or plan is None or run.predict is None or plan.envelope is None
+                or not plan.envelope.moving or not any(isinstance(s.action, RobotTrack) for s in plan.steps)):
+            return False
+        lab, limits, env = self.lab, self.limits, plan.envelope
+        M = env.T_robot_stall
+        T = np.asarray(lab.robot.pose(), float)
+        state = self.device_state()
+        now = self.clock.now_s()
+        _, worst = envelope_violations(env, lab.effector, T[None], np.asarray(state.x_L_mm, float)[None],
+                                       np.asarray(state.theta_rad, float)[None], along_margin_mm=50.0, times_s=[now])
+        if not math.isfinite(float(worst[0])):
+            return False  # behind the legs (the approach): the static retract is safe
+        guard = TargetGuard(lab.robot.workspace, lab.effector)
+        cancel = threading.Event()
+
+        def check() -> None:
+            if self._latched_by is not None:
+                raise _Estopped()
+
+        def follow(name: str, T_from: NDArray[np.float64], Q_to: NDArray[np.float64], **kw: Any) -> NDArray[np.float64]:
+            """A tracked move planned from now (`_track_step`: rest-to-rest segments on the stall-relative
+            path); each segment goes to its stall-relative pose where the stall will be when it ends —
+            sent late (the host, the links), the rest of the move runs that much later (the cow-relative
+            path kept, never cut short)."""
+            check()
+            t_start = self.clock.now_s() + DRIFT_LINK_S
+            step = _track_step(name, "retracting", T_from, t_start, Q_to, env, limits, **kw)
+            track = step.action
+            assert isinstance(track, RobotTrack)
+            ends = track_segment_ends_s(T_from, track, limits)
+            delay, current = 0.0, np.asarray(T_from, float)
+            for k, seg in enumerate(track.segments):
+                check()
+                send_at = t_start + seg.start_offset_s + delay
+                while self.clock.now_s() < send_at:
+                    time.sleep(min(0.001, max(self.clock.real_seconds(send_at - self.clock.now_s()), 0.0002)))
+                now_k = self.clock.now_s()
+                delay += max(0.0, now_k - send_at)
+                span = ends[k][1] - seg.start_offset_s
+                target = M([seg.stall_time_s + delay])[0] @ np.asarray(seg.T_stall_flange, float)
+                length = robot_segment_length_mm(current, target, limits.robot_rotation_radius_mm)
+                speed = (speed_for_duration(length, span, limits.robot_acceleration_mm_s2, limits.robot_fast_speed_mm_s)
+                         if length > 1e-6 else None) or limits.robot_fast_speed_mm_s
+                self.actions.robot_move(target, speed, guard, cancel, self.actions.deadline(span + 1.0))
+                current = target
+            run.job.planned.setdefault("retract_track_delay_ms", {})[name] = round(delay * 1000.0, 1)
+            return current
+
+        try:
+            Q_now = np.linalg.solve(M([now])[0], T)
+            Q_down = Q_now.copy()
+            if rest is not None and rest.plan is plan:  # back onto the plan's stall-relative path, sideways
+                T_plan = sample_states(plan, [rest.plan_time_s], limits)[0][0]
+                Q_down = np.linalg.solve(M([rest.plan_time_s])[0], T_plan)
+            Q_down[2, 3] = max(T[2, 3] - limits.stroke_mm, lab.robot.workspace.z_min_mm)
+            u = limits.track_speed_mm_s
+            T_cur = follow("abort_down", T, Q_down, relative_speed_mm_s=u)
+            x_home = np.array([arm.linear_home_mm for arm in lab.effector.arms])
+            th_home = np.array([arm.theta_home_rad for arm in lab.effector.arms])
+            folded: dict[str, BaseException] = {}
+
+            def fold() -> None:
+                try:
+                    self.actions.servo_move(th_home, (0, 1, 2, 3), guard, cancel, self.actions.deadline(2.0))
+                    if np.any(np.abs(np.asarray(state.x_L_mm, float) - x_home) > 0.01):
+                        self.actions.linear_move(x_home, guard, cancel, self.actions.deadline(4.0))
+                except BaseException as error:  # noqa: BLE001 - handed back below
+                    folded["error"] = error
+
+            folding = threading.Thread(target=fold, name="abort-fold", daemon=True)
+            folding.start()
+            fold_s = (servo_move_duration_s(state.theta_rad, th_home, limits.servo_speed_rad_s,
+                                            limits.servo_acceleration_rad_s2)
+                      + linear_move_duration_s(state.x_L_mm, x_home, limits.linear_speed_mm_s,
+                                               limits.linear_acceleration_mm_s2))
+            try:
+                T_cur = follow("abort_hold_fold", T_cur, Q_down, min_duration_s=max(fold_s, limits.track_segment_s))
+                give_up = time.monotonic() + 6.0
+                while folding.is_alive() and time.monotonic() < give_up:  # the fold runs late: keep holding
+                    T_cur = follow("abort_hold_fold", T_cur, Q_down, min_duration_s=limits.track_segment_s)
+            finally:
+                if folding.is_alive():
+                    cancel.set()
+                folding.join(2.0)
+            if "error" in folded:
+                raise folded["error"]
+            leave = next((s for s in plan.steps if s.name == "leave"), None)
+            if leave is not None and isinstance(leave.action, RobotTrack):
+                Q_exit = np.array(leave.action.segments[-1].T_stall_flange, float)
+            else:
+                Q_exit = np.linalg.solve(M([plan.t0_s])[0], np.asarray(plan.info["entry_pose"], float))
+            Q_exit[2, 3] = Q_down[2, 3]
+            T_cur = follow("abort_leave", T_cur, Q_exit, relative_speed_mm_s=u)
+        except ValueError as error:  # TrackingError: no rest-to-rest move keeps up
+            raise _Failure(f"retract following the stall: {error}") from error
+        fast = limits.robot_fast_speed_mm_s
+        back = T_cur.copy()
+        back[0, 3] = min(back[0, 3], limits.neutral_xyz[0])
+        for pose in ([back] if back[0, 3] < T_cur[0, 3] - 1e-6 else []) + [neutral_pose(limits)]:
+            check()
+            length = float(np.linalg.norm(pose[:3, 3] - lab.robot.pose()[:3, 3]))
+            self.actions.robot_move(pose, fast, guard, cancel, self.actions.deadline(length / fast + 2.0))
+        run.job.planned["retract"] = "followed the stall"
+        self._observe()
+        return True
 
     @contextmanager
     def _following(self, run: _Run, guard: TargetGuard, active: bool) -> Iterator[None]:
@@ -1220,6 +1539,7 @@ class JobExecutor:
                 raise _Abort(f"the cow moved (cow_movement input) while {run.phase}")
             if run.teat_watch is not None and run.phase in WATCH_PHASES:
                 self._check_teats(run)
+        self._stall_drift_check(run)
 
     def _check_teats(self, run: _Run) -> None:
         track = run.track
@@ -1330,6 +1650,8 @@ class JobExecutor:
     def _retract(self, run: _Run) -> None:
         """Down first (by the stroke), fold the arms, then out (through the entry point if under the cow) to neutral."""
         self._set_state(run, "retracting")
+        if self._retract_with_stall(run):  # a tracked plan between the legs: follow the stall out
+            return
         cancel = threading.Event()
         guard = TargetGuard(self.lab.robot.workspace, self.lab.effector)
         limits = self.limits

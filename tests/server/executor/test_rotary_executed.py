@@ -14,7 +14,11 @@ from server.bench.bench_rotary import run_rotary_cow
 from server.executor import JobExecutor, prepare_lab
 from tests.server.executor.conftest import movel_count
 
-CLOCK = 4.0          # a fast clock: planning's wall time × 4 is stall travel, so a slow stall
+# A fast clock: planning's and the links' wall time × CLOCK is stall travel, so a slow stall. At 4× the
+# host's overhead (the servos ending ~0.6 s late, the plan's timeline sliding) left the robot standing
+# ~0.7 s under the cow after `enter`: the stall-drift check (test_rotary_drift.py) now aborts that
+# (≈ 21 mm of drift against ≈ 21-25 mm of slack); 2× keeps the wait inside the slack on this host.
+CLOCK = 2.0
 STALL_MM_S = 30.0
 
 
@@ -38,6 +42,8 @@ def test_a_stall_from_upstream_is_tracked_on_the_twins(rotary_lab):
     record = run_rotary_cow(lab, executor, limits, 50003, np.random.default_rng(1), speed_mm_s=STALL_MM_S,
                             timeout_s=120.0)
     assert record["state"] == "done", record.get("reason") or record.get("reasons")
+    planned = executor._jobs[executor._order[-1]].planned  # noqa: SLF001
+    assert "stall_drift_max_mm" in planned  # the robot's stall-relative drift was watched between the legs
     assert record["clicked_upstream_mm"] > 0.0          # clicked with the stall still upstream, as seen then
     assert record["band"].startswith("own hock width")  # her record's band
     delays = executor._jobs[executor._order[-1]].planned.get("track_delay_ms", {})  # noqa: SLF001
