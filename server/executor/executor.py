@@ -140,8 +140,10 @@ TRACK_CATCH_UP_LINK_S = 0.01  # clock s assumed between solving a catch-up move 
 # carries the cow sideways past it; `_stall_drift_check` aborts once the drift by the time the next
 # move can start would use up the band's slack (no fixed allowed lateness: slack / stall speed).
 DRIFT_MARGIN_MM = 1.0        # kept free beside the effector beyond the plan's own excursions
-DRIFT_LINK_S = 0.02          # clock s from deciding to the robot moving (a MOVEL's link + its start)
-DRIFT_REACTION_WALL_S = 0.03  # wall s an abort takes to stop, recover and start the retract (× clock speed)
+DRIFT_LINK_S = 0.05          # clock s: a MOVEL's link, and the robot ramping up to the stall's speed (v / a)
+# wall s an abort takes to stop, recover and plan the retract (× clock speed): measured 0.054 s on the twins
+# (2 cores, load ≈ 1; test_rotary_drift.py: 0.215 s of clock at 4×), with room for a busier host
+DRIFT_REACTION_WALL_S = 0.07
 DRIFT_WINDOW_S = 0.1         # clock s before a rest's planned time whose arm states count (arms run late)
 DRIFT_CHECK_WALL_S = 0.005   # wall s between drift checks from the plan loop (numpy holds the GIL)
 TRACK_MAX_END_LATE_S = 0.1  # ...and one that cannot, even flat out, ends at most this late, else the job aborts
@@ -1209,7 +1211,8 @@ class JobExecutor:
                 "drift_now_mm": round(drift_now, 2), "drift_at_next_move_mm": round(drift, 2),
                 "slack_mm": round(rest.slack_mm, 2), "margin_mm": DRIFT_MARGIN_MM,
                 "stood_s": round(now - rest.since_s, 3), "reaction_s": round(t_next - max(now, due), 3),
-                "where": rest.where, "band_half_width_mm": round(float(envelope.half_width_mm), 2)}  # type: ignore[union-attr]
+                "where": rest.where, "band_half_width_mm": round(float(envelope.half_width_mm), 2),  # type: ignore[union-attr]
+                "decided_s": round(now, 4)}
             allowed = (rest.slack_mm / rest.lateral_mm_s if rest.lateral_mm_s > 1e-9 else math.inf)
             raise _Abort(
                 f"stall drift: the robot stands still between the hind legs (after {rest.where or 'a move'}, "
@@ -1234,12 +1237,15 @@ class JobExecutor:
         lab, limits, env = self.lab, self.limits, plan.envelope
         M = env.T_robot_stall
         T = np.asarray(lab.robot.pose(), float)
-        state = self.device_state()
         now = self.clock.now_s()
-        _, worst = envelope_violations(env, lab.effector, T[None], np.asarray(state.x_L_mm, float)[None],
-                                       np.asarray(state.theta_rad, float)[None], along_margin_mm=50.0, times_s=[now])
-        if not math.isfinite(float(worst[0])):
-            return False  # behind the legs (the approach): the static retract is safe
+        state = None
+        if rest is None or not rest.ready or not math.isfinite(rest.base_mm):  # not known to stand between the legs
+            state = self.device_state()  # (reads every drive: only when the drift check did not know)
+            _, worst = envelope_violations(env, lab.effector, T[None], np.asarray(state.x_L_mm, float)[None],
+                                           np.asarray(state.theta_rad, float)[None], along_margin_mm=50.0,
+                                           times_s=[now])
+            if not math.isfinite(float(worst[0])):
+                return False  # behind the legs (the approach): the static retract is safe
         guard = TargetGuard(lab.robot.workspace, lab.effector)
         cancel = threading.Event()
 
@@ -1253,7 +1259,7 @@ class JobExecutor:
             sent late (the host, the links), the rest of the move runs that much later (the cow-relative
             path kept, never cut short)."""
             check()
-            t_start = self.clock.now_s() + DRIFT_LINK_S
+            t_start = self.clock.now_s()  # at once: a late first send is absorbed below (the delay)
             step = _track_step(name, "retracting", T_from, t_start, Q_to, env, limits, **kw)
             track = step.action
             assert isinstance(track, RobotTrack)
@@ -1271,7 +1277,9 @@ class JobExecutor:
                 length = robot_segment_length_mm(current, target, limits.robot_rotation_radius_mm)
                 speed = (speed_for_duration(length, span, limits.robot_acceleration_mm_s2, limits.robot_fast_speed_mm_s)
                          if length > 1e-6 else None) or limits.robot_fast_speed_mm_s
-                self.actions.robot_move(target, speed, guard, cancel, self.actions.deadline(span + 1.0))
+                self.actions.robot_move(target, speed, guard, cancel, self.actions.deadline(span + 1.0),
+                                        on_start=lambda: run.job.planned.setdefault(
+                                            "retract_moving_s", round(self.clock.now_s(), 4)))
                 current = target
             run.job.planned.setdefault("retract_track_delay_ms", {})[name] = round(delay * 1000.0, 1)
             return current
@@ -1285,6 +1293,8 @@ class JobExecutor:
             Q_down[2, 3] = max(T[2, 3] - limits.stroke_mm, lab.robot.workspace.z_min_mm)
             u = limits.track_speed_mm_s
             T_cur = follow("abort_down", T, Q_down, relative_speed_mm_s=u)
+            if state is None:
+                state = self.device_state()
             x_home = np.array([arm.linear_home_mm for arm in lab.effector.arms])
             th_home = np.array([arm.theta_home_rad for arm in lab.effector.arms])
             folded: dict[str, BaseException] = {}

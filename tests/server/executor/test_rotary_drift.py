@@ -3,11 +3,15 @@ cow sideways aborts on the predicted drift before the band's slack is used up, a
 stall; a late re-plan that finds no valid plan aborts the job with the planner's reasons (not a fault)."""
 
 import re
+import threading
+import time
 from dataclasses import replace
 
 import numpy as np
 import pytest
 
+from core.effector import joints_from_actuators
+from core.planning.envelope import envelope_violations
 from core.planning.limits import MotionLimits
 from core.planning.mothership import plan_application, plan_retrieval
 from core.tracking.platform import RotaryPlatform, StallPrediction
@@ -42,14 +46,54 @@ def _cups_accounted(cups) -> None:
     assert all(c["state"] in CUP_STATES for c in cups), cups
 
 
+class _BandWatch:
+    """The true effector (the twins' physics: flange pose, drive positions) against the application
+    plan's moving legs band, sampled every few ms of wall time: the worst excess (mm, ≤ 0 inside)."""
+
+    def __init__(self, lab) -> None:
+        self.lab, self.plan, self.worst_mm, self.samples, self.worst_at = lab, None, -np.inf, 0, None
+        self.phase = lambda: None
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+
+    def on_plan(self, plan, kind) -> None:
+        if kind == "application":
+            self.plan = plan
+
+    def _run(self) -> None:
+        lab = self.lab
+        while not self.stop.is_set():
+            plan = self.plan
+            t = lab.clock.now_s()
+            if plan is not None and plan.envelope is not None and t >= plan.t0_s:
+                T = lab.twins["robot"].physics.flange_pose(t)
+                linear = lab.twins["linear"].physics.positions_mm(t)
+                servo = [lab.twins[f"servo_{i}"].physics.angle_rad(t) for i in range(1, 5)]
+                x_L, theta = joints_from_actuators(lab.effector, linear, servo)
+                _, worst = envelope_violations(plan.envelope, lab.effector, T[None], x_L[None], theta[None],
+                                               times_s=[t])
+                if float(worst[0]) > self.worst_mm:
+                    self.worst_mm, self.worst_at = float(worst[0]), (round(t - plan.t0_s, 3), self.phase())
+                self.samples += 1
+            time.sleep(0.003)
+
+
 def test_a_slow_servo_while_the_robot_waits_between_the_legs_aborts_on_the_stall_drift():
     lab, limits = _lab(4.0)
     executor = JobExecutor(lab, limits)
+    watch = _BandWatch(lab)
+    watch.phase = lambda: executor._run.phase if executor._run is not None else None  # noqa: SLF001
+    executor.on_plan = watch.on_plan
+    watch.thread.start()
     try:
         for name in ("servo_1", "servo_3"):  # the rear arms: the rise waits for them under the cow
             _slow_servo(lab, name, 0.1)
         record = run_rotary_cow(lab, executor, limits, 50003, np.random.default_rng(1), speed_mm_s=STALL_MM_S,
                                 timeout_s=120.0)
+        watch.stop.set()
+        watch.thread.join(1.0)
+        # the true effector never left the band, through the wait, the abort and the retract
+        assert watch.samples > 100 and watch.worst_mm <= 0.0, (watch.worst_mm, watch.worst_at, watch.samples)
         job = executor._jobs[executor._order[-1]]  # noqa: SLF001
         assert job.state == "aborted", (job.state, job.reason)
         assert job.reason.startswith("stall drift"), job.reason
@@ -68,6 +112,7 @@ def test_a_slow_servo_while_the_robot_waits_between_the_legs_aborts_on_the_stall
         pose = lab.robot.pose()
         np.testing.assert_allclose(pose[:3, 3], limits.neutral_xyz, atol=1.0)  # out to neutral
     finally:
+        watch.stop.set()
         executor.close()
         lab.close()
 
