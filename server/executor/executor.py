@@ -141,8 +141,10 @@ TRACK_CATCH_UP_LINK_S = 0.01  # clock s assumed between solving a catch-up move 
 # move can start would use up the band's slack (no fixed allowed lateness: slack / stall speed).
 DRIFT_MARGIN_MM = 1.0        # kept free beside the effector beyond the plan's own excursions
 DRIFT_LINK_S = 0.05          # clock s: a MOVEL's link, and the robot ramping up to the stall's speed (v / a)
-# wall s an abort takes to stop, recover and plan the retract (× clock speed): measured 0.054 s on the twins
-# (2 cores, load ≈ 1; test_rotary_drift.py: 0.215 s of clock at 4×), with room for a busier host
+# wall s an abort takes to stop, recover and plan the retract (× clock speed). Measured on the twins (2
+# cores, load ≈ 1-2), decision → the retract's first MOVEL accepted: 0.027 s at 1×, 0.215 s of clock at 4×
+# (0.054 s wall, before the retract stopped reading every drive first); with room for a busier host
+# (0.05 s wall let the true effector out of the band by 0.2 mm at 4× with a second job running).
 DRIFT_REACTION_WALL_S = 0.07
 DRIFT_WINDOW_S = 0.1         # clock s before a rest's planned time whose arm states count (arms run late)
 DRIFT_CHECK_WALL_S = 0.005   # wall s between drift checks from the plan loop (numpy holds the GIL)
@@ -185,6 +187,10 @@ class _StallRest:
     plan_time_s: float = 0.0
     ready: bool = False
     where: str = ""
+
+
+class _WorkspaceEnd(Exception):
+    """Following the stall out would take the robot past its workspace (the stall went too far)."""
 
 
 class _Failure(Exception):
@@ -1277,6 +1283,9 @@ class JobExecutor:
                 length = robot_segment_length_mm(current, target, limits.robot_rotation_radius_mm)
                 speed = (speed_for_duration(length, span, limits.robot_acceleration_mm_s2, limits.robot_fast_speed_mm_s)
                          if length > 1e-6 else None) or limits.robot_fast_speed_mm_s
+                reason = guard.robot_reason(target)
+                if reason is not None and "workspace" in reason:
+                    raise _WorkspaceEnd(reason)
                 self.actions.robot_move(target, speed, guard, cancel, self.actions.deadline(span + 1.0),
                                         on_start=lambda: run.job.planned.setdefault(
                                             "retract_moving_s", round(self.clock.now_s(), 4)))
@@ -1284,6 +1293,8 @@ class JobExecutor:
             run.job.planned.setdefault("retract_track_delay_ms", {})[name] = round(delay * 1000.0, 1)
             return current
 
+        folded: dict[str, BaseException] = {}
+        folding: threading.Thread | None = None
         try:
             Q_now = np.linalg.solve(M([now])[0], T)
             Q_down = Q_now.copy()
@@ -1297,7 +1308,6 @@ class JobExecutor:
                 state = self.device_state()
             x_home = np.array([arm.linear_home_mm for arm in lab.effector.arms])
             th_home = np.array([arm.theta_home_rad for arm in lab.effector.arms])
-            folded: dict[str, BaseException] = {}
 
             def fold() -> None:
                 try:
@@ -1318,6 +1328,9 @@ class JobExecutor:
                 give_up = time.monotonic() + 6.0
                 while folding.is_alive() and time.monotonic() < give_up:  # the fold runs late: keep holding
                     T_cur = follow("abort_hold_fold", T_cur, Q_down, min_duration_s=limits.track_segment_s)
+            except _WorkspaceEnd:
+                folding.join(6.0)  # the arms must be folded before the robot leaves the band
+                raise
             finally:
                 if folding.is_alive():
                     cancel.set()
@@ -1331,6 +1344,23 @@ class JobExecutor:
                 Q_exit = np.linalg.solve(M([plan.t0_s])[0], np.asarray(plan.info["entry_pose"], float))
             Q_exit[2, 3] = Q_down[2, 3]
             T_cur = follow("abort_leave", T_cur, Q_exit, relative_speed_mm_s=u)
+            how = "followed the stall"
+        except _WorkspaceEnd as end:
+            # The stall has carried the robot to the edge of its workspace: it cannot follow her out.
+            # Stopping there (an E-stop) would leave it between the legs of a cow that keeps moving, so
+            # it leaves straight back along her centreline at the fast speed (the shortest time in the
+            # band) — not proved against the band: said in the job's record.
+            if folding is None:  # still unfolded (the stall went too far while lowering): fold here
+                state = state if state is not None else self.device_state()
+                x_home = np.array([arm.linear_home_mm for arm in lab.effector.arms])
+                th_home = np.array([arm.theta_home_rad for arm in lab.effector.arms])
+                self.actions.servo_move(th_home, (0, 1, 2, 3), guard, cancel, self.actions.deadline(2.0))
+                if np.any(np.abs(np.asarray(state.x_L_mm, float) - x_home) > 0.01):
+                    self.actions.linear_move(x_home, guard, cancel, self.actions.deadline(4.0))
+            if "error" in folded:
+                raise _Failure(f"retract following the stall: the fold failed: {folded['error']}") from end
+            T_cur = np.asarray(lab.robot.pose(), float)
+            how = f"followed the stall to the workspace limit ({end}), then straight out"
         except ValueError as error:  # TrackingError: no rest-to-rest move keeps up
             raise _Failure(f"retract following the stall: {error}") from error
         fast = limits.robot_fast_speed_mm_s
@@ -1340,7 +1370,7 @@ class JobExecutor:
             check()
             length = float(np.linalg.norm(pose[:3, 3] - lab.robot.pose()[:3, 3]))
             self.actions.robot_move(pose, fast, guard, cancel, self.actions.deadline(length / fast + 2.0))
-        run.job.planned["retract"] = "followed the stall"
+        run.job.planned["retract"] = how
         self._observe()
         return True
 
