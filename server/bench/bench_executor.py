@@ -47,12 +47,10 @@ from typing import Any
 
 import numpy as np
 
-from core.frames import transform_points
 from core.planning.limits import MotionLimits
-from core.tracking.platform import RotaryPlatform
 from drivers.lab import build_lab
 from drivers.sim.clock import RealTimeClock
-from drivers.sim.herd import Carousel, Herd
+from drivers.sim.herd import Herd
 from server.bench.registry import BenchContext, Benchmark, Figure
 from server.estimation import estimate_selection
 from server.executor import JobExecutor, NoValidPlanError, prepare_lab, return_cups_to_stand, sim_teat_watch
@@ -67,8 +65,6 @@ BENCH = "executor"
 # overhead towards what 1× would show — the planned figures, printed beside, do not change.
 DEFAULT_SPEED = 4.0
 CLICK_SIGMA_PX = 1.0
-ROTARY_SPEED_MM_S = 100.0
-ROTARY_RADIUS_MM = 8000.0
 
 
 def _env(name: str, default: float) -> float:
@@ -99,14 +95,10 @@ def _clicked_tips(lab: Any, limits: MotionLimits, rng: np.random.Generator,
 
 
 def _run_cow(lab: Any, executor: JobExecutor, limits: MotionLimits, schedule: str, cow: int, teats_known_s: float,
-             rng: np.random.Generator, *, rotary: bool = False) -> dict[str, Any]:
+             rng: np.random.Generator) -> dict[str, Any]:
     world = lab.world
     start = lab.clock.now_s()
     known_at = start + (teats_known_s if schedule == "overlapped" else 0.0)
-    if rotary:
-        omega = ROTARY_SPEED_MM_S / ROTARY_RADIUS_MM
-        world.herd = Herd(world.herd.seed, stall_origin_robot_mm=world.herd.stall_origin_robot_mm,
-                          carousel=Carousel(ROTARY_RADIUS_MM, omega, reference_time_s=known_at))
     world.new_cow(cow)
     return_cups_to_stand(lab)
     watch = sim_teat_watch(world, lab.clock, sigma_mm=0.5, seed=cow)
@@ -115,19 +107,10 @@ def _run_cow(lab: Any, executor: JobExecutor, limits: MotionLimits, schedule: st
     seen_at = lab.clock.now_s()  # the images the operator clicks in
     tips = _clicked_tips(lab, limits, rng, seen_at)
     record: dict[str, Any] = {"cow": cow, "schedule": schedule, "job_id": job_id}
-    predict = None
-    if rotary and tips is not None:
-        centre = world.herd.stall_origin_robot_mm + np.array([ROTARY_RADIUS_MM, 0.0, 0.0])
-        platform = RotaryPlatform(ROTARY_SPEED_MM_S / ROTARY_RADIUS_MM, centre, reference_time_s=lab.clock.now_s())
-        clicked = tips.copy()
-
-        def predict(t_s: float, platform=platform, clicked=clicked) -> np.ndarray:
-            return transform_points(platform.T_robot_stall(t_s), clicked)
-
     try:
         if tips is None:
             raise NoValidPlanError(["the clicked pixels could not be triangulated"])
-        executor.provide_teats(job_id, tips, predict_tips_at=predict, observed_at_s=seen_at)
+        executor.provide_teats(job_id, tips, observed_at_s=seen_at)
     except NoValidPlanError as error:
         executor.abort(job_id, "no valid plan")
         job = executor.wait(job_id, 120.0)
@@ -154,9 +137,9 @@ def _run_cow(lab: Any, executor: JobExecutor, limits: MotionLimits, schedule: st
 
 
 def _safe_run_cow(lab: Any, executor: JobExecutor, limits: MotionLimits, schedule: str, cow: int,
-                  teats_known_s: float, rng: np.random.Generator, *, rotary: bool = False) -> dict[str, Any]:
+                  teats_known_s: float, rng: np.random.Generator) -> dict[str, Any]:
     try:
-        return _run_cow(lab, executor, limits, schedule, cow, teats_known_s, rng, rotary=rotary)
+        return _run_cow(lab, executor, limits, schedule, cow, teats_known_s, rng)
     except Exception as error:  # noqa: BLE001 - a link that died mid-job: count it (no cup attached), recover, go on
         _log(f"  cow {cow} {schedule}: {type(error).__name__}: {str(error)[:160]}")
         if not executor.state()["latched_by"]:
@@ -198,7 +181,6 @@ def _attached(records: list[dict[str, Any]]) -> tuple[int, int]:
 
 def run(context: BenchContext) -> list[Figure]:
     cows = int(_env("COWS", 20 if context.quick else 200))
-    rotary_cows = int(_env("ROTARY_COWS", 5 if context.quick else 50))
     estops = int(_env("ESTOPS", 5 if context.quick else 20))
     speed = _env("SPEED", DEFAULT_SPEED)
     teats_known_s = _env("TEATS_KNOWN_S", 5.0)
@@ -214,7 +196,7 @@ def run(context: BenchContext) -> list[Figure]:
         settings = {"limits": limits.to_mapping(), "clock_speed": speed, "cows": cows, "teats_known_s": teats_known_s,
                     "click_sigma_px": CLICK_SIGMA_PX, "seed": context.seed,
                     "host_load_average_at_start": list(os.getloadavg())}
-        _log(f"executor bench: {cows} cows × 2 schedules, {rotary_cows} rotary cows, {estops} E-stops; clock {speed:g}×; "
+        _log(f"executor bench: {cows} cows × 2 schedules, {estops} E-stops; clock {speed:g}×; "
              f"teats known {teats_known_s:g} s after the stall arrives; clicks σ {CLICK_SIGMA_PX:g} px\n"
              f"motion limits (config/motion.toml):\n{limits.describe()}")
         prepare_lab(lab, limits)
@@ -257,7 +239,6 @@ def run(context: BenchContext) -> list[Figure]:
                                   extra={"sigma_mm": float(np.std(errors)) if errors else None}))
         executor.close()
 
-        # The executed rotary figure moved to server/bench/bench_rotary.py (`mothership bench --only rotary`).
     finally:
         lab.close()
     return figures
@@ -288,10 +269,14 @@ def _cycle_figures(records: dict[str, list[dict[str, Any]]], settings: dict[str,
                           "are known only after the retrieval"))
         out.append(Figure(BENCH, f"cups_on_{schedule}_overhead_median", _percentile(overhead, 50), "s", len(overhead),
                           f"executed − planned cups-on time, {schedule} (links, threads, planning × clock speed)"))
-        other = [r["state"] for r in rows if r.get("state") != "done"]
+        other = [r for r in rows if r.get("state") != "done"]
         if other:
             out.append(Figure(BENCH, f"jobs_not_done_{schedule}", float(len(other)), "jobs", len(rows),
-                              f"{schedule} jobs that did not end 'done': " + ", ".join(sorted(set(other)))))
+                              f"{schedule} jobs that did not end 'done': "
+                              + ", ".join(sorted({r.get("state", "?") for r in other})),
+                              extra={"jobs": [{"cow": r.get("cow"), "state": r.get("state"),
+                                               "reason": str(r.get("reason") or r.get("reasons"))[:300]}
+                                              for r in other]}))
     out.append(Figure(BENCH, "cups_on_ratio_overlapped_to_sequential", medians["overlapped"] / medians["sequential"],
                       "", len(records["overlapped"]), "median overlapped / median sequential cups-on time",
                       extra=settings))
