@@ -118,7 +118,7 @@ from server.executor.errors import (
     TargetRefusedError,
 )
 from server.executor.estop import StopAll, StopReport
-from server.executor.following import ArmFollower, TeatTrack
+from server.executor.following import ArmFollower, TeatTrack, backlash_compensated
 from server.executor.guard import TargetGuard
 from server.executor.job import FINAL_STATES, Job
 
@@ -1465,17 +1465,8 @@ class JobExecutor:
             # backlash compensation (Table 5.3): the correction's map holds on the approach flank; a
             # following move against the approach direction lands on the other flank, trailing by
             # the backlash, so it is commanded that much further
-            base = float(d.servo_rad[i])
-            corr = actions.correction.servos[i]
-            previous_base = self._follow_base.get(i)
-            if previous_base is not None and corr.approach_direction * (base - previous_base) < 0:
-                self._follow_flank[i] = -corr.approach_direction
-            elif previous_base is not None and corr.approach_direction * (base - previous_base) > 0:
-                self._follow_flank[i] = corr.approach_direction
-            self._follow_base[i] = base
-            target = base
-            if self._follow_flank.get(i, corr.approach_direction) != corr.approach_direction:
-                target = base - corr.approach_direction * corr.backlash_rad
+            target = backlash_compensated(actions.correction.servos[i], float(d.servo_rad[i]), i,
+                                          self._follow_base, self._follow_flank)
             guard.check_servo(i, target, servo)
             servo.check_angle_rad(target)
             with actions.gate.send():

@@ -412,17 +412,7 @@ class ArmFollower:
         # backlash (Table 5.3): the correction's map holds on the approach flank; a following move
         # against the approach direction lands on the other flank, trailing by the backlash, so it
         # is commanded that much further
-        base = float(d.servo_rad[i])
-        corr = actions.correction.servos[i]
-        previous = self._base.get(i)
-        if previous is not None and corr.approach_direction * (base - previous) < 0:
-            self._flank[i] = -corr.approach_direction
-        elif previous is not None and corr.approach_direction * (base - previous) > 0:
-            self._flank[i] = corr.approach_direction
-        self._base[i] = base
-        target = base
-        if self._flank.get(i, corr.approach_direction) != corr.approach_direction:
-            target = base - corr.approach_direction * corr.backlash_rad
+        target = backlash_compensated(actions.correction.servos[i], float(d.servo_rad[i]), i, self._base, self._flank)
         self.guard.check_servo(i, target, servo)
         servo.check_angle_rad(target)
         started = time.perf_counter()
@@ -490,3 +480,21 @@ class ArmFollower:
 
 
 __all__ = ["TeatTrack", "ArmFollower", "WATCH_PERIOD_S", "FOLLOW_PERIOD_S"]
+
+
+def backlash_compensated(corr: Any, base_rad: float, axis: int, bases: dict[int, float], flanks: dict[int, int]) -> float:
+    """The servo command for the corrected angle `base_rad` of `axis`, given the gear flank in contact.
+
+    The correction's map holds on the approach flank; a following move against the approach
+    direction lands on the other flank, trailing by the backlash (Table 5.3), so it is commanded
+    that much further. `bases` (last uncompensated command) and `flanks` are updated in place.
+    """
+    previous = bases.get(axis)
+    if previous is not None and corr.approach_direction * (base_rad - previous) < 0:
+        flanks[axis] = -corr.approach_direction
+    elif previous is not None and corr.approach_direction * (base_rad - previous) > 0:
+        flanks[axis] = corr.approach_direction
+    bases[axis] = base_rad
+    if flanks.get(axis, corr.approach_direction) != corr.approach_direction:
+        return base_rad - corr.approach_direction * corr.backlash_rad
+    return base_rad
