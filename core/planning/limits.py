@@ -60,6 +60,8 @@ _SCALARS: tuple[tuple[str, str, str, float, bool], ...] = (
     ("rotary", "track_speed_max_mm_s", "track_speed_max_mm_s", 1.0, True),
     ("rotary", "track_segment_s", "track_segment_s", 1.0, True),
 )
+# Coordinates, not sizes: any sign (a stall off the robot's axis, a cow upstream on a platform).
+_SIGNED_KEYS = frozenset({"zone_centre_y_mm"})
 _POINTS: tuple[tuple[str, str, str], ...] = (
     ("stand", "contact_flange_xyz_mm", "stand_contact_flange_xyz_mm"),
     ("neutral", "flange_xyz_mm", "neutral_flange_xyz_mm"),
@@ -68,6 +70,7 @@ _BOOLS: tuple[tuple[str, str, str], ...] = (
     ("park", "at_stand", "park_at_stand"),
     ("envelope", "per_cow_hock_width", "per_cow_hock_width"),
     ("rotary", "follow_stall", "rotary_follow_stall"),
+    ("rotary", "conveyor_tracking", "rotary_conveyor_tracking"),
 )
 
 
@@ -113,7 +116,8 @@ class MotionLimits:
     slow speed), in rest-to-rest segments of at most `track_segment_s` (the static rig leaves it off);
     a cow with a wider band than the worst case is tracked faster, up to `track_speed_max_mm_s`
     (each mm of extra half-width allows 2a / v_stall mm/s more: the rest-to-rest excursion is
-    ≈ v_stall·v_robot / 2a).
+    ≈ v_stall·v_robot / 2a). With `rotary_conveyor_tracking` (the default) the controller tracks
+    the platform itself (TRACK ON, core/planning/conveyor.py) and the track_* settings are unused.
     """
 
     robot_fast_speed_mm_s: float = 250.0
@@ -151,6 +155,7 @@ class MotionLimits:
     hock_margin_mm: float = 5.0
     per_cow_hock_width: bool = True
     rotary_follow_stall: bool = False
+    rotary_conveyor_tracking: bool = True
     track_speed_mm_s: float = 80.0
     track_speed_max_mm_s: float = 200.0
     track_segment_s: float = 0.6
@@ -162,7 +167,7 @@ class MotionLimits:
                 raise ValueError(f"{section}.{key}: expected a finite number, got {value!r}")
             if positive and value <= 0:
                 raise ValueError(f"{section}.{key}: must be > 0, got {value}")
-            if not positive and value < 0 and not key.endswith("_deg"):
+            if not positive and value < 0 and not key.endswith("_deg") and key not in _SIGNED_KEYS:
                 raise ValueError(f"{section}.{key}: must be >= 0, got {value}")
             object.__setattr__(self, name, float(value))
         for section, key, name in _POINTS:
