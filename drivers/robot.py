@@ -71,6 +71,26 @@ class RobotFaultError(DeviceFaultError):
     """The controller is in a fault or E-stop state and refuses moves: clear it, then reset()."""
 
 
+class RobotTrackingError(DeviceError):
+    """Tracking could not start or ended unexpectedly (no platform encoder, a fault while synchronising)."""
+
+
+@dataclass(frozen=True)
+class TrackingStatus:
+    """The controller's tracking state at one STATUS reply.
+
+    `state`: OFF, SYNC (catching up with the platform), ON (following it) or STOP (tracking ended,
+    the arm decelerating from the platform's velocity). `angle_rad`: θ(t) − θ0, the platform's angle
+    since TRACK ON; `encoder_rad`: the encoder's reading θ(t) (so θ0 = encoder_rad − angle_rad);
+    both 0 when OFF. `host_time_s`: the driver's time source when the reply arrived.
+    """
+
+    state: str
+    angle_rad: float
+    encoder_rad: float
+    host_time_s: float
+
+
 @dataclass(frozen=True)
 class SpeedLimits:
     """The named speeds (thesis: "AX Control Cycle - fast/slow") and the highest allowed."""
@@ -144,7 +164,13 @@ class RobotArm(Device):
         return move_id
 
     def check_pose(self, pose: PoseArg) -> NDArray[np.float64]:
-        """The validated (4, 4) pose, or RobotWorkspaceError/ValueError saying what is wrong."""
+        """The validated (4, 4) pose, or RobotWorkspaceError/ValueError saying what is wrong.
+
+        While tracking, the pose is in frame C and this checks it against the box as it is: i.e.
+        it checks the robot-frame target at the TRACK ON instant. Where the platform has carried
+        frame C since, only the controller knows (its encoder): its robot-frame check of the
+        target mapped with the current T_robot_C is the last line (ERR WORKSPACE).
+        """
         try:
             T = pose_as_transform(pose)
         except ValueError as error:
@@ -162,6 +188,27 @@ class RobotArm(Device):
     def default_move_timeout_s(self, T_target: NDArray[np.float64], speed_mm_s: float) -> float:
         """A generous bound for wait=True: 3× the cruise time from the last known pose + 5 s."""
         return 5.0 + 3.0 * 2500.0 / speed_mm_s  # 2.5 m covers any move inside a 2 m-reach arm
+
+    # -- circular (conveyor) tracking of a rotary platform: docs/protocols/robot.md "Tracking" --
+
+    @abc.abstractmethod
+    def start_tracking(self, centre_xy_mm: ArrayLike, *, wait_synced: bool = True, timeout_s: float = 2.0) -> float:
+        """Follow the platform about the vertical axis through centre_xy_mm (robot frame, mm).
+
+        From the instant the controller accepts, move targets and pose() are in frame C: the
+        robot frame at that instant, carried by the platform. Needs the arm at rest. With
+        `wait_synced`, blocks until the controller reports tracking ON (the catch-up is over).
+        Returns the host time at which the acceptance arrived.
+        """
+
+    @abc.abstractmethod
+    def stop_tracking(self, *, wait: bool = True, timeout_s: float = 2.0) -> None:
+        """Stop following (no move may be in progress); with `wait`, block until the arm is at rest
+        in the robot frame (pose() is robot frame from then on)."""
+
+    @abc.abstractmethod
+    def tracking_state(self) -> tuple[str, float]:
+        """(OFF|SYNC|ON|STOP, θ(t) − θ0 in rad) as the controller reports it now."""
 
     @abc.abstractmethod
     def ping(self) -> float:

@@ -41,8 +41,10 @@ from drivers.robot import (
     RobotBusyError,
     RobotFaultError,
     RobotMoveError,
+    RobotTrackingError,
     RobotWorkspaceError,
     SpeedLimits,
+    TrackingStatus,
 )
 from drivers.robot_line import protocol as p
 
@@ -59,6 +61,7 @@ class _Slot:
     reply: object | None = None
     failure: str | None = None  # "garbled", "skipped" or "link"
     line: bytes = b""
+    arrived_s: float = 0.0  # the driver's time source when the reply arrived
 
 
 @dataclass
@@ -88,6 +91,7 @@ class RobotLineDriver(RobotArm, DigitalIO):
         self._moves: collections.OrderedDict[int, _MoveRecord] = collections.OrderedDict()
         self._moves_cond = threading.Condition()
         self._active_move: int | None = None
+        self._last_state_moving = False  # the last STATUS said MOVING
         self._next_id = 1
         self._id_lock = threading.Lock()
         self._reader: threading.Thread | None = None
@@ -96,6 +100,10 @@ class RobotLineDriver(RobotArm, DigitalIO):
         self._last_rx = 0.0
         self.stray_lines = 0
         self.last_stop_written_perf_s = 0.0  # perf_counter() right after STOP's bytes were written
+        # Stamps reply arrivals (start_tracking's return value). In simulation a caller may set it to
+        # the lab clock's now_s so the stamp is in clock time.
+        self.time_source: Callable[[], float] = time.monotonic
+        self.tracking_poll_s = 0.005
 
     # -- lifecycle ------------------------------------------------------------------------
 
@@ -155,6 +163,80 @@ class RobotLineDriver(RobotArm, DigitalIO):
         with self._moves_cond:
             return self._active_move is not None
 
+    # -- tracking -------------------------------------------------------------------------
+
+    def start_tracking(self, centre_xy_mm, *, wait_synced: bool = True, timeout_s: float = 2.0) -> float:
+        """TRACK ON: follow the platform about (cx, cy) mm; returns the host time the OK arrived.
+
+        Raises ValueError (nothing sent) for a centre that is not 2 finite numbers, RobotBusyError
+        while a move is in progress, RobotTrackingError if the controller has no platform encoder
+        (or tracking ended while synchronising), RobotFaultError in a fault / E-stop state, and
+        DeviceTimeoutError if `wait_synced` and the controller is not ON within timeout_s.
+        """
+        centre = np.asarray(centre_xy_mm, dtype=float).reshape(-1) if _is_numeric(centre_xy_mm) else None
+        if centre is None or centre.shape != (2,) or not np.all(np.isfinite(centre)):
+            raise ValueError(f"{self.name}: centre_xy_mm must be 2 finite numbers (cx, cy) in mm, robot frame; "
+                             f"got {centre_xy_mm!r}")
+        if not (isinstance(timeout_s, (int, float)) and math.isfinite(timeout_s) and timeout_s > 0):
+            raise ValueError(f"{self.name}: timeout_s must be a finite number > 0, got {timeout_s!r}")
+        self._require_connection("start_tracking")
+        with self._moves_cond:
+            if self._active_move is not None:
+                raise RobotBusyError(self.name, f"move {self._active_move} has not finished; tracking starts at rest")
+        _, slot = self._request(p.TrackOn((float(centre[0]), float(centre[1]))), _bare_ok, what="TRACK ON",
+                                with_slot=True)
+        if wait_synced:
+            self._wait_tracking(lambda status: status.state == "ON", "tracking ON (synchronised)", timeout_s,
+                                fail_when_off=True)
+        return slot.arrived_s
+
+    def stop_tracking(self, *, wait: bool = True, timeout_s: float = 2.0) -> None:
+        """TRACK OFF: stop following; with `wait`, return once the arm is at rest in the robot frame."""
+        if not (isinstance(timeout_s, (int, float)) and math.isfinite(timeout_s) and timeout_s > 0):
+            raise ValueError(f"{self.name}: timeout_s must be a finite number > 0, got {timeout_s!r}")
+        self._require_connection("stop_tracking")
+        with self._moves_cond:
+            if self._active_move is not None:
+                raise RobotBusyError(self.name, f"move {self._active_move} is in progress; wait_done() or stop() it "
+                                                "before stop_tracking()")
+        self._request(p.TrackOff(), _bare_ok, what="TRACK OFF")
+        if wait:
+            self._wait_tracking(lambda status: status.state == "OFF" and not self._last_state_moving,
+                                "tracking OFF with the arm at rest", timeout_s)
+
+    def tracking_state(self) -> tuple[str, float]:
+        status = self.tracking_status()
+        return status.state, status.angle_rad
+
+    def tracking_status(self) -> TrackingStatus:
+        """One STATUS round trip: tracking state, θ − θ0, the encoder's θ and the reply's host time."""
+        reply, arrived = self._status_with_time()
+        return TrackingStatus(reply.tracking, math.radians(reply.track_angle_deg), math.radians(reply.encoder_deg),
+                              arrived)
+
+    def _wait_tracking(self, done: Callable[[TrackingStatus], bool], what: str, timeout_s: float, *,
+                       fail_when_off: bool = False) -> None:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            reply, arrived = self._status_with_time()
+            status = TrackingStatus(reply.tracking, math.radians(reply.track_angle_deg),
+                                    math.radians(reply.encoder_deg), arrived)
+            if done(status):
+                return
+            if fail_when_off and status.state in ("OFF", "STOP"):
+                if reply.state in ("FAULT", "ESTOP"):
+                    raise RobotFaultError(self.name, f"tracking ended while synchronising: controller {reply.state} "
+                                                     f"{reply.code or ''}; clear the cause, then reset()")
+                raise RobotTrackingError(self.name, "tracking ended while synchronising (a STOP?); start it again")
+            if time.monotonic() > deadline:
+                raise DeviceTimeoutError(self.name, f"no {what} within {timeout_s:.2f} s (controller: {reply.state}, "
+                                                    f"tracking {status.state})")
+            time.sleep(self.tracking_poll_s)
+
+    def _status_with_time(self) -> tuple[p.StateReply, float]:
+        reply, slot = self._sync_status(with_slot=True)
+        return reply, slot.arrived_s
+
     def refresh_status(self) -> str:
         """Ask the controller its state (STATUS) and make the driver's idea of it true again.
 
@@ -162,19 +244,26 @@ class RobotLineDriver(RobotArm, DigitalIO):
         """
         return self._sync_status().state
 
-    def _sync_status(self) -> p.StateReply:
+    def _sync_status(self, *, with_slot: bool = False):
         self._require_connection("refresh_status")
-        reply = self._request(p.Status(), lambda r: isinstance(r, p.StateReply), what="STATUS")
+        reply, slot = self._request(p.Status(), lambda r: isinstance(r, p.StateReply), what="STATUS", with_slot=True)
         assert isinstance(reply, p.StateReply)
         with self._id_lock:
             self._next_id = max(self._next_id, reply.last_move_id + 1)
         with self._moves_cond:
             last = reply.last_move_id
-            if reply.state == "MOVING":
-                self._active_move = last
+            self._last_state_moving = reply.state == "MOVING"
+            pending = self._moves.get(self._active_move) if self._active_move is not None else None
+            if self._active_move is not None and self._active_move > last and pending is not None \
+                    and pending.status == "sent":
+                pass  # a MOVEL still in flight, sent after the controller answered this STATUS: it says nothing of it
+            elif reply.state == "MOVING":
                 record = self._moves.setdefault(last, _MoveRecord())
+                # MOVING with the last move already finished is the arm decelerating from the
+                # platform after tracking ended, not a move: do not revive it.
                 if record.status not in ("done", "error"):
                     record.status = "moving"
+                    self._active_move = last
             else:
                 if self._active_move is not None:
                     record = self._moves.setdefault(self._active_move, _MoveRecord())
@@ -183,7 +272,7 @@ class RobotLineDriver(RobotArm, DigitalIO):
                         record.status, record.code = "error", "UNKNOWN"
                 self._active_move = None
             self._moves_cond.notify_all()
-        return reply
+        return (reply, slot) if with_slot else reply
 
     def _send_move(self, T_robot_flange: NDArray[np.float64], speed_mm_s: float) -> int:
         xyz, rpy_rad = xyz_rpy_from_transform(T_robot_flange)
@@ -298,7 +387,7 @@ class RobotLineDriver(RobotArm, DigitalIO):
                                                      "controller, then disconnect() and connect() again")
 
     def _request(self, request: p.Request, accepts: Callable[[object], bool], *, what: str,
-                 line: bytes | None = None, is_stop: bool = False) -> object:
+                 line: bytes | None = None, is_stop: bool = False, with_slot: bool = False) -> object:
         line = line if line is not None else p.format_request(request)
         attempts = 1 + self.retries
         last_failure, last_line = "timeout", b""
@@ -315,7 +404,7 @@ class RobotLineDriver(RobotArm, DigitalIO):
             if slot.reply is not None:
                 if isinstance(slot.reply, p.Err):
                     raise self._refusal(what, slot.reply)
-                return slot.reply
+                return (slot.reply, slot) if with_slot else slot.reply
             if slot.failure == "link":
                 raise DeviceNotConnectedError(self.name, f"connection lost during {what} ({self._link_error}); "
                                                          "check the cable and the controller")
@@ -347,6 +436,8 @@ class RobotLineDriver(RobotArm, DigitalIO):
             return RobotBusyError(self.name, f"{text}; wait for the move or stop() it")
         if err.code in (p.ERR_FAULT, p.ERR_ESTOP):
             return RobotFaultError(self.name, f"{text}; clear the cause (release the E-stop), then reset()")
+        if err.code == p.ERR_RANGE and what.startswith("TRACK"):
+            return RobotTrackingError(self.name, f"{text} (tracking needs the controller's platform encoder input)")
         return DeviceProtocolError(self.name, f"{text}; the driver and the controller program disagree on the protocol")
 
     # -- the reader thread ------------------------------------------------------------------
@@ -401,6 +492,7 @@ class RobotLineDriver(RobotArm, DigitalIO):
             lost.failure = "skipped"
             lost.done.set()
         slot.reply = message
+        slot.arrived_s = self.time_source()
         slot.done.set()
 
     def _on_event(self, event: p.EvtDone | p.EvtErr) -> None:
@@ -429,6 +521,14 @@ class RobotLineDriver(RobotArm, DigitalIO):
             self._moves_cond.notify_all()
 
 
+def _is_numeric(value: object) -> bool:
+    try:
+        np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        return False
+    return not isinstance(value, (str, bytes))
+
+
 def _bare_ok(reply: object) -> bool:
     return isinstance(reply, p.Ok) and reply.move_id is None
 
@@ -439,6 +539,8 @@ def _move_error_text(move_id: int, code: str | None) -> str:
         p.EVT_ESTOP: "the E-stop tripped; release it, then reset()",
         p.EVT_FAULT: "the controller faulted; check the arm and its alarms, then reset()",
         "UNKNOWN": "it ended while the link was down; its end state is unknown — check the pose",
+        p.EVT_WORKSPACE: "while tracking, the platform carried the arm out of the controller's workspace; reset()",
+        p.EVT_ENCODER: "while tracking, the platform encoder jumped; check it, then reset()",
     }
     return f"move {move_id} aborted ({code}): {hints.get(code or '', 'controller fault; check its alarms, then reset()')}"
 

@@ -31,7 +31,14 @@ EVT_STOPPED = "STOPPED"
 EVT_ESTOP = "ESTOP"
 EVT_FAULT = "FAULT"
 
+# EVT ERR / STATE codes of a tracking fault (the platform carried the arm out, or its encoder jumped).
+EVT_WORKSPACE = "WORKSPACE"
+EVT_ENCODER = "ENCODER"
+
 STATES = ("IDLE", "MOVING", "FAULT", "ESTOP")
+# STATUS's tracking field: OFF, SYNC (catching up with the platform), ON (following it),
+# STOP (tracking ended; the arm decelerates from the platform's velocity to rest).
+TRACK_STATES = ("OFF", "SYNC", "ON", "STOP")
 SPEED_NAMES = ("FAST", "SLOW")
 
 _CODE = re.compile(r"^[A-Z][A-Z0-9_]{0,23}$")
@@ -93,7 +100,19 @@ class Status:
     pass
 
 
-Request = Ping | MoveL | GetPose | GetIO | SetIO | Stop | Reset | Status
+@dataclass(frozen=True)
+class TrackOn:
+    """`TRACK ON cx cy`: follow the platform about the vertical axis through (cx, cy) mm, robot frame."""
+
+    centre_xy_mm: tuple[float, float]
+
+
+@dataclass(frozen=True)
+class TrackOff:
+    pass
+
+
+Request = Ping | MoveL | GetPose | GetIO | SetIO | Stop | Reset | Status | TrackOn | TrackOff
 
 _NO_ARGS = {"PING": Ping, "GETPOSE": GetPose, "GETIO": GetIO, "STOP": Stop, "RESET": Reset, "STATUS": Status}
 
@@ -160,6 +179,14 @@ def parse_request(line: bytes | str) -> Request:
         if args[1] not in ("0", "1"):
             raise ProtocolSyntaxError(ERR_RANGE, f"SETIO value {args[1]!r} must be 0 or 1")
         return SetIO(bit, args[1] == "1")
+    if verb == "TRACK":
+        mode = args[0].upper() if args else ""
+        if mode == "OFF" and len(args) == 1:
+            return TrackOff()
+        if mode == "ON" and len(args) == 3:
+            cx, cy = (_number(text, name) for text, name in zip(args[1:], ("cx", "cy")))
+            return TrackOn((cx, cy))
+        raise ProtocolSyntaxError(ERR_SYNTAX, "TRACK needs 'ON cx cy' or 'OFF'")
     raise ProtocolSyntaxError(ERR_SYNTAX, f"unknown command {verb[:20]!r}")
 
 
@@ -189,6 +216,12 @@ def format_request(request: Request) -> bytes:
         text = " ".join(["MOVEL", str(request.move_id), *xyz, *rpy, speed])
     elif isinstance(request, SetIO):
         text = f"SETIO {int(request.bit)} {1 if request.value else 0}"
+    elif isinstance(request, TrackOn):
+        if len(request.centre_xy_mm) != 2:
+            raise ValueError(f"centre_xy_mm: need 2 numbers (cx, cy) mm, got {request.centre_xy_mm!r}")
+        text = " ".join(["TRACK ON", *(_fmt(v, 3, name) for v, name in zip(request.centre_xy_mm, ("cx", "cy")))])
+    elif isinstance(request, TrackOff):
+        text = "TRACK OFF"
     else:
         text = {v: k for k, v in _NO_ARGS.items()}[type(request)]
     return text.encode("ascii") + EOL
@@ -221,9 +254,16 @@ class IOReply:
 
 @dataclass(frozen=True)
 class StateReply:
+    """`STATE <state> <last_id> <code|->`, with `<tracking> <angle_deg> <encoder_deg>` appended while
+    tracking is not OFF: the platform's angle since TRACK ON (θ − θ0) and the encoder's reading θ,
+    degrees. With tracking OFF the line is the 3-field form older drivers parse."""
+
     state: str
     last_move_id: int
     code: str | None
+    tracking: str = "OFF"
+    track_angle_deg: float = 0.0
+    encoder_deg: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -269,8 +309,13 @@ def parse_reply(line: bytes | str) -> Reply | Event:
         return PoseReply(tuple(numbers[:3]), tuple(numbers[3:]))  # type: ignore[arg-type]
     if verb == "IO" and len(args) == 2:
         return IOReply(_integer(args[0], "outputs", 0, 2**32 - 1), _integer(args[1], "inputs", 0, 2**32 - 1))
-    if verb == "STATE" and len(args) == 3 and args[0] in STATES:
-        return StateReply(args[0], _integer(args[1], "move id", 0, MAX_MOVE_ID), None if args[2] == "-" else _code(args[2]))
+    if verb == "STATE" and len(args) in (3, 6) and args[0] in STATES:
+        last, code = _integer(args[1], "move id", 0, MAX_MOVE_ID), None if args[2] == "-" else _code(args[2])
+        if len(args) == 3:
+            return StateReply(args[0], last, code)
+        if args[3] not in TRACK_STATES:
+            raise ProtocolSyntaxError(ERR_SYNTAX, f"tracking state {args[3][:10]!r} is not one of {TRACK_STATES}")
+        return StateReply(args[0], last, code, args[3], _number(args[4], "track angle"), _number(args[5], "encoder"))
     if verb == "ERR" and args:
         return Err(_code(args[0]), text.split(None, 2)[2] if len(args) > 1 else "")
     if verb == "EVT" and len(args) == 2 and args[0] == "DONE":
@@ -291,6 +336,11 @@ def format_reply(reply: Reply | Event) -> bytes:
         text = f"IO {reply.outputs} {reply.inputs}"
     elif isinstance(reply, StateReply):
         text = f"STATE {reply.state} {reply.last_move_id} {reply.code or '-'}"
+        if reply.tracking != "OFF":
+            if reply.tracking not in TRACK_STATES:
+                raise ValueError(f"tracking: {reply.tracking!r} is not one of {TRACK_STATES}")
+            text += (f" {reply.tracking} {_fmt(reply.track_angle_deg, 4, 'track angle')}"
+                     f" {_fmt(reply.encoder_deg, 4, 'encoder')}")
     elif isinstance(reply, Err):
         clean = "".join(c if 32 <= ord(c) < 127 else "?" for c in reply.text)
         text = f"ERR {reply.code} {clean}".strip()[: MAX_LINE - 2]

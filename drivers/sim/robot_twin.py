@@ -9,7 +9,11 @@ Behaviour (the contract, as documented):
 - one move at a time (ERR BUSY); MOVEL with the id of the last accepted move is answered
   `OK <id>` again without moving (so a driver may retry a MOVEL whose OK it lost);
 - the E-stop input trips a hard stop (EVT ERR <id> ESTOP) and latches the ESTOP state
-  until the input is released and RESET arrives; a fault (injected) does the same as FAULT.
+  until the input is released and RESET arrives; a fault (injected) does the same as FAULT;
+- TRACK ON/OFF (circular tracking of the platform, RobotPhysics): while tracking, MOVEL
+  targets and GETPOSE are in frame C; the tracked pose leaving the workspace (or the encoder
+  jumping) faults the controller (WORKSPACE / ENCODER), checked on every request and poll in
+  clock time, so it fires with no request arriving; STOP, E-stop and faults end tracking.
 
 Fault injection, on command (tests) or at random (`random_fault_rate`, seeded):
 `inject_no_answer(n)` swallows the next n requests (not executed), `inject_garbage(n)`
@@ -30,7 +34,7 @@ from core.frames import transform_from_xyz_rpy, xyz_rpy_from_transform
 from drivers.digital_io import DEFAULT_INPUT_BITS, DEFAULT_OUTPUT_BITS
 from drivers.robot_line import protocol as p
 from drivers.sim.clock import RealTimeClock, SimClock
-from drivers.sim.robot_physics import RobotPhysics, WorkspaceViolation
+from drivers.sim.robot_physics import RobotPhysics, TrackingRefused, WorkspaceViolation
 
 GARBAGE = b"\x15\xfe#@\x00~\x7f%&\xff"
 
@@ -54,6 +58,7 @@ class RobotTwin:
         self._last_id = 0                    # the last accepted move id
         self._fault: str | None = None       # FAULT code or "ESTOP" while latched
         self._estop_was_active = False
+        self._track_centre: tuple[float, float] | None = None
         # fault injection
         self._no_answer = 0
         self._garbage = 0
@@ -95,6 +100,7 @@ class RobotTwin:
     def data_received(self, data: bytes) -> bytes:
         with self._lock:
             self._check_inputs()
+            self._check_tracking()
             if self._silent:
                 return b""
             self._buffer += data
@@ -116,6 +122,7 @@ class RobotTwin:
     def poll(self) -> bytes:
         with self._lock:
             self._check_inputs()
+            self._check_tracking()
             if self._active_id is None or self.physics.is_moving(self.clock.now_s()):
                 return b""
             move_id, code = self._active_id, self._abort_code
@@ -165,24 +172,38 @@ class RobotTwin:
             return p.Ok()
         if isinstance(request, p.Stop):
             if self._active_id is not None and self.physics.is_moving(now):
-                self.physics.stop(now)
                 self._abort_code = self._abort_code or p.EVT_STOPPED
+            self.physics.stop(now)  # also ends tracking: the arm comes to rest in the robot frame
             return p.Ok()
         if isinstance(request, p.Reset):
             if self.physics.inputs.get("estop"):
                 return p.Err(p.ERR_ESTOP, "E-stop input is active; release it before RESET")
             if self._active_id is not None:
                 return p.Err(p.ERR_BUSY, f"move {self._active_id} is still decelerating")
+            if self.physics.is_moving(now):
+                return p.Err(p.ERR_BUSY, "the arm is still decelerating from the platform")
             self._fault = None
             return p.Ok()
         if isinstance(request, p.Status):
             if self._fault is not None:
                 state = "ESTOP" if self._fault == p.EVT_ESTOP else "FAULT"
             else:
-                state = "MOVING" if self._active_id is not None else "IDLE"
-            return p.StateReply(state, self._last_id, self._fault)
+                state = "MOVING" if self._active_id is not None or self.physics.is_moving(now) else "IDLE"
+            tracking = self.physics.tracking_state(now)
+            if tracking == "OFF":
+                return p.StateReply(state, self._last_id, self._fault)
+            encoder = self.physics.encoder_angle_rad(now) or 0.0
+            return p.StateReply(state, self._last_id, self._fault, tracking,
+                                float(np.degrees(self.physics.platform_angle_rad(now))), float(np.degrees(encoder)))
         if isinstance(request, p.MoveL):
             return self._move(request, now)
+        if isinstance(request, p.TrackOn):
+            return self._track_on(request, now)
+        if isinstance(request, p.TrackOff):
+            if self._active_id is not None:
+                return p.Err(p.ERR_BUSY, f"move {self._active_id} in progress; wait for it or STOP")
+            self.physics.stop_tracking(now)
+            return p.Ok()
         raise AssertionError(f"unhandled request {request!r}")  # pragma: no cover
 
     def _move(self, request: p.MoveL, now: float) -> p.Reply:
@@ -194,6 +215,11 @@ class RobotTwin:
             return p.Err(p.ERR_FAULT, f"controller fault {self._fault}; RESET")
         if self._active_id is not None:
             return p.Err(p.ERR_BUSY, f"move {self._active_id} in progress")
+        tracking = self.physics.tracking_state(now)
+        if tracking == "SYNC":
+            return p.Err(p.ERR_BUSY, "tracking is synchronising with the platform; wait for STATUS ... ON")
+        if self.physics.is_moving(now):
+            return p.Err(p.ERR_BUSY, "the arm is decelerating from the platform")
         if self._workspace_refusals > 0:
             self._workspace_refusals -= 1
             return p.Err(p.ERR_WORKSPACE, "target outside the controller's workspace (injected)")
@@ -207,6 +233,41 @@ class RobotTwin:
         self._abort_code = None
         return p.Ok(request.move_id)
 
+    def _track_on(self, request: p.TrackOn, now: float) -> p.Reply:
+        centre = request.centre_xy_mm
+        tracking = self.physics.tracking_state(now)
+        if tracking in ("SYNC", "ON"):
+            if self._track_centre is not None and max(abs(a - b) for a, b in zip(centre, self._track_centre)) < 5e-4:
+                return p.Ok()  # a resent TRACK ON (its OK was lost): already tracking about this centre
+            return p.Err(p.ERR_BUSY, "already tracking about another centre; TRACK OFF first")
+        if self._fault == p.EVT_ESTOP or self.physics.inputs.get("estop"):
+            return p.Err(p.ERR_ESTOP, "E-stop active or latched; release it and RESET")
+        if self._fault is not None:
+            return p.Err(p.ERR_FAULT, f"controller fault {self._fault}; RESET")
+        if self._active_id is not None:
+            return p.Err(p.ERR_BUSY, f"move {self._active_id} in progress")
+        if self.physics.is_moving(now):
+            return p.Err(p.ERR_BUSY, "the arm is still decelerating")
+        if not self.physics.has_platform_encoder:
+            return p.Err(p.ERR_RANGE, "no platform encoder")
+        try:
+            self.physics.start_tracking(now, centre)
+        except TrackingRefused as error:
+            return p.Err(p.ERR_RANGE, f"tracking refused: {error}")
+        self._track_centre = (float(centre[0]), float(centre[1]))
+        return p.Ok()
+
+    def _check_tracking(self) -> None:
+        """The tracked pose is checked in clock time (RobotPhysics); a violation faults the controller."""
+        fault = self.physics.take_tracking_fault(self.clock.now_s())
+        if fault is None:
+            return
+        _, code, _ = fault
+        if self._fault is None:
+            self._fault = code
+        if self._active_id is not None:
+            self._abort_code = self._abort_code or code
+
     def _check_inputs(self) -> None:
         """The program watches the E-stop input: a rising edge trips a hard stop and latches."""
         active = bool(self.physics.inputs.get("estop"))
@@ -218,8 +279,9 @@ class RobotTwin:
         now = self.clock.now_s()
         self._fault = code
         if self._active_id is not None and self.physics.is_moving(now):
-            self.physics.stop(now, deceleration_mm_s2=deceleration_mm_s2)
             self._abort_code = code
+        # Also ends tracking: the controller can only stop the arm (the parlour's E-stop stops the platform).
+        self.physics.stop(now, deceleration_mm_s2=deceleration_mm_s2)
 
     @staticmethod
     def _mask(state: dict[str, bool], bits: dict[str, int]) -> int:
