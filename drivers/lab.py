@@ -204,6 +204,8 @@ def _build_sim_world(sim: Mapping[str, Any], *, clock: SimClock, seed: int, effe
     if world_table is None:
         raise ConfigError(f"sim.world_file = {world_file!r}: the file has no [world] table")
     world = build_world(world_table, clock=clock, effector=source, robot_io=robot_physics, constants=effector)
+    # The controller's platform encoder reads the current cow's carousel (TRACK ON, docs/protocols/robot.md).
+    robot_physics.attach_platform_encoder(world.platform_angle_rad)
     twins: dict[str, Any] = {"robot": robot_twin, "linear": linear_twin}
     twins.update({key: twin for key, twin in zip(SERVO_KEYS, servo_twins)})
     return world, twins

@@ -258,10 +258,14 @@ class RobotLineDriver(RobotArm, DigitalIO):
                     and pending.status == "sent":
                 pass  # a MOVEL still in flight, sent after the controller answered this STATUS: it says nothing of it
             elif reply.state == "MOVING":
-                record = self._moves.setdefault(last, _MoveRecord())
-                # MOVING with the last move already finished is the arm decelerating from the
-                # platform after tracking ended, not a move: do not revive it.
-                if record.status not in ("done", "error"):
+                record = self._moves.get(last)
+                # MOVING with no move (id 0), the last move finished, or (tracking STOP) a move this
+                # driver never sent is the arm decelerating from the platform after tracking ended,
+                # not a move: do not revive one.
+                coasting = last == 0 or (record is not None and record.status in ("done", "error")) \
+                    or (record is None and reply.tracking == "STOP")
+                if not coasting:
+                    record = self._moves.setdefault(last, _MoveRecord())
                     record.status = "moving"
                     self._active_move = last
             else:

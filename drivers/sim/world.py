@@ -183,6 +183,22 @@ class World:
         with self._lock:
             self.cow = None
 
+    def platform_angle_rad(self, t_s: float) -> float:
+        """The rotary platform's encoder: the current cow's carousel angle at t_s (0 with no cow: the
+        rig stands still). The cow is read each time, so a new cow's carousel is what it reads — a
+        cow replaced while the robot tracks makes the reading jump (the controller faults ENCODER
+        on a large jump), so TRACK OFF before bringing in the next cow."""
+        cow = self.cow
+        return 0.0 if cow is None else float(cow.carousel.angle_rad(t_s))
+
+    def platform_centre_robot_mm(self) -> NDArray[np.float64] | None:
+        """(3,) the current cow's carousel axis in the robot frame (the centre for TRACK ON: the teats
+        turn about it, herd.Cow.geometry_at), None with no cow or a still stall."""
+        cow = self.cow
+        if cow is None or cow.carousel.radius_mm <= 0.0:
+            return None
+        return cow.stall_origin_robot_mm + np.array([cow.carousel.radius_mm, 0.0, 0.0])
+
     def probe_tips(self, t_s: float | None = None) -> NDArray[np.float64]:
         """(4, 3) what the Microscribe reads with its tip in each teat's hole, in the ROBOT frame
         (its frame translated back; Table 6.2/6.3 noise and the tip's play in the hole)."""
