@@ -61,6 +61,7 @@ step_done, cups, teats, placement_error, abort, fault, estop, reset, job_finishe
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import logging
 import math
@@ -83,6 +84,7 @@ from core.planning.durations import (
     speed_for_duration,
 )
 from core.motion_profile import TrapezoidalProfile
+from core.planning.conveyor import ConveyorFrame, conveyor_plan_reasons, is_conveyor_plan, plan_conveyor_application
 from core.planning.limits import MotionLimits
 from core.planning.envelope import envelope_violations
 from core.planning.mothership import _track_step, neutral_pose, plan_application, plan_park, plan_retrieval
@@ -107,6 +109,7 @@ from core.validation import as_array
 from drivers.errors import DeviceError
 from drivers.servo import ServoState
 from server.executor.actions import Cancelled, DeviceActions, SendGate, StepTimeout
+from server.executor.conveyor import TrackInFrame, conveyor_platform
 from server.executor.cups import count_states, cup_source_for
 from server.executor.errors import (
     EstopLatchedError,
@@ -218,6 +221,8 @@ class _Run:
     thread: threading.Thread | None = None
     track: TeatTrack | None = None         # the watch relative to the clicks (server/executor/following.py)
     follower: ArmFollower | None = None    # the arms following the tracked teats (static plans)
+    conveyor: ConveyorFrame | None = None  # the controller tracks the platform: the plan's poses are in C
+    tracking: bool = False                 # TRACK ON was accepted and not yet ended
 
     def expected_tips(self, t_s: float) -> NDArray[np.float64] | None:
         if self.predict is not None:
@@ -371,7 +376,8 @@ class JobExecutor:
         """Clear the E-stop / fault latch after the cause is gone, and make the devices commandable.
 
         Refused (ResetRefusedError) while the estop input is pressed, while a job is still ending,
-        or if a device does not come back. Nothing moves during a reset.
+        or if a device does not come back. Nothing moves during a reset (on a rotary platform it ends
+        the controller's tracking of the platform, which the E-stop has stopped).
         """
         with self._lock:
             run = self._run
@@ -395,6 +401,15 @@ class JobExecutor:
                 if attempt == 2:
                     raise ResetRefusedError(f"a device did not come back: {error}") from error
                 time.sleep(0.1)
+        if run is not None and run.tracking:
+            # E-stopped while the controller tracked the platform: the arm held still relative to the
+            # cow since (a STOP keeps tracking). The parlour's E-stop stops the platform too, so ending
+            # the tracking here moves nothing relative to her; the arm coasts to rest in the robot frame.
+            try:
+                self.lab.robot.stop_tracking()
+                run.tracking = False
+            except DeviceError as error:
+                raise ResetRefusedError(f"the robot controller did not stop tracking the platform: {error}") from error
         with self._lock:
             was = self._latched_by
             self._latched_by = None
@@ -489,14 +504,22 @@ class JobExecutor:
             raise EstopLatchedError("the estop input")
 
     def guard_for(self, plan: Plan) -> TargetGuard:
-        return TargetGuard(self.lab.robot.workspace, self.lab.effector, plan.ceiling_flange_z_mm, plan.envelope)
+        workspace = self.lab.robot.workspace
+        if is_conveyor_plan(plan):
+            # poses in C: the robot-frame y limits are checked on the carried path (check_plan) and by
+            # the controller, which faults if tracking ever carries the arm out of its box
+            workspace = dataclasses.replace(workspace, y_min_mm=-1.0e6, y_max_mm=1.0e6)
+        return TargetGuard(workspace, self.lab.effector, plan.ceiling_flange_z_mm, plan.envelope)
 
     def check_plan(self, plan: Plan) -> list[str]:
         """Every reason not to run `plan`: the planner's validate, then the executor's guard on each target."""
         reasons = list(plan.reasons)
         if not plan.steps and not reasons:
             reasons.append("the plan has no steps")
-        if plan.steps:
+        conveyor = is_conveyor_plan(plan)
+        if plan.steps and conveyor:  # validated in C, its carried path against the robot-frame box
+            reasons += conveyor_plan_reasons(plan, self.lab.robot.workspace, self.lab.effector)
+        elif plan.steps:
             reasons += list(validate(plan, self.lab.robot.workspace, constants=self.lab.effector,
                                      limits=self.limits).reasons)
         guard = self.guard_for(plan)
@@ -528,6 +551,12 @@ class JobExecutor:
 
     def _plan_application_at(self, run: _Run, tips: NDArray, predict: TipsPredictor | None, t0_s: float) -> Plan:
         assert run.retrieval is not None
+        platform = conveyor_platform(predict, self.limits)
+        if platform is not None:  # the controller will track the platform from t0_s (see _start_conveyor)
+            plan = plan_conveyor_application(predict, platform.centre_mm[:2], platform.omega_rad_s,  # type: ignore[arg-type]
+                                             self.lab.effector, self.limits, t_on_s=t0_s, schedule=run.schedule,  # type: ignore[arg-type]
+                                             start=run.retrieval.final_state(), workspace=self.lab.robot.workspace)
+            return self._checked(plan, "application plan")
         plan = plan_application(tips, self.lab.effector, self.limits, schedule=run.schedule,  # type: ignore[arg-type]
                                 start=run.retrieval.final_state(), t0_s=t0_s, predict_tips_at=predict,
                                 workspace=self.lab.robot.workspace)
@@ -600,6 +629,7 @@ class JobExecutor:
                 run.under_cow = True
                 self._run_plan(run, plan, "application")
                 run.under_cow = False
+                self._end_conveyor(run)
                 self._park(run)
             except _Estopped:
                 final, reason = "aborted", f"E-stop ({self._latched_by or self.gate.latched_by})"
@@ -678,6 +708,8 @@ class JobExecutor:
         plan = run.application
         if run.predict is None:
             return plan
+        if is_conveyor_plan(plan):
+            return self._start_conveyor(run, plan)
         for _ in range(3):
             now = self.clock.now_s()
             if now <= plan.t0_s + 0.02:
@@ -705,6 +737,55 @@ class JobExecutor:
                              f"plan: {error}") from error
             run.application = plan
         return plan
+
+    def _start_conveyor(self, run: _Run, plan: Plan) -> Plan:
+        """TRACK ON when the plan says the stall is in reach, then the plan for the actual instant.
+
+        Frame C is the robot frame at the TRACK ON instant, which the PC knows only to the link's
+        latency (1 ms at 0.1 m/s is 0.1 mm), so the plan is made again for the instant the
+        controller reports (a static plan: tens of ms; the arm meanwhile stands still in C)."""
+        frame: ConveyorFrame = plan.info["conveyor"]
+        while self.clock.now_s() < frame.t_on_s:  # the stall is not in reach before (wait_for_reach)
+            self._check_safety(run)
+            time.sleep(0.001)
+        self._check_safety(run)
+        robot = self.lab.robot
+        try:
+            t_on = float(robot.start_tracking(frame.centre_xy_mm))
+        except DeviceError as error:
+            raise _Failure(f"the robot controller did not start tracking the platform: {error}", error) from error
+        run.tracking = True
+        run.job.planned["conveyor_t_on_s"] = round(t_on, 4)
+        run.job.planned["conveyor_t_on_late_s"] = round(t_on - frame.t_on_s, 4)
+        cost = float(run.job.planned.get("planning_wall_s") or 0.05) * self._speed()
+        platform = conveyor_platform(run.predict, self.limits)
+        started = time.perf_counter()
+        try:
+            fresh = plan_conveyor_application(run.predict, platform.centre_mm[:2], platform.omega_rad_s,  # type: ignore[arg-type, union-attr]
+                                              self.lab.effector, self.limits, t_on_s=t_on,
+                                              t0_s=max(t_on, self.clock.now_s() + 1.5 * cost + 0.02),
+                                              schedule=run.schedule,  # type: ignore[arg-type]
+                                              start=run.retrieval.final_state(),  # type: ignore[union-attr]
+                                              workspace=robot.workspace, allow_wait=False)
+            fresh = self._checked(fresh, "application plan")
+        except (NoValidPlanError, ValueError) as error:
+            reasons = list(getattr(error, "reasons", [str(error)]))
+            run.job.planned["replan_refused"] = reasons
+            raise _Abort("tracking the platform, the plan for the actual start found no valid plan: "
+                         + "; ".join(reasons)) from error
+        run.job.planned["conveyor_replan_wall_s"] = round(time.perf_counter() - started, 4)
+        run.application, run.conveyor = fresh, fresh.info["conveyor"]
+        return fresh
+
+    def _end_conveyor(self, run: _Run) -> None:
+        """TRACK OFF after the routine (the arm back behind the cow): it coasts to rest in the robot frame."""
+        if not run.tracking:
+            return
+        try:
+            self.lab.robot.stop_tracking()
+        except DeviceError as error:
+            raise _Failure(f"the robot controller did not stop tracking the platform: {error}", error) from error
+        run.tracking = False
 
     # -- running one plan ----------------------------------------------------------------
 
@@ -804,7 +885,7 @@ class JobExecutor:
     def _static_following(self, run: _Run, plan: Plan) -> bool:
         """The arms follow the tracked teats from the end of the approach (server/executor/following.py)
         on a static stall; a rotary plan keeps the robot-tracking path (`_follow_arms`, `_last_look`)."""
-        return (run.track is not None and run.predict is None and run.teats is not None
+        return (run.track is not None and (run.predict is None or run.conveyor is not None) and run.teats is not None
                 and not any(isinstance(s.action, RobotTrack) for s in plan.steps)
                 and any(s.name == "rise" for s in plan.steps) and any(s.name == "approach" for s in plan.steps))
 
@@ -826,7 +907,10 @@ class JobExecutor:
             placement = plan.info.get("arm_placement") or plan.info.get("placement")
             rise = plan.step("rise").action
             assert run.teats is not None and placement is not None
-            run.follower = ArmFollower(self, run.track, run.teats, np.asarray(rise.T_robot_flange, float),  # type: ignore[arg-type]
+            track, tips = run.track, run.teats
+            if run.conveyor is not None:  # the plan aims in C: the clicks carried to TRACK ON, motion turned
+                track, tips = TrackInFrame(run.track, run.conveyor), np.asarray(plan.info["tips_C_mm"], float)
+            run.follower = ArmFollower(self, track, tips, np.asarray(rise.T_robot_flange, float),  # type: ignore[arg-type]
                                        placement.x_L_mm, placement.theta_rad, guard, ready, run.cancel)
             run.threads += run.follower.start()
         elif run.follower is not None and "rise" in ended and not run.follower._stop.is_set():  # noqa: SLF001
@@ -1626,6 +1710,7 @@ class JobExecutor:
             return False
         try:
             self._retract(run)
+            self._end_conveyor(run)  # on a rotary platform the retract ran in C, behind the cow now
             return True
         except _Estopped:
             return False

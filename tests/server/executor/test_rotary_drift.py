@@ -28,7 +28,9 @@ STALL_MM_S = 30.0
 def _lab(speed: float):
     lab = build_lab(clock=RealTimeClock(speed), seed=0)
     lab.connect()
-    limits = replace(MotionLimits.from_mapping(lab.motion_table), rotary_follow_stall=True)
+    # the RobotTrack segment chain (a controller without conveyor tracking)
+    limits = replace(MotionLimits.from_mapping(lab.motion_table), rotary_follow_stall=True,
+                     rotary_conveyor_tracking=False)
     prepare_lab(lab, limits)
     return lab, limits
 
