@@ -179,11 +179,16 @@ class _Tracking:
         return self.rate(t) - self.lag(t)[1]
 
     def finish(self, t: float, deceleration_mm_s2: float, radius_mm: float) -> None:
-        """Stop following at t: φ' decelerates to 0 at deceleration_mm_s2 at the flange's radius."""
-        if not self.following(t):
-            return
+        """Stop following at t: φ' decelerates to 0 at deceleration_mm_s2 at the flange's radius.
+
+        Already decelerating: only a harder deceleration (an E-stop during a TRACK OFF coast)
+        takes over, from the state at t."""
         t = max(t, self.t_on)
         decel = deceleration_mm_s2 / max(float(radius_mm), self.params.rotation_radius_mm)
+        if not self.following(t):
+            stop_end = self.stop_end_s()
+            if stop_end is None or t >= stop_end or decel <= self.end[3]:  # type: ignore[index]
+                return
         self.end = (t, self.phi(t), self.phi_rate(t), decel)
 
     def frame(self, t: float) -> NDArray:
@@ -401,7 +406,7 @@ class RobotPhysics:
 
     def _finish_tracking(self, t_s: float, deceleration_mm_s2: float) -> None:
         track = self._track
-        if track is None or not track.following(t_s):
+        if track is None or track.state(t_s) == "DONE":
             return
         p = track.map_point(track.phi(t_s), self._path_position(t_s))
         track.finish(t_s, deceleration_mm_s2, float(np.hypot(*(p[:2] - track.centre[:2]))))

@@ -22,7 +22,8 @@ from drivers.robot import RobotBusyError, RobotFaultError, RobotMoveError, Robot
 from drivers.robot_line import protocol as p
 from drivers.robot_line.driver import RobotLineDriver
 from drivers.sim.clock import ManualClock
-from drivers.sim.robot_physics import DEFAULT_T_ROBOT_FLANGE_HOME, RobotPhysics, RobotPhysicsParams
+from drivers.sim.robot_physics import DEFAULT_T_ROBOT_FLANGE_HOME, RobotPhysics, RobotPhysicsParams, TrackingRefused
+from drivers.sim.robot_physics import ENCODER_RATE_WINDOW_S
 from drivers.sim.robot_twin import RobotTwin
 from drivers.sim.transport import TwinEndpoint
 
@@ -62,6 +63,13 @@ class Rig:
         """Advance simulated time, then give the endpoint's poll loop wall time to run (no request sent)."""
         self.clock.advance_s(dt_s)
         time.sleep(settle_s)
+
+    def wait_for_fault(self, timeout_s: float = 2.0) -> str | None:
+        """The twin's fault once its poll loop (not a request) has found it."""
+        deadline = time.monotonic() + timeout_s
+        while self.twin._fault is None and time.monotonic() < deadline:
+            time.sleep(0.005)
+        return self.twin._fault
 
     def true_xyz(self) -> np.ndarray:
         return self.physics.flange_pose(self.clock.now_s())[:3, 3]
@@ -237,8 +245,9 @@ def test_sync_lag_and_acceleration_stay_within_the_documented_bounds():
         theta0 = encoder(t_on)
         dt, lags, positions = 0.001, [], []
         for k in range(int(0.4 / dt)):
-            t = t_on + k * dt
-            rig.clock._now = t  # step the clock exactly (ManualClock is ours; no request needed)
+            if k:
+                rig.clock.advance_s(dt)
+            t = rig.clock.now_s()
             fixed_in_C = (T_robot_C(encoder(t) - theta0) @ HOME)[:3, 3]
             true = rig.physics.flange_pose(t)[:3, 3]
             lags.append(float(np.linalg.norm(true - fixed_in_C)))
@@ -343,8 +352,8 @@ def test_the_platform_carrying_the_arm_out_faults_with_workspace_at_the_crossing
         move_id = rig.driver.move_linear(((800.0, 0.0, 620.0), (0.0, 0.0, 0.0)), speed=1.0)  # a 20 s crawl in C
         # the home flange crosses y_min = −1300 mm after ≈ 0.66 rad ≈ 14.5 s of platform; jump 40 s at once:
         # no request arrives meanwhile, the endpoint's poll finds the crossing in clock time
-        rig.advance(40.0, settle_s=0.1)
-        assert rig.twin._fault == "WORKSPACE"
+        rig.advance(40.0, settle_s=0.0)
+        assert rig.wait_for_fault() == "WORKSPACE"
         with pytest.raises(RobotMoveError) as caught:
             rig.driver.wait_done(move_id, timeout_s=1.0)
         assert caught.value.code == "WORKSPACE"
@@ -374,7 +383,65 @@ def test_an_encoder_jump_faults_instead_of_jumping_the_arm():
         start_synced(rig)
         jump["at"] = rig.clock.now_s() + 0.1
         before = rig.true_xyz()
-        rig.advance(1.0)
-        assert rig.twin._fault == "ENCODER"
+        rig.advance(1.0, settle_s=0.0)
+        assert rig.wait_for_fault() == "ENCODER"
         assert float(np.linalg.norm(rig.true_xyz() - before)) < 20.0  # never the 0.5 rad (≈ 1 m) jump
         assert rig.driver.tracking_state()[0] == "OFF"
+
+
+# -- the physics alone (no protocol): the sync model for other platform motions ----------------
+
+
+def exact_physics(angle_rad_of_t=None) -> RobotPhysics:
+    physics = RobotPhysics(seed=0, params=RobotPhysicsParams(error_mean_mm=(0.0, 0.0, 0.0),
+                                                             error_sigma_mm=(0.0, 0.0, 0.0)))
+    if angle_rad_of_t is not None:
+        physics.attach_platform_encoder(angle_rad_of_t)
+    return physics
+
+
+def test_physics_refuses_tracking_without_encoder_while_moving_and_for_a_bad_centre():
+    with pytest.raises(TrackingRefused, match="no platform encoder"):
+        exact_physics().start_tracking(0.0, CENTRE)
+    physics = exact_physics(encoder)
+    physics.start_move(0.0, transform_from_xyz_rpy([900.0, 0.0, 600.0], [0.0, 0.0, 0.0]), 100.0)
+    with pytest.raises(TrackingRefused, match="moving"):
+        physics.start_tracking(0.5, CENTRE)
+    with pytest.raises(TrackingRefused, match="centre_xy_mm"):
+        physics.start_tracking(5.0, (math.nan, 0.0))
+
+
+@given(st.floats(min_value=-0.1, max_value=0.1).filter(lambda w: abs(w) > 1e-4),
+       st.floats(min_value=-0.002, max_value=0.002))
+def test_sync_ends_exactly_on_the_platform_for_any_rate_and_a_turning_up_platform(omega, beta):
+    """θ(t) = ω t + β t² (speeding up or slowing down, either direction): after the documented sync
+    time φ = θ − θ0 exactly, and the lag never exceeds the constant-rate bound by more than β's share."""
+    physics = exact_physics(lambda t: omega * t + beta * t * t)
+    t_on = 2.0
+    sync_s = physics.start_tracking(t_on, CENTRE)
+    r = RADIUS_MM
+    # the flange's speed on the platform at TRACK ON, as the controller estimates it (encoder over 1 ms)
+    v = abs(omega + beta * (2.0 * t_on - ENCODER_RATE_WINDOW_S)) * r
+    assert sync_s == pytest.approx((1.0 + math.sqrt(2.0)) * v / ACCEL, rel=1e-3, abs=1e-6)
+    theta0 = omega * t_on + beta * t_on ** 2
+    for t in np.linspace(t_on + sync_s, t_on + sync_s + 1.0, 7):
+        expected = T_robot_C(omega * t + beta * t * t - theta0) @ HOME
+        np.testing.assert_allclose(physics.flange_pose(t), expected, atol=1e-6)
+    worst = max(float(np.linalg.norm(physics.flange_pose(t)[:3, 3]
+                                     - (T_robot_C(omega * t + beta * t * t - theta0) @ HOME)[:3, 3]))
+                for t in np.linspace(t_on, t_on + sync_s, 50))
+    assert worst <= v * v / (2.0 * ACCEL) + 2.0 * abs(beta) * r * sync_s ** 2 + 1e-6
+
+
+def test_an_estop_during_a_track_off_coast_brakes_harder():
+    soft, hard = exact_physics(encoder), exact_physics(encoder)
+    for physics in (soft, hard):
+        physics.start_tracking(0.0, CENTRE)
+        physics.stop_tracking(1.0)
+    hard.stop(1.01, deceleration_mm_s2=ESTOP_DECEL)
+    def coast(physics):
+        return float(np.linalg.norm(physics.flange_pose(3.0)[:3, 3] - physics.flange_pose(1.0)[:3, 3]))
+    assert coast(soft) == pytest.approx(STALL_SPEED_MM_S ** 2 / (2 * STOP_DECEL), rel=0.01)
+    # 10 ms at 2000 mm/s² (100 → 80 mm/s, 0.9 mm), then 80²/(2·5000) = 0.64 mm at the E-stop's rate
+    assert coast(hard) == pytest.approx(0.9 + 0.64, rel=0.01)
+    assert not hard.is_moving(1.01 + 0.1) and hard.tracking_state(1.2) == "OFF"
