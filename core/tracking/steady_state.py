@@ -6,6 +6,8 @@ the thesis found both disappointing.
 - `run_in_gains`: Tzafestas's initialisation phase — iterate the time-variant covariance
   recursion (eq. 4.14–4.17; it does not depend on the data) and keep the last gain.
 - `SteadyStateFilter`: a filter that applies one fixed gain from the first step.
+- `fixed_gain_error_cov`: the error covariance such a filter settles to on given noise — what a
+  gain really achieves, whichever covariances it was computed from (Table 5.8's σ at steady state).
 
 Why both were disappointing (reproduced by tests from the thesis's own numbers: σ = 1e-7
 mm/s², measurement σ = 0.2 mm, dt = 1, P₀ = I):
@@ -44,7 +46,8 @@ from numpy.typing import ArrayLike, NDArray
 
 from core.validation import as_array
 
-__all__ = ["SteadyStateGains", "dare_gains", "run_in_gains", "closed_loop_poles", "SteadyStateFilter"]
+__all__ = ["SteadyStateGains", "dare_gains", "run_in_gains", "closed_loop_poles", "fixed_gain_error_cov",
+           "SteadyStateFilter"]
 
 
 @dataclass(frozen=True)
@@ -125,6 +128,33 @@ def closed_loop_poles(A: ArrayLike, C: ArrayLike, K: ArrayLike) -> NDArray[np.co
     C = as_array("C", C, (None, A.shape[0]))
     K = as_array("K", K, (A.shape[0], C.shape[0]))
     return np.linalg.eigvals((np.eye(len(A)) - K @ C) @ A)
+
+
+def fixed_gain_error_cov(
+    A: ArrayLike, C: ArrayLike, K: ArrayLike, measurement_cov: ArrayLike, process_cov: ArrayLike | None = None
+) -> NDArray[np.float64]:
+    """(n, n) steady covariance of the error x − x̂ of the fixed-gain filter x̂⁺ = A x̂ + K (y − C A x̂).
+
+    The truth moves by x⁺ = A x + w, w ~ (0, process_cov) (None: a noise-free truth, like the
+    slider's exact millimetre steps) and is measured as y = C x + v, v ~ (0, measurement_cov).
+    The error obeys e⁺ = (I − KC) A e + (I − KC) w − K v, so its covariance solves the Lyapunov
+    equation Σ = F Σ Fᵀ + (I − KC) W (I − KC)ᵀ + K V Kᵀ with F = (I − KC) A. When the gain was
+    computed for the true covariances this is the DARE's P_post; when not, it is what the gain
+    really achieves.
+    """
+    A = as_array("A", A, (None, None))
+    n = A.shape[0]
+    C = as_array("C", C, (None, n))
+    m = C.shape[0]
+    K = as_array("K", K, (n, m))
+    V = as_array("measurement_cov", measurement_cov, (m, m))
+    W = np.zeros((n, n)) if process_cov is None else as_array("process_cov", process_cov, (n, n))
+    I_KC = np.eye(n) - K @ C
+    F = I_KC @ A
+    if np.max(np.abs(np.linalg.eigvals(F))) >= 1.0:
+        raise ValueError("K: the fixed-gain filter is not stable ((I − KC)A has a pole on or outside the unit circle)")
+    S = scipy.linalg.solve_discrete_lyapunov(F, I_KC @ W @ I_KC.T + K @ V @ K.T)
+    return 0.5 * (S + S.T)
 
 
 class SteadyStateFilter:

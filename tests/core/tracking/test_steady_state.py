@@ -72,3 +72,17 @@ def test_bad_shapes_raise_naming_the_argument():
         dare_gains(A, np.ones((1, 3)), q(1e-3), R_MEAS)
     with pytest.raises(ValueError, match="steps"):
         run_in_gains(A, C, q(1e-3), R_MEAS, np.eye(2), 0)
+
+
+def test_fixed_gain_error_cov_is_the_dare_covariance_for_its_own_gain_and_larger_for_another():
+    from core.tracking.steady_state import fixed_gain_error_cov
+    W = q(0.1)
+    g = dare_gains(A, C, W, R_MEAS)
+    np.testing.assert_allclose(fixed_gain_error_cov(A, C, g.K, R_MEAS, W), g.P_post, rtol=1e-9)
+    # the optimal gain for W beats any other gain on W (here one computed for 10x less process noise)
+    other = dare_gains(A, C, q(0.01), R_MEAS).K
+    assert fixed_gain_error_cov(A, C, other, R_MEAS, W)[0, 0] > g.P_post[0, 0]
+    # on a noise-free truth (the slider) a smaller gain smooths more
+    assert fixed_gain_error_cov(A, C, other, R_MEAS)[0, 0] < fixed_gain_error_cov(A, C, g.K, R_MEAS)[0, 0]
+    with pytest.raises(ValueError, match="K: the fixed-gain filter is not stable"):
+        fixed_gain_error_cov(A, C, np.array([[0.0], [0.0]]), R_MEAS)

@@ -85,9 +85,23 @@ def test_kalman_reports_table_5_8_and_noisier_clicks_give_worse_figures(tmp_path
     for key in ("run_in_gain_100_steps.position", "run_in_gain_1000_steps.position", "run_in_gain_1000_steps.velocity"):
         assert c[key]["ours"] == pytest.approx(c[key]["thesis"], rel=0.02), key
     for key in ("kalman_i.teat_1.y.overshoot_end_step", "kalman_i.teat_1.y.overshoot_end_step_diagonal_q",
-                "kalman_i.teat_1.y.overshoot_peak_step", "vs_microscribe_no_hole_play.kalman_i.teat_1.y.sigma_mm"):
+                "kalman_i.teat_1.y.overshoot_peak_step", "vs_truth.kalman_i.teat_1.y.sigma_mm",
+                "with_hole_play.kalman_ii.teat_4.z.sigma_mm"):
         assert key in c, key
     values = summary["values"]
+    # the probe's play in the hole shows on y, where the vision error is smallest (Table 5.8's y rows)
+    scan = values["hole_play_scan_y_sigma_mean_mm"]
+    assert scan["0.5"]["measurement"] > scan["0"]["measurement"] and scan["0.5"]["kalman_i"] > 2 * scan["0"]["kalman_i"]
+    # Table 5.8's statistic is σ over the last 40 steps with N − 1 (Matlab's std)
+    rows = (out / "hundred_one_step.csv").read_text().strip().splitlines()
+    header = rows[0].split(",")
+    table = np.array([[float(x) for x in r.split(",")[3:]] for r in rows[1:] if r.split(",")[1:3] == ["1", "y"]])
+    col = {name: table[:, header.index(name) - 3] for name in ("microscribe_mm", "kalman_ii")}
+    error = col["kalman_ii"][-40:] - col["microscribe_mm"][-40:]       # the CSV rounds; N − 1 vs N is 1.3 %
+    assert c["kalman_ii.teat_1.y.sigma_mm"]["ours"] == pytest.approx(np.std(error, ddof=1), rel=3e-3)
+    assert c["kalman_ii.teat_1.y.sigma_mm"]["ours"] != pytest.approx(np.std(error), rel=3e-3)
+    runs21 = values["twenty_one_step_runs"]
+    assert runs21["runs"] == 2 and 0 <= runs21["steady_beats_time_variant_vs_truth"]["mean"] <= 12
     six = values["six_step_mean_abs_error_mm"]
     assert set(six) == {"measurement", "thesis_lab", "thesis_offline_p0", "ours"}
     assert six["ours"][-1] < six["measurement"][-1]                      # ours settles within six steps
