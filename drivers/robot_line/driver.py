@@ -91,7 +91,6 @@ class RobotLineDriver(RobotArm, DigitalIO):
         self._moves: collections.OrderedDict[int, _MoveRecord] = collections.OrderedDict()
         self._moves_cond = threading.Condition()
         self._active_move: int | None = None
-        self._last_state_moving = False  # the last STATUS said MOVING
         self._next_id = 1
         self._id_lock = threading.Lock()
         self._reader: threading.Thread | None = None
@@ -186,7 +185,7 @@ class RobotLineDriver(RobotArm, DigitalIO):
         _, slot = self._request(p.TrackOn((float(centre[0]), float(centre[1]))), _bare_ok, what="TRACK ON",
                                 with_slot=True)
         if wait_synced:
-            self._wait_tracking(lambda status: status.state == "ON", "tracking ON (synchronised)", timeout_s,
+            self._wait_tracking(lambda reply: reply.tracking == "ON", "tracking ON (synchronised)", timeout_s,
                                 fail_when_off=True)
         return slot.arrived_s
 
@@ -201,7 +200,7 @@ class RobotLineDriver(RobotArm, DigitalIO):
                                                 "before stop_tracking()")
         self._request(p.TrackOff(), _bare_ok, what="TRACK OFF")
         if wait:
-            self._wait_tracking(lambda status: status.state == "OFF" and not self._last_state_moving,
+            self._wait_tracking(lambda reply: reply.tracking == "OFF" and reply.state != "MOVING",
                                 "tracking OFF with the arm at rest", timeout_s)
 
     def tracking_state(self) -> tuple[str, float]:
@@ -214,23 +213,22 @@ class RobotLineDriver(RobotArm, DigitalIO):
         return TrackingStatus(reply.tracking, math.radians(reply.track_angle_deg), math.radians(reply.encoder_deg),
                               arrived)
 
-    def _wait_tracking(self, done: Callable[[TrackingStatus], bool], what: str, timeout_s: float, *,
+    def _wait_tracking(self, done: Callable[[p.StateReply], bool], what: str, timeout_s: float, *,
                        fail_when_off: bool = False) -> None:
+        """Poll STATUS every tracking_poll_s until `done(reply)`; fail_when_off: tracking ending is an error."""
         deadline = time.monotonic() + timeout_s
         while True:
-            reply, arrived = self._status_with_time()
-            status = TrackingStatus(reply.tracking, math.radians(reply.track_angle_deg),
-                                    math.radians(reply.encoder_deg), arrived)
-            if done(status):
+            reply = self._sync_status()
+            if done(reply):
                 return
-            if fail_when_off and status.state in ("OFF", "STOP"):
+            if fail_when_off and reply.tracking in ("OFF", "STOP"):
                 if reply.state in ("FAULT", "ESTOP"):
                     raise RobotFaultError(self.name, f"tracking ended while synchronising: controller {reply.state} "
                                                      f"{reply.code or ''}; clear the cause, then reset()")
                 raise RobotTrackingError(self.name, "tracking ended while synchronising (a STOP?); start it again")
             if time.monotonic() > deadline:
                 raise DeviceTimeoutError(self.name, f"no {what} within {timeout_s:.2f} s (controller: {reply.state}, "
-                                                    f"tracking {status.state})")
+                                                    f"tracking {reply.tracking})")
             time.sleep(self.tracking_poll_s)
 
     def _status_with_time(self) -> tuple[p.StateReply, float]:
@@ -252,7 +250,6 @@ class RobotLineDriver(RobotArm, DigitalIO):
             self._next_id = max(self._next_id, reply.last_move_id + 1)
         with self._moves_cond:
             last = reply.last_move_id
-            self._last_state_moving = reply.state == "MOVING"
             pending = self._moves.get(self._active_move) if self._active_move is not None else None
             if self._active_move is not None and self._active_move > last and pending is not None \
                     and pending.status == "sent":

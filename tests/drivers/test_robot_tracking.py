@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import threading
 import time
 
 import numpy as np
@@ -18,6 +19,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from core.frames import transform_from_xyz_rpy
+from drivers.errors import DeviceTimeoutError
 from drivers.robot import RobotBusyError, RobotFaultError, RobotMoveError, RobotTrackingError, RobotWorkspaceError
 from drivers.robot_line import protocol as p
 from drivers.robot_line.driver import RobotLineDriver
@@ -26,6 +28,7 @@ from drivers.sim.robot_physics import DEFAULT_T_ROBOT_FLANGE_HOME, RobotPhysics,
 from drivers.sim.robot_physics import ENCODER_RATE_WINDOW_S
 from drivers.sim.robot_twin import RobotTwin
 from drivers.sim.transport import TwinEndpoint
+from tests.drivers.robot_rig import robot_rig
 
 HOME = DEFAULT_T_ROBOT_FLANGE_HOME
 CENTRE = (3000.0, 0.0)                 # the platform's axis, 2200 mm ahead of the home pose
@@ -195,6 +198,33 @@ def test_a_resent_track_on_is_acknowledged_without_re_zeroing_frame_c():
         assert sum(line.startswith(b"TRACK ON") for _, line in rig.twin.received) == 3
         state, angle = rig.driver.tracking_state()
         assert state == "ON" and angle == pytest.approx(angle_before, abs=2e-6) and angle > 0.0
+
+
+# -- waiting for sync -------------------------------------------------------------------------
+
+
+def test_start_tracking_waits_for_sync_on_a_running_clock():
+    with robot_rig() as rig:  # the shared rig: RealTimeClock at 10×
+        rig.physics.attach_platform_encoder(encoder)
+        started = time.monotonic()
+        rig.driver.start_tracking(CENTRE)  # wait_synced=True
+        waited = time.monotonic() - started
+        assert rig.driver.tracking_state()[0] == "ON"
+        assert SYNC_S / 10.0 * 0.9 < waited < 1.0  # the sync's 0.24 s of clock time, polled, not skipped
+        rig.driver.stop_tracking()  # wait=True: returns at rest, robot frame
+        assert rig.driver.tracking_state()[0] == "OFF" and rig.driver.refresh_status() == "IDLE"
+
+
+def test_start_tracking_times_out_or_raises_when_sync_never_completes():
+    with tracking_rig() as rig:  # the ManualClock never moves: SYNC forever
+        started = time.monotonic()
+        with pytest.raises(DeviceTimeoutError, match="tracking ON"):
+            rig.driver.start_tracking(CENTRE, timeout_s=0.2)
+        assert time.monotonic() - started < 1.0
+    with tracking_rig() as rig:
+        threading.Timer(0.05, rig.twin.inject_fault, args=("SERVO",)).start()
+        with pytest.raises(RobotFaultError, match="SERVO"):
+            rig.driver.start_tracking(CENTRE, timeout_s=2.0)
 
 
 # -- following ------------------------------------------------------------------------------
