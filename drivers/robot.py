@@ -133,6 +133,24 @@ def pose_as_transform(pose: PoseArg) -> NDArray[np.float64]:
     return T
 
 
+def T_robot_tracking(centre_xy_mm: ArrayLike, angle_rad: float) -> NDArray[np.float64]:
+    """(4, 4) T_robot_C: tracking frame C after the platform turned angle_rad about the vertical axis
+    through centre_xy_mm (robot frame): Trans(c)·Rz(angle)·Trans(−c) (docs/protocols/robot.md "Tracking").
+
+    A robot-frame pose T seen at platform angle θ − θ0 is `invert_transform(T_robot_tracking(c, θ − θ0)) @ T`
+    in frame C, the frame MOVEL targets are in while tracking.
+    """
+    centre = as_array("centre_xy_mm", centre_xy_mm, (2,))
+    angle = float(angle_rad)
+    if not math.isfinite(angle):
+        raise ValueError(f"angle_rad: must be finite, got {angle_rad!r}")
+    c, s = math.cos(angle), math.sin(angle)
+    T = np.eye(4)
+    T[:2, :2] = [[c, -s], [s, c]]
+    T[:2, 3] = centre - T[:2, :2] @ centre
+    return T
+
+
 class RobotArm(Device):
     """A six-axis arm commanded by toolplate pose. Subclasses implement the `_`-methods.
 

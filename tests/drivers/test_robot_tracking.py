@@ -20,7 +20,14 @@ from hypothesis import strategies as st
 
 from core.frames import transform_from_xyz_rpy
 from drivers.errors import DeviceTimeoutError
-from drivers.robot import RobotBusyError, RobotFaultError, RobotMoveError, RobotTrackingError, RobotWorkspaceError
+from drivers.robot import (
+    RobotBusyError,
+    RobotFaultError,
+    RobotMoveError,
+    RobotTrackingError,
+    RobotWorkspaceError,
+    T_robot_tracking,
+)
 from drivers.robot_line import protocol as p
 from drivers.robot_line.driver import RobotLineDriver
 from drivers.sim.clock import ManualClock
@@ -475,3 +482,16 @@ def test_an_estop_during_a_track_off_coast_brakes_harder():
     # 10 ms at 2000 mm/s² (100 → 80 mm/s, 0.9 mm), then 80²/(2·5000) = 0.64 mm at the E-stop's rate
     assert coast(hard) == pytest.approx(0.9 + 0.64, rel=0.01)
     assert not hard.is_moving(1.01 + 0.1) and hard.tracking_state(1.2) == "OFF"
+
+
+def test_the_drivers_frame_helper_is_the_controllers_frame():
+    physics = exact_physics(encoder)
+    physics.start_tracking(0.0, CENTRE)
+    t = 3.0
+    np.testing.assert_allclose(physics.tracking_frame(t), T_robot_tracking(CENTRE, physics.platform_angle_rad(t)),
+                               atol=1e-12)
+    np.testing.assert_allclose(T_robot_tracking(CENTRE, 0.3), T_robot_C(0.3), atol=1e-12)
+    with pytest.raises(ValueError, match="centre_xy_mm"):
+        T_robot_tracking((1.0, math.nan), 0.0)
+    with pytest.raises(ValueError, match="angle_rad"):
+        T_robot_tracking(CENTRE, math.inf)
