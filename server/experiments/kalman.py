@@ -506,9 +506,10 @@ def _overshoot_runs(rig: SliderRig, report: Report, ctx: ExperimentContext, runs
                        "fig_5_12.settling_steps", what=what + extra, better="lower")
     report.compare("kalman_i.teat_1.y.overshoot_end_step_of_mean_curve", summary["probe"]["mean_curve_end_step"],
                    "fig_5_12.settling_steps", what=f"the same rule on the mean |error| over {runs} runs", better="lower")
-    report.compare("kalman_i.teat_1.y.overshoot_peak_step", summary["probe"]["per_run_peak_step_median"],
-                   "fig_5_12.settling_steps_low", what=f"teat 1 y, filter (i) (§6.5.3), median over {runs} runs of the step "
-                                                       "of the largest excursion")
+    # "in the first 10-15 iterations" is where the overshoot lies, not where it peaks: the peak step
+    # (per_run_peak_step_median) is a value only; the end step is also set beside the range's low end.
+    report.compare("kalman_i.teat_1.y.overshoot_end_step_vs_low_end", summary["probe"]["per_run_end_step_median"],
+                   "fig_5_12.settling_steps_low", what=what)
     report.table(f"Fig. 5.12a: filter (i)'s overshoot (teat 1, y, |error|) over {runs} runs; thesis: "
                  "'the first 10-15 iterations'",
                  ["Q (measurement covariance)", "end step, per-run median", "quartiles", "peak step, per-run median",

@@ -85,7 +85,7 @@ def test_kalman_reports_table_5_8_and_noisier_clicks_give_worse_figures(tmp_path
     for key in ("run_in_gain_100_steps.position", "run_in_gain_1000_steps.position", "run_in_gain_1000_steps.velocity"):
         assert c[key]["ours"] == pytest.approx(c[key]["thesis"], rel=0.02), key
     for key in ("kalman_i.teat_1.y.overshoot_end_step", "kalman_i.teat_1.y.overshoot_end_step_diagonal_q",
-                "kalman_i.teat_1.y.overshoot_peak_step", "vs_truth.kalman_i.teat_1.y.sigma_mm",
+                "kalman_i.teat_1.y.overshoot_end_step_vs_low_end", "vs_truth.kalman_i.teat_1.y.sigma_mm",
                 "with_hole_play.kalman_ii.teat_4.z.sigma_mm"):
         assert key in c, key
     values = summary["values"]
