@@ -238,11 +238,16 @@ class RobotArm(Device):
 
     @abc.abstractmethod
     def pose(self) -> NDArray[np.float64]:
-        """The controller's (4, 4) T_robot_flange now (its encoders' idea of the pose)."""
+        """The controller's (4, 4) T_robot_flange now (its encoders' idea of the pose).
+
+        While tracking (SYNC/ON) it is the pose in frame C (T_C_flange), the frame of the MOVEL
+        targets; robot frame again from stop_tracking(), stop(), an E-stop or a fault on."""
 
     @abc.abstractmethod
     def stop(self) -> None:
-        """Decelerate and hold; the move in progress ends with RobotMoveError code STOPPED."""
+        """Decelerate and hold; the move in progress ends with RobotMoveError code STOPPED.
+
+        It also ends tracking: the arm comes to rest in the robot frame, not relative to the platform."""
 
     @abc.abstractmethod
     def reset(self) -> None:
