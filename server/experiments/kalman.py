@@ -586,10 +586,13 @@ def _explain(report: Report) -> None:
     implied = np.array(v["kalman_ii_repeat_sigma_mm"]["implied_by_thesis_reduction"])
     ours_q = np.array(v["kalman_ii_repeat_sigma_mm"]["ours"])
     ii = v["kalman_ii_sigma_mean_mm"]
+    thesis_ratio = (np.array(report.numbers.raw("table_5_8.measurement")) / np.array(report.numbers.raw("table_5_8.kalman_ii")))
+    xz_implied, xz_ours = float(np.nanmedian(implied[:, [0, 2]])), float(np.median(ours_q[:, [0, 2]]))
     report.note(f"Filter (ii) (mean σ {ii['ours']:.3f} mm, thesis {ii['thesis']:.3f}): its R is the scatter of the repeated "
-                "stationary readings, and at steady state the thesis's x/z reductions (≈2–4.5×) need that scatter to be "
-                f"≈{np.nanmedian(implied[:, [0, 2]]):.3f} mm (median over teats, kalman_ii_repeat_sigma_mm) — ~30× below its own "
-                f"probe's Table 6.2/6.3 repeatability, which ours has ({np.median(ours_q[:, [0, 2]]):.2f} mm) — while its small "
+                f"stationary readings, and at steady state the thesis's x/z reductions ({thesis_ratio[:, [0, 2]].min():.1f}–"
+                f"{thesis_ratio[:, [0, 2]].max():.1f}×) need that scatter to be ≈{xz_implied:.3f} mm (median over teats, "
+                f"kalman_ii_repeat_sigma_mm) — {xz_ours / xz_implied:.0f}× below its own probe's Table 6.2/6.3 repeatability, "
+                f"which ours has ({xz_ours:.2f} mm) — while its small "
                 f"y reductions need ≈{np.nanmedian(implied[:, 1]):.2f} mm on y (the slider's re-setting; ours is exact, "
                 f"{np.median(ours_q[:, 1]):.2f} mm). So our (ii) follows the x/z measurements more and smooths y more than the "
                 "thesis's, and no documented setting reconciles both.")
