@@ -82,16 +82,32 @@ def _wait_clock(lab: Any, t_s: float) -> None:
 
 
 def _clicked_tips(lab: Any, limits: MotionLimits, rng: np.random.Generator,
-                  at_s: float | None = None) -> np.ndarray | None:
+                  at_s: float | None = None) -> tuple[np.ndarray | None, str | None]:
+    """(tips (4, 3) robot frame, None), or (None, the estimation's ValueError text) when the clicks
+    cannot be triangulated (e.g. a tip outside a camera's image: see `_tips_out_of_view`)."""
     pixels = lab.world.true_pixels(lab.clock.now_s() if at_s is None else at_s)
     left = pixels["left"] + rng.normal(0.0, CLICK_SIGMA_PX, (4, 2))
     right = pixels["right"] + rng.normal(0.0, CLICK_SIGMA_PX, (4, 2))
     try:
         result = estimate_selection(lab.rig, lab.effector, left, right, method="optimal", sigma_px=CLICK_SIGMA_PX,
                                     clearance_mm=limits.clearance_mm)
-    except ValueError:
-        return None
-    return np.asarray(result.tips_robot_mm, float)
+    except ValueError as error:
+        return None, str(error)
+    return np.asarray(result.tips_robot_mm, float), None
+
+
+def _tips_out_of_view(world: Any, at_s: float) -> list[str]:
+    """The true tips outside a floor camera's image at clock time at_s ("right[0] at (612, -10) px of
+    1280×1024"): an operator cannot click a teat that is not in the image. Empty: all in both."""
+    pixels = world.true_pixels(at_s)
+    out = []
+    for side in ("left", "right"):
+        model = world.camera_model(side)
+        px = np.asarray(pixels[side], float)
+        inside = model.contains_pixels(np.nan_to_num(px, nan=-1e9))  # NaN: behind the camera
+        for k in np.flatnonzero(~inside):
+            out.append(f"{side}[{k}] at ({px[k, 0]:.0f}, {px[k, 1]:.0f}) px of {model.width_px}×{model.height_px}")
+    return out
 
 
 def _run_cow(lab: Any, executor: JobExecutor, limits: MotionLimits, schedule: str, cow: int, teats_known_s: float,
@@ -105,11 +121,12 @@ def _run_cow(lab: Any, executor: JobExecutor, limits: MotionLimits, schedule: st
     job_id = executor.start_job(schedule=schedule, teat_watch=watch)
     _wait_clock(lab, known_at)
     seen_at = lab.clock.now_s()  # the images the operator clicks in
-    tips = _clicked_tips(lab, limits, rng, seen_at)
-    record: dict[str, Any] = {"cow": cow, "schedule": schedule, "job_id": job_id}
+    out_of_view = _tips_out_of_view(world, seen_at)
+    tips, why = _clicked_tips(lab, limits, rng, seen_at)
+    record: dict[str, Any] = {"cow": cow, "schedule": schedule, "job_id": job_id, "out_of_view": out_of_view}
     try:
         if tips is None:
-            raise NoValidPlanError(["the clicked pixels could not be triangulated"])
+            raise NoValidPlanError([f"the clicked pixels could not be triangulated: {why}"])
         executor.provide_teats(job_id, tips, observed_at_s=seen_at)
     except NoValidPlanError as error:
         executor.abort(job_id, "no valid plan")
@@ -130,10 +147,30 @@ def _run_cow(lab: Any, executor: JobExecutor, limits: MotionLimits, schedule: st
                   planned_from_neutral_s=planned["application_to_release_s"],
                   last_look_shift_mm=planned.get("last_look_shift_mm"), arm_follow=planned.get("arm_follow"),
                   tracked_shift_mm=planned.get("tracked_shift_mm"), park=planned.get("park"),
-                  retrieval_steps=[s["name"] for s in job["steps"] if s["phase"] == "retrieving"])
+                  retrieval_steps=[s["name"] for s in job["steps"] if s["phase"] == "retrieving"],
+                  click_error_mm=np.round(tips - world.true_tips_robot(seen_at), 3).tolist(),
+                  seen_at_s=round(seen_at, 4), **_cow_motion(world.cow, start, steps))
     if job["state"] != "done" and executor.state()["latched_by"]:
         _recover(lab, executor, limits)
     return record
+
+
+def _cow_motion(cow: Any, start_s: float, steps: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """What the cow did that can cost a cup: her sway (amplitudes, and the udder's horizontal speed
+    during the rise, sampled every 20 ms) and whether a sudden movement (a step or kick) lasted
+    during the job; and how late the rise ran against its planned duration (host load)."""
+    out: dict[str, Any] = {"sway_amplitude_mm": np.round(cow.sway_amplitude_mm, 3).tolist(),
+                           "sway_period_s": np.round(cow.sway_period_s, 3).tolist()}
+    rise = steps.get("rise")
+    if rise is not None:
+        ts = np.arange(rise["started_s"], rise["ended_s"] + 1e-9, 0.02)
+        w = 2.0 * np.pi / cow.sway_period_s
+        velocity = cow.sway_amplitude_mm * w * np.cos(np.outer(ts, w) + cow.sway_phase_rad)  # (K, 3) mm/s
+        out["sway_speed_rise_mm_s"] = round(float(np.max(np.hypot(velocity[:, 0], velocity[:, 1]))), 3)
+        out["rise_overrun_s"] = round(rise["ended_s"] - rise["started_s"] - rise["planned_duration_s"], 4)
+    end = steps["release"]["ended_s"] if "release" in steps else start_s + 60.0
+    out["sudden_movement"] = bool(cow.moving_between(start_s, end))
+    return out
 
 
 def _safe_run_cow(lab: Any, executor: JobExecutor, limits: MotionLimits, schedule: str, cow: int,
@@ -219,6 +256,7 @@ def run(context: BenchContext) -> list[Figure]:
              f"{settings['host_load_average_after_cows']} after the cows")
         figures += _cycle_figures(records, settings)
         figures += _attach_figures(records, settings)
+        figures += _miss_figures(records)
         figures += _estop_figures(lab, executor, limits, estops, settings)
 
         # the same routine on cows that stand perfectly still (no sway): what the devices and the clicks allow
@@ -283,13 +321,36 @@ def _cycle_figures(records: dict[str, list[dict[str, Any]]], settings: dict[str,
     return out
 
 
+def _in_view(record: dict[str, Any]) -> bool:
+    """The operator could click this cow: her four tips were in both floor cameras' images."""
+    return not record.get("out_of_view")
+
+
 def _attach_figures(records: dict[str, list[dict[str, Any]]], settings: dict[str, Any]) -> list[Figure]:
     rows = records["overlapped"] + records["sequential"]
     attached, total = _attached(rows)
     rate = attached / total if total else float("nan")
+    clickable = [r for r in rows if _in_view(r)]
+    c_attached, c_total = _attached(clickable)
+    c_rate = c_attached / c_total if c_total else float("nan")
+    ran = [r for r in rows if r.get("state") == "done"]
+    r_attached, r_total = _attached(ran)
+    hidden = [r for r in rows if not _in_view(r)]
     out = [Figure(BENCH, "attach_success", 100.0 * rate, "%", total,
-                  f"cups attached, both schedules, 1 px clicks, thesis device errors", target=">= 99 %",
-                  passed=rate >= 0.99, extra=settings)]
+                  "cups attached over ALL cows, both schedules (a cow out of the floor cameras' view is refused "
+                  "and counts as four cups not attached), 1 px clicks, thesis device errors", target=">= 99 %",
+                  passed=rate >= 0.99, extra=settings),
+           Figure(BENCH, "attach_success_clickable", 100.0 * c_rate, "%", c_total,
+                  "cups attached over the cows the operator could click (all four tips in both floor cameras' "
+                  "images at the click instant), both schedules", target=">= 99 %", passed=c_rate >= 0.99),
+           Figure(BENCH, "attach_success_jobs_run", 100.0 * r_attached / r_total if r_total else float("nan"), "%",
+                  r_total, "cups attached in the jobs that ran to the end ('done'), both schedules"),
+           Figure(BENCH, "cows_out_of_view", float(len(hidden)), "jobs", len(rows),
+                  "cows out of the floor cameras' view: jobs (both schedules) where a true tip was outside a "
+                  f"camera's image at the click instant ({len({r['cow'] for r in hidden})} distinct cows); an "
+                  "operator cannot click them", extra={"jobs": [{"cow": r["cow"], "schedule": r["schedule"],
+                                                                 "state": r.get("state"),
+                                                                 "outside": r["out_of_view"]} for r in hidden]})]
     for n in range(4):
         errors = [e[n]["horizontal_mm"] for r in rows if r.get("errors") for e in [r["errors"]]]
         dx = [e[n]["dx_mm"] for r in rows if r.get("errors") for e in [r["errors"]]]
@@ -335,6 +396,120 @@ def _attach_figures(records: dict[str, list[dict[str, Any]]], settings: dict[str
     if reasons:
         out.append(Figure(BENCH, "aborted_jobs", float(len(reasons)), "jobs", len(rows),
                           "jobs aborted (both schedules): " + "; ".join(sorted(set(x[:60] for x in reasons)))[:300]))
+    return out
+
+
+# Why a cup did not attach (`_miss_causes`): thresholds of the classification, not of the routine.
+CAPTURE_RADIUS_MM = 5.0      # drivers/sim/cup_physics.py: the opening within 5 mm of the tip is pulled on
+SLOW_LINK_MS = 100.0         # a drive's command took longer than this (clock ms; typical 30-70 at 4×): load
+FAST_SWAY_MM_S = 4.0         # the udder's horizontal speed during the rise (the herd's reaches ~8 mm/s)
+
+
+def _miss_causes(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One row per cup not attached, with its cause, most specific first:
+
+    - the job did not run to 'done': "out of the floor cameras' view" (refused, a tip outside an
+      image), "refused: …", "aborted: …", "fault", "error";
+    - in a job that ran, where the cup was lost ("at the crossing": the opening rose through the tip
+      height more than 5 mm off; "in the insertion": within 5 mm there, dragged off in the next
+      20 mm) and why. The miss at the crossing is split into the click's own error (clicked − true
+      tip at the click instant, horizontal) and the rest (tracked motion, arm following, robot and
+      drive errors): "click error" when the click's part is the larger; otherwise "sudden cow
+      movement", "late commands under load" (this cup's servo or the linear axes took >
+      SLOW_LINK_MS per command, or the rise overran its plan by > 0.2 s), "fast sway" (> FAST_SWAY_MM_S
+      during the rise), else "following / device residual".
+    """
+    out = []
+    for r in rows:
+        for cup in r.get("cups") or []:
+            if cup["state"] == "attached":
+                continue
+            n = cup["cup"] - 1
+            row: dict[str, Any] = {"cow": r.get("cow"), "schedule": r.get("schedule"), "teat": n + 1,
+                                   "cup_state": cup["state"], "job_state": r.get("state")}
+            if r.get("state") != "done":
+                reason = str(r.get("reason") or "; ".join(r.get("reasons") or []) or "")
+                if r.get("state") == "refused":
+                    row["cause"] = ("out of the floor cameras' view" if not _in_view(r)
+                                    else "refused: " + reason[:60])
+                elif r.get("state") == "aborted":
+                    row["cause"] = "aborted: " + reason[:60]
+                else:
+                    row["cause"] = str(r.get("state"))
+                row["detail"] = reason[:160]
+                out.append(row)
+                continue
+            e = (r.get("errors") or [None] * 4)[n] or {}
+            miss, after = e.get("capture_miss_mm"), e.get("capture_max_after_mm")
+            row.update(capture_miss_mm=miss, capture_max_after_mm=after, top_mm=e.get("horizontal_mm"))
+            if miss is None or e.get("capture_miss_xy_mm") is None:
+                row["where"], row["cause"] = "no crossing", "never rose through the tip height"
+                out.append(row)
+                continue
+            row["where"] = ("at the crossing" if miss > CAPTURE_RADIUS_MM else
+                            "in the insertion" if (after or 0.0) > CAPTURE_RADIUS_MM else "not engaged")
+            miss_xy = np.asarray(e["capture_miss_xy_mm"], float)
+            click_xy = np.asarray((r.get("click_error_mm") or [[np.nan] * 3] * 4)[n][:2], float)
+            rest_xy = miss_xy - click_xy
+            row.update(click_error_mm=round(float(np.hypot(*click_xy)), 3),
+                       click_error_xy_mm=np.round(click_xy, 3).tolist(),
+                       rest_mm=round(float(np.hypot(*rest_xy)), 3), rest_xy_mm=np.round(rest_xy, 3).tolist(),
+                       sway_speed_rise_mm_s=r.get("sway_speed_rise_mm_s"), rise_overrun_s=r.get("rise_overrun_s"))
+            link = (r.get("arm_follow") or {}).get("link_ms") or {}
+            row["link_ms"] = {k: link.get(k) for k in (f"servo{n + 1}", "linear")}
+            slow = any(v is not None and v > SLOW_LINK_MS for v in row["link_ms"].values())
+            if row["click_error_mm"] >= row["rest_mm"]:
+                row["cause"] = "click error"
+            elif r.get("sudden_movement"):
+                row["cause"] = "sudden cow movement"
+            elif slow or (r.get("rise_overrun_s") or 0.0) > 0.2:
+                row["cause"] = "late commands under load"
+            elif (r.get("sway_speed_rise_mm_s") or 0.0) > FAST_SWAY_MM_S:
+                row["cause"] = "fast sway"
+            else:
+                row["cause"] = "following / device residual"
+            out.append(row)
+    return out
+
+
+def _miss_figures(records: dict[str, list[dict[str, Any]]]) -> list[Figure]:
+    """The cups not attached, by cause (`_miss_causes`), as figures and as lines on stderr."""
+    rows = records["overlapped"] + records["sequential"]
+    misses = _miss_causes(rows)
+    ran_cups = 4 * sum(r.get("state") == "done" for r in rows)
+    _log(f"cups not attached: {len(misses)} of {4 * len(rows)} "
+         f"({sum(m['job_state'] == 'done' for m in misses)} of the {ran_cups} in jobs that ran)")
+    for m in misses:
+        if m["job_state"] != "done":
+            _log(f"  cow {m['cow']} {m['schedule']} teat {m['teat']}: {m['cause']}")
+            continue
+        _log(f"  cow {m['cow']} {m['schedule']} teat {m['teat']}: {m['cause']} ({m['where']}; crossing "
+             f"{m['capture_miss_mm']} mm, worst after {m['capture_max_after_mm']} mm; click {m.get('click_error_mm')} "
+             f"mm, rest {m.get('rest_mm')} mm; sway {m.get('sway_speed_rise_mm_s')} mm/s; links {m.get('link_ms')} ms; "
+             f"rise overrun {m.get('rise_overrun_s')} s)")
+    causes: dict[str, list[dict[str, Any]]] = {}
+    for m in misses:
+        causes.setdefault(m["cause"].split(":")[0], []).append(m)
+    ran_misses = [m for m in misses if m["job_state"] == "done"]
+    by_teat = {f"teat{n}": sum(m["teat"] == n for m in ran_misses) for n in range(1, 5)}
+    by_where = {w: sum(m.get("where") == w for m in ran_misses) for w in ("at the crossing", "in the insertion",
+                                                                            "not engaged", "no crossing")}
+    _log("  by cause: " + ", ".join(f"{k} {len(v)}" for k, v in sorted(causes.items(), key=lambda kv: -len(kv[1])))
+         + f"; in jobs that ran, by teat {by_teat}, by where {by_where}")
+    out = [Figure(BENCH, "cups_not_attached_in_jobs_run", float(len(ran_misses)), "cups", ran_cups,
+                  "cups not attached in the jobs that ran ('done'), both schedules; extra: per cause, teat and "
+                  "where the cup was lost (server/bench/bench_executor.py `_miss_causes`)",
+                  extra={"by_cause": {k: sum(m["job_state"] == "done" for m in v) for k, v in causes.items()},
+                         "by_teat": by_teat, "by_where": by_where, "cups": ran_misses})]
+    for cause, rows_ in sorted(causes.items()):
+        slug = "".join(ch if ch.isalnum() else "_" for ch in cause.lower()).strip("_")
+        while "__" in slug:
+            slug = slug.replace("__", "_")
+        out.append(Figure(BENCH, f"cups_not_attached_{slug}", float(len(rows_)), "cups", 4 * len(rows),
+                          f"cups not attached, cause '{cause}' (both schedules, all cows)",
+                          extra={"cups": [{k: m.get(k) for k in ("cow", "schedule", "teat", "where", "detail",
+                                                                  "capture_miss_mm", "click_error_mm", "rest_mm")}
+                                          for m in rows_]}))
     return out
 
 
