@@ -241,13 +241,14 @@ class RobotArm(Device):
         """The controller's (4, 4) T_robot_flange now (its encoders' idea of the pose).
 
         While tracking (SYNC/ON) it is the pose in frame C (T_C_flange), the frame of the MOVEL
-        targets; robot frame again from stop_tracking(), stop(), an E-stop or a fault on."""
+        targets; robot frame again from stop_tracking(), an E-stop or a fault on."""
 
     @abc.abstractmethod
     def stop(self) -> None:
         """Decelerate and hold; the move in progress ends with RobotMoveError code STOPPED.
 
-        It also ends tracking: the arm comes to rest in the robot frame, not relative to the platform."""
+        While tracking, the arm keeps following the platform: it holds still in frame C (relative
+        to the cow); stop_tracking() ends that. An E-stop input or a fault ends tracking instead."""
 
     @abc.abstractmethod
     def reset(self) -> None:

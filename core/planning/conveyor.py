@@ -48,6 +48,10 @@ __all__ = ["ConveyorFrame", "conveyor_plan_reasons", "conveyor_workspace_excess"
 
 WORKSPACE_SAMPLE_S = 0.05   # the drift is ≤ 5 mm between samples at 0.1 m/s; the check pads by that
 _MAX_WAIT_ROUNDS = 6
+# An abort's retract in C (server/executor/executor.py `_retract` while tracking): down by the
+# stroke at the fast speed (≈ 0.5 s), servos home with the linear axes folding meanwhile (≈ 1.3 s),
+# out to the entry behind the legs (≈ 2 s for ~400 mm at 250 mm/s), plus the stop and recovery.
+ABORT_RETRACT_RESERVE_S = 4.5
 _UNBOUNDED_MM = 1.0e6
 _FAR_UPSTREAM_MM = 200.0  # a refused plan for a stall further upstream than this waits for her
 
@@ -102,17 +106,20 @@ class ConveyorFrame:
 
 
 def conveyor_workspace_excess(plan: Plan, frame: ConveyorFrame, workspace: Any, limits: MotionLimits,
-                              *, dt_s: float = WORKSPACE_SAMPLE_S) -> dict[str, Any]:
+                              *, dt_s: float = WORKSPACE_SAMPLE_S,
+                              abort_reserve_s: float = ABORT_RETRACT_RESERVE_S) -> dict[str, Any]:
     """How far the tracked flange path leaves the workspace box in the robot frame.
 
     The plan's flange path (frame C) is sampled every dt_s and at every step boundary and carried
     by the predicted turn. Returns {"upstream_mm", "downstream_mm", "other": [reasons],
     "y_range_mm": (lo, hi)}: the excess beyond the y limit the stall comes from (wait) and the one
     it goes to (start earlier) — the platform moves the arm mostly along y here — and any x / z
-    excess (the placement itself is out of reach: refuse).
+    excess (the placement itself is out of reach: refuse). `abort_reserve_s`: an abort as late as
+    the plan is under the cow must still reach the entry behind her legs inside the box.
     """
     if not plan.steps:
-        return {"upstream_mm": 0.0, "downstream_mm": 0.0, "other": [], "y_range_mm": (math.nan, math.nan)}
+        return {"upstream_mm": 0.0, "downstream_mm": 0.0, "other": [], "y_range_mm": (math.nan, math.nan),
+                "abort_y_mm": None}
     times = sample_times(plan, dt_s)
     T, _, _ = sample_states(plan, times, limits)
     robot = frame.robot_points(T[:, :3, 3], times)
@@ -120,6 +127,18 @@ def conveyor_workspace_excess(plan: Plan, frame: ConveyorFrame, workspace: Any, 
     y = robot[:, 1]
     # The stall's own direction of travel along y at the start (ω ẑ × (p − c)).
     vy = frame.omega_rad_s * (robot[0, 0] - frame.centre_xy_mm[0])
+    # An abort while under the cow retracts in C to the entry behind her legs (server/executor: down,
+    # fold, out) before tracking can end; that pose, as late as the plan is under her, carried by
+    # the retract's time, must be inside the box too.
+    path_range = (float(np.min(y)), float(np.max(y)))
+    abort_y = None
+    entry = plan.info.get("entry_pose")
+    names = {s.name: s for s in plan.steps}
+    if entry is not None and "retract_out" in names and abort_reserve_s > 0:
+        t_abort = names["retract_out"].start_s + abort_reserve_s
+        p_abort = frame.robot_points(np.asarray(entry, float)[:3, 3], np.array([t_abort]))[0]
+        abort_y = float(p_abort[1])
+        y = np.append(y, abort_y)
     over_hi = float(np.max(y) + pad - workspace.y_max_mm)
     over_lo = float(workspace.y_min_mm - (np.min(y) - pad))
     if vy <= 0:   # moving towards −y: upstream is +y
@@ -137,7 +156,7 @@ def conveyor_workspace_excess(plan: Plan, frame: ConveyorFrame, workspace: Any, 
             other.append(f"conveyor: the tracked flange reaches {axis} = {robot[worst_high, k]:.1f} mm at "
                          f"{times[worst_high] - plan.t0_s:.2f} s, above the workspace limit {axis}_max_mm = {high:.1f} mm")
     return {"upstream_mm": upstream, "downstream_mm": downstream, "other": other,
-            "y_range_mm": (float(np.min(y)), float(np.max(y))), "stall_speed_y_mm_s": float(vy)}
+            "y_range_mm": path_range, "abort_y_mm": abort_y, "stall_speed_y_mm_s": float(vy)}
 
 
 def plan_conveyor_application(predict_tips_at: Callable[[float], ArrayLike], centre_xy_mm: ArrayLike,
@@ -196,6 +215,7 @@ def plan_conveyor_application(predict_tips_at: Callable[[float], ArrayLike], cen
             return _named(plan, name, info)
         excess = conveyor_workspace_excess(plan, frame, workspace, limits)
         info["conveyor_y_range_mm"] = tuple(round(v, 1) for v in excess["y_range_mm"])
+        info["conveyor_abort_y_mm"] = excess["abort_y_mm"]
         speed = abs(excess["stall_speed_y_mm_s"])
         if excess["other"]:
             return Plan(name, (), plan.initial, t0, tuple(excess["other"]), plan.envelope,

@@ -527,18 +527,21 @@ class RobotPhysics:
             self._motion = motion
             return motion.end_s - t_s
 
-    def stop(self, t_s: float, *, deceleration_mm_s2: float | None = None) -> None:
+    def stop(self, t_s: float, *, deceleration_mm_s2: float | None = None, end_tracking: bool = True) -> None:
         """Decelerate along the path from t_s and hold (an E-stop passes a harder deceleration).
 
-        While tracking, following ends too: the platform's velocity decelerates at the same rate,
-        so the arm comes to rest in the robot frame (the two decelerations add: at most twice it).
+        end_tracking (E-stop, faults): following ends too — the platform's velocity decelerates at
+        the same rate, so the arm comes to rest in the robot frame (the two decelerations add: at
+        most twice it). Without it (the STOP request) only the move in C brakes and the arm keeps
+        following the platform: it holds still relative to the cow, whose legs are around it.
         """
         deceleration = deceleration_mm_s2 or self.params.stop_deceleration_mm_s2
         with self._lock:
             self._check_tracking(t_s)
             if self._motion is not None:
                 self._motion.apply_brake(t_s, deceleration)
-            self._finish_tracking(t_s, deceleration)
+            if end_tracking:
+                self._finish_tracking(t_s, deceleration)
 
     def _fold(self, t_s: float) -> None:
         """Fold the motion into the rest pose (before a new move or tracking starts); a finished

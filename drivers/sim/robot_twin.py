@@ -173,7 +173,9 @@ class RobotTwin:
         if isinstance(request, p.Stop):
             if self._active_id is not None and self.physics.is_moving(now):
                 self._abort_code = self._abort_code or p.EVT_STOPPED
-            self.physics.stop(now)  # also ends tracking: the arm comes to rest in the robot frame
+            # while tracking the arm keeps following the platform (holds still relative to the cow);
+            # the E-stop input and faults end tracking (_enter_fault)
+            self.physics.stop(now, end_tracking=False)
             return p.Ok()
         if isinstance(request, p.Reset):
             if self.physics.inputs.get("estop"):

@@ -4,14 +4,20 @@ Everything runs through the real drivers on ptys to their wire-level twins (`bui
 real-time clock by default (RealTimeClock 1× — `MOTHERSHIP_BENCH_ROTARY_SPEED`: planning and the
 links' wall-clock time count × speed in simulated time, during which the stall moves on, so a
 faster clock is a harsher test than the hardware would see), with the default motion limits of config/motion.toml and
-`rotary.follow_stall = true` (printed, and in each figure's `extra`).
+`rotary.follow_stall = true` (printed, and in each figure's `extra`). By default the robot
+controller tracks the platform from its encoder (`rotary.conveyor_tracking`, TRACK ON:
+core/planning/conveyor.py, server/executor/conveyor.py); `MOTHERSHIP_BENCH_ROTARY_CONVEYOR=0` runs
+the older chain of rest-to-rest MOVEL segments instead, for comparison.
 
 What a rotary installation does, per stall (`run_rotary_cow`):
 - the carousel turns continuously (drivers.sim.herd.Carousel: the stall comes in from upstream,
   passes its origin — config/world.toml [world.cow] stall_origin_mm — and goes on downstream);
   the stall moves `ROTARY_SPEED_MM_S` (0.1 m/s) on a platform of `ROTARY_RADIUS_MM`;
 - the job starts (the robot fetches the cups from the stand) while the stall is still far
-  upstream, out of the floor cameras' view: `lead_s` before it enters the view;
+  upstream, out of the floor cameras' view: `lead_s` before it enters the view (by default the
+  retrieval's planned time from where the robot is, + LEAD_MARGIN_S — as a rotary's scheduler
+  would start it: the first cow's retrieval starts from home, ≈ 10 s; the next ones from the park
+  pose below the stand, ≈ 5.8 s);
 - the operator clicks the teats on the images as soon as the stall is in the cameras' view
   (every tip in both images, 40 px from the border) — the stall then being where it is,
   upstream of its origin — true pixels + N(0, 1 px) → `server.estimation.estimate_selection`;
@@ -19,9 +25,10 @@ What a rotary installation does, per stall (`run_rotary_cow`):
   (core.tracking.platform.StallPrediction: the turning frame of RotaryPlatform with the
   installation's ω and centre, the tips carried from the instant they were clicked; the cow's
   own sway is not predicted) carrying the cow's record — her hock width (Table 2.1) — when
-  `own_hock` is on, else the worst-case band; it plans (targets predicted at arrival, the
-  robot tracking the stall from behind the legs to behind the legs, inside the workspace) and
-  executes the RobotTrack segments on the robot twin.
+  `own_hock` is on, else the worst-case band; it plans the static routine in the platform's
+  frame for the instant the controller starts tracking (waiting while the stall is out of reach,
+  the carried path inside the workspace), starts tracking, and runs it with the arms following
+  the tracked teats; TRACK OFF behind the cow, then park.
 Figures per band ("own hock" and "worst case"): attach success (cups on ÷ cups tried), cows
 served (all four cups on), cups-on time (teats clicked → cups released) and the robot's cycle
 (job start → job end), jobs refused by the planner with their first reason.
@@ -38,6 +45,7 @@ from typing import Any
 import numpy as np
 
 from core.planning.limits import MotionLimits
+from core.planning.mothership import plan_retrieval
 from core.tracking.platform import RotaryPlatform, StallPrediction
 from drivers.lab import build_lab
 from drivers.sim.clock import RealTimeClock
@@ -51,7 +59,7 @@ CLICK_SIGMA_PX = 1.0
 ROTARY_SPEED_MM_S = 100.0   # "a typical speed (about 0.1 m/s at the stall)", issue 5
 ROTARY_RADIUS_MM = 8000.0
 VIEW_MARGIN_PX = 10.0       # a tip this close to the image border is not clicked yet
-LEAD_S = 14.0               # the job starts this long before the stall enters the view (retrieval ≈ 12 s)
+LEAD_MARGIN_S = 1.0         # the job starts the retrieval's planned time + this before the stall enters the view
 
 
 def _env(name: str, default: float) -> float:
@@ -132,7 +140,7 @@ def platform_teat_watch(world: Any, clock: Any, platform: RotaryPlatform, *, sig
 
 def run_rotary_cow(lab: Any, executor: JobExecutor, limits: MotionLimits, cow: int, rng: np.random.Generator, *,
                    speed_mm_s: float = ROTARY_SPEED_MM_S, radius_mm: float = ROTARY_RADIUS_MM,
-                   own_hock: bool = True, lead_s: float = LEAD_S, teats_known_s: float = 5.0,
+                   own_hock: bool = True, lead_s: float | None = None, teats_known_s: float = 5.0,
                    sigma_px: float = CLICK_SIGMA_PX, timeout_s: float = 240.0) -> dict[str, Any]:
     """One stall on the turning carousel, executed; returns the job's record (state, cups, times, band)."""
     world, clock = lab.world, lab.clock
@@ -147,6 +155,8 @@ def run_rotary_cow(lab: Any, executor: JobExecutor, limits: MotionLimits, cow: i
         world.herd = herd
         return {"cow": cow, "state": "not_seen", "reasons": [str(error)], "cups": [], "own_hock": own_hock}
     start = clock.now_s()
+    if lead_s is None:
+        lead_s = plan_retrieval(lab.effector, limits, start=executor.device_state()).duration_s + LEAD_MARGIN_S
     # the stall enters the view max(lead_s, teats_known_s) after the job starts
     visible_at = start + max(lead_s, teats_known_s)
     carousel = base.arriving(view_mm, visible_at)
@@ -155,7 +165,7 @@ def run_rotary_cow(lab: Any, executor: JobExecutor, limits: MotionLimits, cow: i
     the_cow = world.new_cow(cow)
     return_cups_to_stand(lab)
     record: dict[str, Any] = {"cow": cow, "hock_width_mm": the_cow.hock_width_mm, "own_hock": own_hock,
-                              "view_entry_upstream_mm": view_mm, "start_s": start}
+                              "view_entry_upstream_mm": view_mm, "start_s": start, "lead_s": round(float(lead_s), 3)}
     centre = world.herd.stall_origin_robot_mm + np.array([radius_mm, 0.0, 0.0])
     platform = RotaryPlatform(omega, centre, reference_time_s=carousel.reference_time_s)
     plans: list[Any] = []
@@ -203,6 +213,14 @@ def run_rotary_cow(lab: Any, executor: JobExecutor, limits: MotionLimits, cow: i
             record["start_late_s"][step.name] = round(float(row["started_s"]) - step.start_s, 3)
             if row.get("ended_s") is not None:
                 record["end_late_s"][step.name] = round(float(row["ended_s"]) - step.end_s, 3)
+        # if everything had run as this plan says: the robot free (behind the cow, tracking off) at its end
+        record["planned_cycle_s"] = round(float(plan.end_s) - job["created_s"], 3)
+        conveyor = plan.info.get("conveyor")
+        if conveyor is not None:
+            record["conveyor"] = {k: planned.get(k) for k in ("conveyor_t_on_s", "conveyor_t_on_late_s",
+                                                              "conveyor_replan_wall_s", "arm_follow_updates")}
+            record["conveyor"]["y_range_mm"] = plan.info.get("conveyor_y_range_mm")
+            record["conveyor"]["wait_s"] = plan.info.get("conveyor_wait_s")
     record.update(state=job["state"], reason=job["reason"], cups=job["cups"], cups_on_s=job["cups_on_time_s"],
                   cycle_s=(job["ended_s"] or clock.now_s()) - job["created_s"], errors=job["placement_error_mm"],
                   track_late_ms=planned.get("track_late_ms"), track_delay_ms=planned.get("track_delay_ms"),
@@ -284,10 +302,13 @@ def run(context: BenchContext) -> list[Figure]:
     figures: list[Figure] = []
     try:
         limits = replace(MotionLimits.from_mapping(lab.motion_table), rotary_follow_stall=True)
+        if _env("CONVEYOR", 1.0) == 0.0:
+            limits = replace(limits, rotary_conveyor_tracking=False)
         ws = lab.robot.workspace
         extra = {"limits": limits.to_mapping(), "clock_speed": clock_speed, "stall_speed_mm_s": stall_speed,
                  "platform_radius_mm": ROTARY_RADIUS_MM, "click_sigma_px": CLICK_SIGMA_PX, "seed": context.seed,
-                 "workspace_y_mm": [ws.y_min_mm, ws.y_max_mm], "lead_s": LEAD_S,
+                 "workspace_y_mm": [ws.y_min_mm, ws.y_max_mm],
+                 "lead_s": f"the retrieval's planned time from where the robot is + {LEAD_MARGIN_S:g} s",
                  "host_load_average_at_start": list(os.getloadavg())}
         _log(f"rotary bench: {cows} cows (own hock width) at {stall_speed:g} mm/s + {worst_cows} worst-case-band "
              f"cows at {stall_speed:g} and {worst_speed:g} mm/s; platform radius {ROTARY_RADIUS_MM:g} mm; clock "

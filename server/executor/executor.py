@@ -196,6 +196,11 @@ class _WorkspaceEnd(Exception):
     """Following the stall out would take the robot past its workspace (the stall went too far)."""
 
 
+# Clock seconds from TRACK ON to the plan that runs: the controller's synchronisation (0.24 s at
+# 0.1 m/s, docs/protocols/robot.md) and one STATUS; the re-plan's own time is added per job.
+CONVEYOR_SYNC_ALLOWANCE_S = 0.35
+
+
 class _Failure(Exception):
     def __init__(self, message: str, error: BaseException | None = None) -> None:
         super().__init__(message)
@@ -553,8 +558,13 @@ class JobExecutor:
         assert run.retrieval is not None
         platform = conveyor_platform(predict, self.limits)
         if platform is not None:  # the controller will track the platform from t0_s (see _start_conveyor)
+            # The plan that runs starts later than TRACK ON by the synchronisation and its own planning
+            # (`_start_conveyor`), during which the platform carries the arm on: plan for that start
+            # now, so that the accepted plan's workspace check holds for the one that runs.
+            delay = CONVEYOR_SYNC_ALLOWANCE_S + 2.0 * float(run.job.planned.get("planning_wall_s") or 0.1) * self._speed()
             plan = plan_conveyor_application(predict, platform.centre_mm[:2], platform.omega_rad_s,  # type: ignore[arg-type]
-                                             self.lab.effector, self.limits, t_on_s=t0_s, schedule=run.schedule,  # type: ignore[arg-type]
+                                             self.lab.effector, self.limits, t_on_s=t0_s, t0_s=t0_s + delay,
+                                             schedule=run.schedule,  # type: ignore[arg-type]
                                              start=run.retrieval.final_state(), workspace=self.lab.robot.workspace)
             return self._checked(plan, "application plan")
         plan = plan_application(tips, self.lab.effector, self.limits, schedule=run.schedule,  # type: ignore[arg-type]
@@ -750,15 +760,24 @@ class JobExecutor:
             time.sleep(0.001)
         self._check_safety(run)
         robot = self.lab.robot
+        platform = conveyor_platform(run.predict, self.limits)
         try:
-            t_on = float(robot.start_tracking(frame.centre_xy_mm))
+            robot.start_tracking(frame.centre_xy_mm)
+            run.tracking = True
+            # The instant C was fixed, in clock time, from the controller's own angle since then
+            # (θ − θ0 over ω): exact to the status round trip, whatever the TRACK ON's latency was.
+            before = self.clock.now_s()
+            state, angle_rad = robot.tracking_state()
+            after = self.clock.now_s()
         except DeviceError as error:
             raise _Failure(f"the robot controller did not start tracking the platform: {error}", error) from error
-        run.tracking = True
+        if state != "ON":
+            raise _Failure(f"the robot controller reports tracking {state} right after synchronising")
+        omega = float(platform.omega_rad_s)  # type: ignore[union-attr]
+        t_on = 0.5 * (before + after) - (float(angle_rad) / omega if omega != 0.0 else 0.0)
         run.job.planned["conveyor_t_on_s"] = round(t_on, 4)
         run.job.planned["conveyor_t_on_late_s"] = round(t_on - frame.t_on_s, 4)
         cost = float(run.job.planned.get("planning_wall_s") or 0.05) * self._speed()
-        platform = conveyor_platform(run.predict, self.limits)
         started = time.perf_counter()
         try:
             fresh = plan_conveyor_application(run.predict, platform.centre_mm[:2], platform.omega_rad_s,  # type: ignore[arg-type, union-attr]
@@ -1764,18 +1783,32 @@ class JobExecutor:
                 raise TimeoutError(f"{servo.name} lost its home after the fault; home it before moving the arm")
 
     def _retract(self, run: _Run) -> None:
-        """Down first (by the stroke), fold the arms, then out (through the entry point if under the cow) to neutral."""
+        """Down first (by the stroke), fold the arms, then out (through the entry point if under the cow) to neutral.
+
+        Tracking the platform (poses in C, `run.tracking`): the two folds run at once (the platform
+        carries the arm ≈ 0.1 m for every second spent under the cow), the arm goes out to the entry
+        behind her legs, then TRACK OFF — from there her legs pass it sideways, never backwards —
+        and straight back to the neutral distance and to neutral in the robot frame."""
         self._set_state(run, "retracting")
         if self._retract_with_stall(run):  # a tracked plan between the legs: follow the stall out
             return
         cancel = threading.Event()
-        guard = TargetGuard(self.lab.robot.workspace, self.lab.effector)
+        workspace = self.lab.robot.workspace
+        tracking = run.tracking
+        if tracking:  # y is checked on the robot-frame pose by the controller (it faults outside its box)
+            workspace = dataclasses.replace(workspace, y_min_mm=-1.0e6, y_max_mm=1.0e6)
+        guard = TargetGuard(workspace, self.lab.effector)
         limits = self.limits
         fast = limits.robot_fast_speed_mm_s
 
         def check() -> None:
             if self._latched_by is not None:
                 raise _Estopped()
+
+        def move_to(pose: NDArray[np.float64], guard: TargetGuard = guard) -> None:
+            check()
+            length = float(np.linalg.norm(pose[:3, 3] - self.lab.robot.pose()[:3, 3]))
+            self.actions.robot_move(pose, fast, guard, cancel, self.actions.deadline(length / fast + 2.0))
 
         check()
         T = np.asarray(self.lab.robot.pose(), float)
@@ -1786,23 +1819,89 @@ class JobExecutor:
         state = self.device_state()
         x_home = np.array([arm.linear_home_mm for arm in self.lab.effector.arms])
         th_home = np.array([arm.theta_home_rad for arm in self.lab.effector.arms])
-        self.actions.servo_move(th_home, (0, 1, 2, 3), guard, cancel, self.actions.deadline(2.0))
-        check()
-        if np.any(np.abs(state.x_L_mm - x_home) > 0.01):
-            self.actions.linear_move(x_home, guard, cancel, self.actions.deadline(4.0))
-        check()
-        neutral = neutral_pose(limits)
-        path = [neutral]
+        fold_linear = bool(np.any(np.abs(state.x_L_mm - x_home) > 0.01))
         entry = run.application.info.get("entry_pose") if (run.under_cow and run.application is not None) else None
+        out = None
         if entry is not None:
             out = np.array(entry, float)
             out[2, 3] = down[2, 3]
-            path = [out, neutral]
-        for pose in path:
+        left_early = False
+        if tracking and fold_linear:
+            # servos and linear axes fold at once; the arm leaves as soon as the servos are home if the
+            # band allows it with the linear axes anywhere between where they are and home
+            envelope = run.application.envelope if run.application is not None else None
+            clear = (lambda: out is not None and envelope is not None and not envelope.moving
+                     and self._out_is_clear(envelope, down, out, state.x_L_mm, x_home, th_home))
+            left_early = self._fold_together(th_home, x_home, guard, cancel,
+                                             while_linear=(lambda: move_to(out)) if clear() else None)
+        else:
+            self.actions.servo_move(th_home, (0, 1, 2, 3), guard, cancel, self.actions.deadline(2.0))
             check()
-            length = float(np.linalg.norm(pose[:3, 3] - self.lab.robot.pose()[:3, 3]))
-            self.actions.robot_move(pose, fast, guard, cancel, self.actions.deadline(length / fast + 2.0))
+            if fold_linear:
+                self.actions.linear_move(x_home, guard, cancel, self.actions.deadline(4.0))
+        check()
+        neutral = neutral_pose(limits)
+        if tracking:
+            if out is not None and not left_early:
+                move_to(out)
+            self._end_conveyor(run)
+            check()
+            back = np.asarray(self.lab.robot.pose(), float).copy()   # the robot frame from TRACK OFF on
+            back[0, 3] = min(float(neutral[0, 3]), float(back[0, 3]))
+            # the platform may have carried it to the box's edge (the driver's box is inside the
+            # controller's): straight back, into the box
+            ws = self.lab.robot.workspace
+            back[1, 3] = min(max(float(back[1, 3]), ws.y_min_mm), ws.y_max_mm)
+            robot_guard = TargetGuard(self.lab.robot.workspace, self.lab.effector)
+            for pose in (back, neutral):
+                move_to(pose, robot_guard)
+        else:
+            for pose in ([out, neutral] if out is not None else [neutral]):
+                move_to(pose)
         self._observe()
+
+    def _fold_together(self, th_home: NDArray[np.float64], x_home: NDArray[np.float64], guard: TargetGuard,
+                       cancel: threading.Event, *, while_linear: Callable[[], None] | None = None) -> bool:
+        """Servos and linear axes home at once (each its own link; the SendGate lets them overlap);
+        `while_linear()` (the robot leaving) runs once the servos are home, while the linear axes may
+        still fold. True if it ran."""
+        errors: list[BaseException] = []
+
+        def linear() -> None:
+            try:
+                self.actions.linear_move(x_home, guard, cancel, self.actions.deadline(4.0))
+            except BaseException as error:  # noqa: BLE001 - re-raised in the retract's thread
+                errors.append(error)
+
+        thread = threading.Thread(target=linear, name="retract-linear", daemon=True)
+        thread.start()
+        ran = False
+        try:
+            self.actions.servo_move(th_home, (0, 1, 2, 3), guard, cancel, self.actions.deadline(2.0))
+            if while_linear is not None and not errors:
+                while_linear()
+                ran = True
+        finally:
+            thread.join(5.0)
+        if errors:
+            raise errors[0]
+        return ran
+
+    def _out_is_clear(self, envelope: Any, T_from: NDArray[np.float64], T_to: NDArray[np.float64],
+                      x_now: NDArray[np.float64], x_home: NDArray[np.float64], th_home: NDArray[np.float64]) -> bool:
+        """The straight move T_from → T_to keeps the legs band with the servos home and the linear axes
+        at either end of their fold (the band's lateral rule does not depend on them; its length
+        does, so both ends are checked), sampled every 5 mm."""
+        steps = max(2, int(np.linalg.norm(T_to[:3, 3] - T_from[:3, 3]) / 5.0) + 1)
+        u = np.linspace(0.0, 1.0, steps)
+        T = np.broadcast_to(T_from, (steps, 4, 4)).copy()
+        T[:, :3, 3] = T_from[:3, 3] + u[:, None] * (T_to[:3, 3] - T_from[:3, 3])
+        for x_L in (np.asarray(x_now, float), np.asarray(x_home, float)):
+            bad, _ = envelope_violations(envelope, self.lab.effector, T, np.broadcast_to(x_L, (steps, 4)),
+                                         np.broadcast_to(th_home, (steps, 4)))
+            if bad.any():
+                return False
+        return True
 
     # -- cups and events -----------------------------------------------------------------
 

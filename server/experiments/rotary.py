@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 
 from core.planning.limits import MotionLimits
-from server.bench.bench_rotary import LEAD_S, attached_count, safe_run_rotary_cow
+from server.bench.bench_rotary import attached_count, safe_run_rotary_cow
 from server.executor import JobExecutor, prepare_lab
 from server.experiments.framework import Experiment, ExperimentContext, Report, new_figure
 from server.experiments.lab_session import open_lab
@@ -66,7 +66,8 @@ def run(ctx: ExperimentContext) -> Report:
     cows = int(ctx.param("cows", 2 if ctx.quick else 6))
     teats_known_s = float(ctx.param("teats_known_s", 5.0))
     sigma_px = float(ctx.param("click_sigma_px", 1.0))
-    lead = float(ctx.param("lead_s", LEAD_S))
+    lead_param = ctx.param("lead_s", None)   # default: the retrieval's planned time + a margin, per cow
+    lead = None if lead_param is None else float(lead_param)
     clock_speed = float(ctx.param("clock_speed", 1.0))
     own_hock = bool(int(ctx.param("own_hock", 1)))
     radius = stalls * pitch / (2.0 * math.pi)

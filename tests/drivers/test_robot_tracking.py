@@ -336,38 +336,59 @@ def test_track_off_during_a_move_is_busy():
             rig.driver._request(p.TrackOff(), lambda r: isinstance(r, p.Ok), what="TRACK OFF")
 
 
-@pytest.mark.parametrize("how", ["stop", "estop"])
-def test_stop_or_estop_while_tracking_brings_the_arm_to_rest_in_the_robot_frame(how):
+def test_estop_while_tracking_brings_the_arm_to_rest_in_the_robot_frame():
     with tracking_rig() as rig:
         start_synced(rig)
         move_id = rig.driver.move_linear(((1100.0, 0.0, 600.0), (0.0, 0.0, 0.0)), speed=200.0)
         rig.advance(0.5)
-        if how == "stop":
-            rig.driver.stop()
-        else:
-            rig.physics.set_input("estop", True)
-            rig.advance(0.0)
+        rig.physics.set_input("estop", True)
+        rig.advance(0.0)
         rig.advance(0.5)
         with pytest.raises(RobotMoveError) as caught:
             rig.driver.wait_done(move_id, timeout_s=1.0)
-        assert caught.value.code == ("STOPPED" if how == "stop" else "ESTOP")
+        assert caught.value.code == "ESTOP"
         rest = rig.true_xyz()
         rig.advance(2.0)
         np.testing.assert_allclose(rig.true_xyz(), rest, atol=1e-9)
         assert rig.driver.tracking_state()[0] == "OFF"
         np.testing.assert_allclose(rig.driver.pose()[:3, 3], rest, atol=1e-3)
-        assert rig.driver.refresh_status() == ("IDLE" if how == "stop" else "ESTOP")
+        assert rig.driver.refresh_status() == "ESTOP"
 
 
-def test_stop_while_tracking_without_a_move_stops_following():
+def test_stop_while_tracking_brakes_the_move_in_C_and_keeps_following():
     with tracking_rig() as rig:
         start_synced(rig)
+        move_id = rig.driver.move_linear(((1100.0, 0.0, 600.0), (0.0, 0.0, 0.0)), speed=200.0)
+        rig.advance(0.5)
         rig.driver.stop()
-        rig.advance(0.2)
+        rig.advance(0.5)
+        with pytest.raises(RobotMoveError) as caught:
+            rig.driver.wait_done(move_id, timeout_s=1.0)
+        assert caught.value.code == "STOPPED"
+        assert rig.driver.tracking_state()[0] == "ON"
+        held_C = rig.driver.pose()[:3, 3]
+        moved_robot = rig.true_xyz()
+        rig.advance(2.0)
+        # still in C (relative to the platform), moving in the robot frame with the platform
+        np.testing.assert_allclose(rig.driver.pose()[:3, 3], held_C, atol=1e-9)
+        assert np.linalg.norm(rig.true_xyz() - moved_robot) > 1.0
+        assert rig.driver.refresh_status() == "IDLE"
+        rig.driver.stop_tracking(wait=False)
+        rig.advance(0.2)   # the coast from the platform's velocity (≈ 0.05 s)
         rest = rig.true_xyz()
         rig.advance(1.0)
         np.testing.assert_allclose(rig.true_xyz(), rest, atol=1e-9)
-        assert rig.driver.tracking_state()[0] == "OFF" and rig.driver.refresh_status() == "IDLE"
+        assert rig.driver.tracking_state()[0] == "OFF"
+
+
+def test_stop_while_tracking_without_a_move_keeps_following():
+    with tracking_rig() as rig:
+        start_synced(rig)
+        before = rig.true_xyz()
+        rig.driver.stop()
+        rig.advance(1.0)
+        assert np.linalg.norm(rig.true_xyz() - before) > 1.0   # carried by the platform
+        assert rig.driver.tracking_state()[0] == "ON" and rig.driver.refresh_status() == "IDLE"
 
 
 # -- safety ---------------------------------------------------------------------------------

@@ -7,7 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from core.planning.conveyor import ConveyorFrame, conveyor_plan_reasons, is_conveyor_plan, plan_conveyor_application
+from core.planning.conveyor import (ConveyorFrame, conveyor_plan_reasons, conveyor_workspace_excess, is_conveyor_plan,
+                                    plan_conveyor_application)
 from core.planning.mothership import folded_state, neutral_pose, plan_application
 from core.planning.plan import RobotMove, RobotTrack
 from core.tracking.platform import RotaryPlatform, StallPrediction
@@ -133,3 +134,18 @@ def test_bad_inputs_name_the_field(constants, limits):
         plan_conveyor_application(predict, [1.0, 2.0, 3.0], 0.01, constants, limits, t_on_s=0.0)
     with pytest.raises(ValueError, match="conveyor"):
         conveyor_plan_reasons(plan_application(cow_tips(), constants, limits), None, constants)
+
+
+def test_an_abort_as_late_as_the_cow_is_under_must_still_retract_inside_the_box(constants, limits, workspace):
+    predict = _prediction(85.0)
+    plan = plan_conveyor_application(predict, CENTRE[:2], predict.platform.omega_rad_s, constants, limits,
+                                     t_on_s=0.0, workspace=workspace)
+    lo, _ = plan.info["conveyor_y_range_mm"]
+    abort_y = plan.info["conveyor_abort_y_mm"]
+    assert abort_y < lo            # the reserve reaches further downstream than the routine itself
+    between = dataclasses.replace(workspace, y_min_mm=0.5 * (lo + abort_y))
+    refused = plan_conveyor_application(predict, CENTRE[:2], predict.platform.omega_rad_s, constants, limits,
+                                        t_on_s=0.0, workspace=between)
+    assert not refused.ok and "downstream" in refused.reasons[0]
+    excess = conveyor_workspace_excess(plan, plan.info["conveyor"], between, limits, abort_reserve_s=0.0)
+    assert excess["downstream_mm"] == 0.0   # without the reserve the path alone fits

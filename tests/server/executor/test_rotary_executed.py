@@ -1,6 +1,8 @@
 """The rotary routine executed on the twins end to end: a stall coming in from upstream, clicked when the
-floor cameras see it, met where it will be, tracked through entry, rise, release and exit (the planner's
-RobotTrack segments sent to the robot twin), inside the workspace."""
+floor cameras see it, met where it will be, inside the workspace —
+- with the controller tracking the platform (TRACK ON, the default): the static routine in the
+  platform's frame, at the issue's typical 0.1 m/s;
+- with the older chain of rest-to-rest RobotTrack segments (a controller without tracking), slowly."""
 
 from dataclasses import replace
 
@@ -14,43 +16,94 @@ from server.bench.bench_rotary import run_rotary_cow
 from server.executor import JobExecutor, prepare_lab
 from tests.server.executor.conftest import movel_count
 
-CLOCK = 4.0          # a fast clock: planning's wall time × 4 is stall travel, so a slow stall
-# At 30 mm/s this job now aborts on the stall drift (test_rotary_drift.py): on the twins the robot stands
-# ~0.7 s under the cow after `enter` (the servos end ~0.6 s late, the plan's timeline slides, the last
-# look), ≈ 22-27 mm of drift against ≈ 25 mm of slack — a real gap of the executor's waiting (it should
-# keep tracking while it waits), not of this test. 15 mm/s keeps that wait inside the slack.
-STALL_MM_S = 15.0
+CLOCK = 4.0          # a fast clock: planning's wall time × 4 is stall travel — harsher than 1×
+# The segment chain: at 30 mm/s this job aborts on the stall drift (test_rotary_drift.py): the robot stands
+# ~0.7 s under the cow after `enter` (the servos end late, the plan's timeline slides) — 15 mm/s keeps
+# that wait inside the slack. Conveyor tracking has no such wait problem: it runs at 100 mm/s.
+SEGMENTS_STALL_MM_S = 15.0
+CONVEYOR_STALL_MM_S = 100.0
 
 
-@pytest.fixture
-def rotary_lab():
+def _rotary_lab(conveyor: bool):
     lab = build_lab(clock=RealTimeClock(CLOCK), seed=0)
     lab.connect()
+    limits = replace(MotionLimits.from_mapping(lab.motion_table), rotary_follow_stall=True,
+                     rotary_conveyor_tracking=conveyor)
+    prepare_lab(lab, limits)
+    return lab, JobExecutor(lab, limits), limits
+
+
+def test_a_stall_at_0_1_m_s_is_served_with_the_controller_tracking_the_platform():
+    lab, executor, limits = _rotary_lab(True)
     try:
-        limits = replace(MotionLimits.from_mapping(lab.motion_table), rotary_follow_stall=True)
-        prepare_lab(lab, limits)
-        executor = JobExecutor(lab, limits)
-        yield lab, executor, limits
-        executor.close()
+        record = run_rotary_cow(lab, executor, limits, 50003, np.random.default_rng(1),
+                                speed_mm_s=CONVEYOR_STALL_MM_S, timeout_s=120.0)
+        assert record["state"] == "done", record.get("reason") or record.get("reasons")
+        planned = executor._jobs[executor._order[-1]].planned  # noqa: SLF001
+        assert planned["conveyor_t_on_s"] > record["start_s"]       # TRACK ON was sent and its instant known
+        assert planned["conveyor_t_on_late_s"] < 2.0   # after the retrieval, which may run late at 4×
+        assert planned["arm_follow_updates"] > 0                    # the arms followed the teats, in C
+        assert "track_delay_ms" not in planned                      # no RobotTrack segment chain ran
+        assert record["clicked_upstream_mm"] > 0.0
+        assert record["band"].startswith("own hock width")
+        attached = sum(c["state"] == "attached" for c in record["cups"])
+        assert attached == 4, (record["cups"], record.get("errors"))
+        assert lab.robot.tracking_state()[0] == "OFF"               # TRACK OFF behind the cow, then parked
+        y = lab.robot.pose()[1, 3]
+        assert lab.robot.workspace.y_min_mm <= y <= lab.robot.workspace.y_max_mm
+        lo, hi = record["conveyor"]["y_range_mm"]
+        assert hi - lo > 500.0                                      # the platform did carry the arm along y
     finally:
+        executor.close()
         lab.close()
 
 
-def test_a_stall_from_upstream_is_tracked_on_the_twins(rotary_lab):
-    lab, executor, limits = rotary_lab
-    before = movel_count(lab)
-    record = run_rotary_cow(lab, executor, limits, 50003, np.random.default_rng(1), speed_mm_s=STALL_MM_S,
-                            timeout_s=120.0)
-    assert record["state"] == "done", record.get("reason") or record.get("reasons")
-    planned = executor._jobs[executor._order[-1]].planned  # noqa: SLF001
-    assert "stall_drift_max_mm" in planned  # the robot's stall-relative drift was watched between the legs
-    assert record["clicked_upstream_mm"] > 0.0          # clicked with the stall still upstream, as seen then
-    assert record["band"].startswith("own hock width")  # her record's band
-    delays = executor._jobs[executor._order[-1]].planned.get("track_delay_ms", {})  # noqa: SLF001
-    assert {"enter", "rise", "leave"} <= set(delays), delays   # every tracked step ran as RobotTrack
-    # segment after segment (the retrieval and a move per step would be ~12 MOVELs)
-    assert movel_count(lab) - before > 15
-    attached = sum(c["state"] == "attached" for c in record["cups"])
-    assert attached >= 3, (record["cups"], record.get("errors"))
-    y = lab.robot.pose()[1, 3]
-    assert lab.robot.workspace.y_min_mm <= y <= lab.robot.workspace.y_max_mm
+def test_a_stall_from_upstream_is_tracked_in_segments_on_the_twins():
+    lab, executor, limits = _rotary_lab(False)
+    try:
+        before = movel_count(lab)
+        record = run_rotary_cow(lab, executor, limits, 50003, np.random.default_rng(1),
+                                speed_mm_s=SEGMENTS_STALL_MM_S, timeout_s=120.0)
+        assert record["state"] == "done", record.get("reason") or record.get("reasons")
+        planned = executor._jobs[executor._order[-1]].planned  # noqa: SLF001
+        assert "stall_drift_max_mm" in planned  # the robot's stall-relative drift was watched between the legs
+        assert record["clicked_upstream_mm"] > 0.0
+        delays = planned.get("track_delay_ms", {})
+        assert {"enter", "rise", "leave"} <= set(delays), delays   # every tracked step ran as RobotTrack
+        assert movel_count(lab) - before > 15                      # segment after segment
+        attached = sum(c["state"] == "attached" for c in record["cups"])
+        assert attached >= 3, (record["cups"], record.get("errors"))
+    finally:
+        executor.close()
+        lab.close()
+
+
+@pytest.mark.parametrize("stall_mm_s", [CONVEYOR_STALL_MM_S])
+def test_an_abort_under_a_tracked_cow_retracts_in_her_frame(stall_mm_s):
+    """The cow-movement input while the cups rise: STOP keeps the arm following the platform, the retract
+    runs in C (down, fold, out behind her), then TRACK OFF — the job ends aborted and retracted."""
+    lab, executor, limits = _rotary_lab(True)
+    try:
+        fired = {}
+
+        def on_event(event, chained=executor.on_event):
+            if event.get("type") == "step_started" and event.get("step") == "rise" and not fired:
+                fired["at"] = lab.clock.now_s()
+                lab.world.robot_io.set_input("cow_movement", True)
+            if chained is not None:
+                chained(event)
+
+        executor.on_event = on_event
+        # lead 12 s: the first job's retrieval starts from home (≈ 10 s), so the stall is met near her origin
+        record = run_rotary_cow(lab, executor, limits, 50004, np.random.default_rng(2), speed_mm_s=stall_mm_s,
+                                lead_s=12.0, timeout_s=120.0)
+        lab.world.robot_io.set_input("cow_movement", False)
+        assert fired, "the rise never started"
+        assert record["state"] == "aborted", record
+        job = executor._jobs[executor._order[-1]]  # noqa: SLF001
+        assert job.retracted and "cow moved" in (job.reason or ""), job.reason
+        assert lab.robot.tracking_state()[0] == "OFF"
+        assert executor.state()["latched_by"] is None              # an abort is not a fault: no latch
+    finally:
+        executor.close()
+        lab.close()
