@@ -8,9 +8,9 @@ the job starts (cups fetched) `lead_s` before the stall enters the floor cameras
 clicks the teats on the images of the moment the stall is first in view — upstream of its origin,
 where it then is (true pixels + N(0, 1 px) → `server.estimation.estimate_selection`); the executor
 gets the platform's prediction from those clicks (core.tracking.platform.StallPrediction, carrying
-the cow's record: her hock width, Table 2.1 — `own_hock`), plans (targets predicted at arrival,
-tracking from behind the legs to behind the legs, inside the workspace) and runs the RobotTrack
-segments on the robot twin. Stalls that pass while the robot is busy are missed (another robot,
+the cow's record: her hock width, Table 2.1 — `own_hock`), plans the static routine in the
+platform's frame (core/planning/conveyor.py: the robot controller tracks the platform from its
+encoder, TRACK ON; the carried path inside the workspace) and runs it on the twins. Stalls that pass while the robot is busy are missed (another robot,
 or a human, would take them); cows whose teats the floor cameras never see are counted as not
 seen.
 
@@ -45,7 +45,6 @@ from server.experiments.lab_session import open_lab
 
 NAME = "rotary"
 FALLBACK_SPEEDS_MM_S = (75.0, 50.0, 25.0)
-TRACKED_STEPS = ("enter", "rise", "retract_down", "leave")   # RobotTrack steps of the rotary plan
 
 
 def schedule_stalls(cycle_s: list[float], interval_s: float) -> tuple[list[int], float]:
@@ -190,8 +189,15 @@ def run(ctx: ExperimentContext) -> Report:
                 + f"; bands used: {report.values['bands']}.")
     report.note("One robot takes the next stall arriving when it is free; stalls passing while it is busy are missed "
                 "(cows per hour counts only cows with all four cups on, over the platform time used).")
-    report.note("Executed on the twins with an accelerated clock: the drivers' and executor's wall-clock overheads "
-                "count × speed in simulated time, so the times are upper bounds.")
+    report.note("The robot controller tracks the platform (TRACK ON, docs/protocols/robot.md): the routine is the "
+                "static rig's plan in the platform's frame, so it does not stray from the cow; each job starts the "
+                "retrieval's planned time + 1 s before her stall enters the floor cameras' view.")
+    if clock_speed > 1.0:
+        report.note(f"Executed on the twins with a {clock_speed:g}× clock: the drivers' and executor's wall-clock "
+                    "overheads count × speed in simulated time, so the times are upper bounds.")
+    else:
+        report.note("Executed on the twins in real time (1× clock): the drivers' and executor's own overheads are "
+                    "in the times as they would be on hardware with these links.")
     return report
 
 
