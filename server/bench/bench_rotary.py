@@ -59,6 +59,7 @@ CLICK_SIGMA_PX = 1.0
 ROTARY_SPEED_MM_S = 100.0   # "a typical speed (about 0.1 m/s at the stall)", issue 5
 ROTARY_RADIUS_MM = 8000.0
 VIEW_MARGIN_PX = 10.0       # a tip this close to the image border is not clicked yet
+CLICK_WAIT_S = 3.0          # the operator waits at most this long for every tip to be in both images
 LEAD_MARGIN_S = 1.0         # the job starts the retrieval's planned time + this before the stall enters the view
 
 
@@ -105,17 +106,18 @@ def view_entry_upstream_mm(world: Any, carousel: Carousel, cow: int, *, step_mm:
 
 
 def clicked_tips(lab: Any, limits: MotionLimits, rng: np.random.Generator, t_s: float,
-                 sigma_px: float = CLICK_SIGMA_PX) -> np.ndarray | None:
-    """The operator's clicks on the images taken at clock time t_s → (4, 3) tips, robot frame."""
+                 sigma_px: float = CLICK_SIGMA_PX) -> tuple[np.ndarray | None, str | None]:
+    """The operator's clicks on the images taken at clock time t_s → ((4, 3) tips, robot frame, None),
+    or (None, the estimation's reason) when they cannot be triangulated."""
     pixels = lab.world.true_pixels(t_s)
     left = pixels["left"] + rng.normal(0.0, sigma_px, (4, 2))
     right = pixels["right"] + rng.normal(0.0, sigma_px, (4, 2))
     try:
         result = estimate_selection(lab.rig, lab.effector, left, right, method="optimal", sigma_px=max(sigma_px, 0.1),
                                     clearance_mm=limits.clearance_mm)
-    except ValueError:
-        return None
-    return np.asarray(result.tips_robot_mm, float)
+    except ValueError as error:
+        return None, str(error)
+    return np.asarray(result.tips_robot_mm, float), None
 
 
 def platform_teat_watch(world: Any, clock: Any, platform: RotaryPlatform, *, sigma_mm: float = 0.5,
@@ -181,12 +183,16 @@ def run_rotary_cow(lab: Any, executor: JobExecutor, limits: MotionLimits, cow: i
         job_id = executor.start_job(schedule="overlapped",
                                     teat_watch=platform_teat_watch(world, clock, platform, seed=cow))
         _wait_clock(clock, visible_at)
+        # The view was found with the sway of another instant: a tip at the image's edge may sway out
+        # again. The operator clicks once all four are in both images (within CLICK_WAIT_S).
+        while not in_view(lab.world, clock.now_s()) and clock.now_s() < visible_at + CLICK_WAIT_S:
+            time.sleep(0.005)
         t_click = clock.now_s()  # the images the operator clicks on are the ones of this instant
         record["clicked_upstream_mm"] = round(float(-carousel.angle_rad(t_click) * radius_mm), 1)
-        tips = clicked_tips(lab, limits, rng, t_click, sigma_px)
+        tips, why = clicked_tips(lab, limits, rng, t_click, sigma_px)
         try:
             if tips is None:
-                raise NoValidPlanError(["the clicked pixels could not be triangulated"])
+                raise NoValidPlanError([f"the clicked pixels could not be triangulated: {why}"])
             predict = StallPrediction(platform, tips, t_click, the_cow.hock_width_mm if own_hock else None)
             executor.provide_teats(job_id, tips, predict_tips_at=predict)
         except NoValidPlanError as error:
@@ -255,7 +261,10 @@ def _pct(values: list[float], q: float) -> float:
     return float(np.percentile(values, q)) if values else float("nan")
 
 
-def _figures(kind: str, rows: list[dict[str, Any]], extra: dict[str, Any], what_band: str) -> list[Figure]:
+def _figures(kind: str, all_rows: list[dict[str, Any]], extra: dict[str, Any], what_band: str) -> list[Figure]:
+    # A cow whose teats never all enter the floor cameras' view cannot be clicked: not tried (counted apart).
+    rows = [r for r in all_rows if r["state"] != "not_seen"]
+    not_seen = len(all_rows) - len(rows)
     attached = sum(attached_count(r) for r in rows)
     total = 4 * len(rows)
     rate = attached / total if total else float("nan")
@@ -273,11 +282,14 @@ def _figures(kind: str, rows: list[dict[str, Any]], extra: dict[str, Any], what_
     speed = extra["stall_speed_mm_s"]
     return [
         Figure(BENCH, f"{kind}_attach_success", 100.0 * rate, "%", total,
-               f"cups attached, stall {speed:g} mm/s, executed on the twins ({what_band}; "
-               f"{states.count('refused')} of {len(rows)} cows refused by the planner)",
+               f"cups attached of the cups tried, stall {speed:g} mm/s, executed on the twins ({what_band}; "
+               f"{states.count('refused')} of {len(rows)} cows refused; {not_seen} more never all in the floor "
+               "cameras' view, not tried)",
                target=">= 99 %", passed=bool(rate >= 0.99), extra=ex),
         Figure(BENCH, f"{kind}_cows_served", float(served), "cows", len(rows),
                f"cows with all four cups on ({what_band})"),
+        Figure(BENCH, f"{kind}_cows_not_seen", float(not_seen), "cows", len(all_rows),
+               "cows whose four tips never were all in both floor images (an operator cannot click them)"),
         Figure(BENCH, f"{kind}_cups_on_median", float(np.median(cups_on)) if cups_on else float("nan"), "s",
                len(cups_on), f"teats clicked → cups released, executed (median; {what_band})",
                target="<= 10 s", passed=bool(cups_on and np.median(cups_on) <= 10.0)),

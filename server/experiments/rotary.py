@@ -106,11 +106,15 @@ def run(ctx: ExperimentContext) -> Report:
     interval = 2.0 * math.pi / (stalls * omega)
     cycles = [float(r["cycle_s"]) for r in records if r.get("cycle_s") is not None] or [float("nan")]
     taken, platform_s = schedule_stalls(cycles, interval)
+    # the stall each record's cow was taken at (None: never in the cameras' view, the robot did not wait)
+    stall_of = iter(taken)
+    taken_per_record = [next(stall_of, None) if r.get("cycle_s") is not None else None for r in records]
     attached = [attached_count(r) for r in records]
     complete = sum(a == 4 for a in attached)
+    tried_cows = [r for r in records if r["state"] != "not_seen"]   # the cameras never saw the others' teats
     cows_per_hour = 3600.0 * complete / platform_s if platform_s > 0 else float("nan")
     stalls_per_hour = 3600.0 / interval
-    success = sum(attached) / (4.0 * len(records))
+    success = sum(attached) / (4.0 * len(tried_cows)) if tried_cows else float("nan")
     cups_on = [float(r["cups_on_s"]) for r in records if r.get("cups_on_s") is not None]
     states = [r["state"] for r in records]
     numbers = report.numbers
@@ -139,8 +143,9 @@ def run(ctx: ExperimentContext) -> Report:
         "stalls": stalls, "stall_pitch_mm": pitch, "radius_mm": radius, "speed_asked_mm_s": speed,
         "speed_used_mm_s": used, "omega_rad_s": omega, "revolution_s": 2.0 * math.pi / omega,
         "stall_interval_s": interval, "stalls_per_hour": stalls_per_hour, "cows": len(records),
-        "cows_complete": complete, "attach_success": success, "cows_per_hour": cows_per_hour,
-        "stalls_taken": taken, "fraction_of_stalls_served": len(records) / (taken[-1] + 1) if taken else float("nan"),
+        "cows_complete": complete, "attach_success": success,
+        "cows_not_seen": len(records) - len(tried_cows), "cows_per_hour": cows_per_hour,
+        "stalls_taken": taken, "fraction_of_stalls_served": len(cycles) / (taken[-1] + 1) if taken else float("nan"),
         "cycle_s": cycles, "cycle_median_s": float(np.median(cycles)), "cycle_p95_s": float(np.percentile(cycles, 95)),
         "cups_on_s": cups_on, "states": states, "teats_known_s": teats_known_s, "lead_s": lead, "speed_trials": tried,
         "own_hock": own_hock, "clock_speed": clock_speed, "bands": sorted({str(r.get("band")) for r in records}),
@@ -157,7 +162,8 @@ def run(ctx: ExperimentContext) -> Report:
          f"manual rotary ≤ {numbers.raw('section_1_1.rotary_max_cows_per_hour'):g} "
          f"(typ. {numbers.raw('section_1_1.rotary_typical_cows_per_hour'):g}); AMR "
          f"{numbers.raw('section_1_3.amr_cows_per_hour'):g}"],
-        ["attach success (cups)", success, ""],
+        ["attach success (cups, of the cows the cameras saw)", success,
+         f"{len(records) - len(tried_cows)} of {len(records)} cows never all in view"],
         ["cows per hour if the accepted plans ran as planned", planned_cows_per_hour,
          f"{len(planned_cycles)} of {len(records)} cows accepted"],
         ["cycle time median / p95 (s)", f"{np.median(cycles):.1f} / {np.percentile(cycles, 95):.1f}",
@@ -168,7 +174,7 @@ def run(ctx: ExperimentContext) -> Report:
     ], source="§1.1, §1.3")
     report.csv("rotary_cows.csv", ["cow", "stall_taken", "state", "cups_attached", "cycle_s", "cups_on_s", "reason"],
                [[r["cow"], k, r["state"], a, r.get("cycle_s"), r.get("cups_on_s"), r.get("reason") or
-                 "; ".join(r.get("reasons", [])[:1])] for r, k, a in zip(records, taken, attached)])
+                 "; ".join(r.get("reasons", [])[:1])] for r, k, a in zip(records, taken_per_record, attached)])
     fig, axes = new_figure(1, 2, figsize=(10, 3.6))
     axes[0].hist(cycles, bins=max(5, min(20, len(cycles))), color="tab:blue", alpha=0.8)
     axes[0].axvline(interval, color="k", ls="--", label=f"stall interval {interval:.1f} s")
