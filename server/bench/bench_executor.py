@@ -24,7 +24,14 @@ Per simulated cow (world.new_cow(seed), cow mode: the herd's udders, sway, stall
 - figures: cups-on time ("teats known" → end of the release step) median and p95 for both
   schedules and the ratio of the medians; the same figure as planned (the profiles' durations)
   so the executor's own overhead is visible; attach success over all cups of both schedules;
-  the horizontal placement error per teat at the top of the stroke (true joints vs true tips).
+  the horizontal placement error per teat at the top of the stroke (true joints vs true tips);
+- cows out of the floor cameras' view (a true tip outside an image at the click instant: an
+  operator cannot click it; the job is refused with the estimation's own reason) as their own
+  figure, and attach success over ALL cows (`attach_success`), over the cows the operator could
+  click (`attach_success_clickable`) and over the jobs that ran (`attach_success_jobs_run`);
+- every cup not attached with its cause (`_miss_causes`: click error, late commands under load,
+  fast sway, sudden movement, following / device residual; lost at the crossing or in the
+  insertion), one line each on stderr and counted in `cups_not_attached_*` figures.
 
 E-stop latency: jobs E-stopped during the approach (robot, linear axes and servos busy), from the
 request to the last of the six stop commands written (executor.estop's StopReport).
