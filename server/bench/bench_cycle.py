@@ -24,7 +24,12 @@ mm clipped to 115–256) instead of the worst case. A plan counts as valid when 
 it (tracking moves within the legs band, the whole routine inside the workspace) and `validate`
 accepts it; refusals are listed with their first reason. `rotary_tracking_excursion_*`: the
 largest horizontal distance between the rest-to-rest tracking segments and the stall-relative
-path (`core.planning.plan.tracking_lag_mm`).
+path (`core.planning.plan.tracking_lag_mm`). These four are the older design (a controller
+without tracking: RobotTrack segment chains). `rotary_conveyor_*`: the default design — the
+controller tracks the platform (TRACK ON at t = 0, the robot at neutral; core/planning/conveyor.py),
+the application is the static plan in the platform's frame with the cow's own hock width, both
+schedules, valid when `conveyor_plan_reasons` finds nothing (in C, and the carried path with an
+abort's retract reserve inside the workspace).
 
 Cows (our own generator, thesis Table 2.1 and §2.1.3): lowest rear tip 426 ± 63 mm above the
 deck clipped to 291–552; rear teats N(90, 15) mm apart clipped 60–120; front gap ≈ 2 × rear
@@ -46,6 +51,7 @@ from core.effector import EffectorConstants
 from core.planning.limits import MotionLimits
 from dataclasses import replace
 
+from core.planning.conveyor import conveyor_plan_reasons, is_conveyor_plan, plan_conveyor_application
 from core.planning.mothership import cups_on_time_s, park_state, plan_application, plan_cycle, plan_retrieval
 from core.planning.plan import tracking_lag_mm, validate
 from core.workspace import Workspace
@@ -215,9 +221,13 @@ def run(context: BenchContext) -> list[Figure]:
     ]
 
 
+def _rotary_platform(tips0: np.ndarray, reference_time_s: float) -> RotaryPlatform:
+    return RotaryPlatform.from_radius(ROTARY_SPEED_MM_S / ROTARY_RADIUS_MM, ROTARY_RADIUS_MM, tips0.mean(axis=0),
+                                      reference_time_s=reference_time_s)
+
+
 def _rotary_predictor(tips0: np.ndarray, reference_time_s: float):
-    platform = RotaryPlatform.from_radius(ROTARY_SPEED_MM_S / ROTARY_RADIUS_MM, ROTARY_RADIUS_MM, tips0.mean(axis=0),
-                                          reference_time_s=reference_time_s)
+    platform = _rotary_platform(tips0, reference_time_s)
 
     def predict(t_s: float) -> np.ndarray:
         T = platform.T_robot_stall(t_s)
@@ -236,7 +246,7 @@ def run_rotary(context: BenchContext) -> list[Figure]:
           f"{limits.describe()}", file=sys.stderr, flush=True)
     known_cycle = plan_retrieval(constants, limits).duration_s
     rng = np.random.default_rng([context.seed, 55])
-    kinds = ("sequential", "overlapped", "cycle", "own_hock")
+    kinds = ("sequential", "overlapped", "cycle", "own_hock", "conveyor_sequential", "conveyor_overlapped")
     times: dict[str, list[float]] = {k: [] for k in kinds}
     refused: dict[str, list[str]] = {k: [] for k in kinds}
     excursion: list[float] = []
@@ -254,8 +264,16 @@ def run_rotary(context: BenchContext) -> list[Figure]:
             "own_hock": plan_application(tips, constants, limits, schedule="overlapped", hock_width_mm=hock,
                                          predict_tips_at=_rotary_predictor(tips, 0.0), workspace=workspace),
         }
+        platform = _rotary_platform(tips, 0.0)
+        for schedule in ("sequential", "overlapped"):
+            plans[f"conveyor_{schedule}"] = plan_conveyor_application(
+                _rotary_predictor(tips, 0.0), platform.centre_mm[:2], platform.omega_rad_s, constants, limits,
+                t_on_s=0.0, schedule=schedule, workspace=workspace, hock_width_mm=hock)
         for kind, plan in plans.items():
-            reasons = list(plan.reasons) or list(validate(plan, workspace, constants=constants, limits=limits).reasons)
+            if is_conveyor_plan(plan):
+                reasons = list(plan.reasons) or conveyor_plan_reasons(plan, workspace, constants)
+            else:
+                reasons = list(plan.reasons) or list(validate(plan, workspace, constants=constants, limits=limits).reasons)
             if reasons:
                 refused[kind].append(f"cow {index}: {reasons[0]}")
                 continue
@@ -270,7 +288,9 @@ def run_rotary(context: BenchContext) -> list[Figure]:
              "upstream_mm": ROTARY_UPSTREAM_MM, "refused": {k: v[:10] for k, v in refused.items()}}
     what = {"sequential": "application from neutral, sequential", "overlapped": "application from neutral, overlapped",
             "cycle": "whole overlapped cycle, teats known as retrieval ends",
-            "own_hock": "application, overlapped, the cow's own hock width"}
+            "own_hock": "application, overlapped, the cow's own hock width",
+            "conveyor_sequential": "controller tracking the platform: application from neutral, sequential, own hock",
+            "conveyor_overlapped": "controller tracking the platform: application from neutral, overlapped, own hock"}
     figures = []
     for kind in kinds:
         n = len(times[kind])
