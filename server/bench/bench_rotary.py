@@ -143,8 +143,9 @@ def platform_teat_watch(world: Any, clock: Any, platform: RotaryPlatform, *, sig
 def run_rotary_cow(lab: Any, executor: JobExecutor, limits: MotionLimits, cow: int, rng: np.random.Generator, *,
                    speed_mm_s: float = ROTARY_SPEED_MM_S, radius_mm: float = ROTARY_RADIUS_MM,
                    own_hock: bool = True, lead_s: float | None = None, teats_known_s: float = 5.0,
-                   sigma_px: float = CLICK_SIGMA_PX, timeout_s: float = 240.0) -> dict[str, Any]:
-    """One stall on the turning carousel, executed; returns the job's record (state, cups, times, band)."""
+                   sigma_px: float = CLICK_SIGMA_PX, timeout_s: float = 240.0, recover: bool = True) -> dict[str, Any]:
+    """One stall on the turning carousel, executed; returns the job's record (state, cups, times, band).
+    recover: after a job that latched the executor (E-stop, fault), reset it and prepare the lab again."""
     world, clock = lab.world, lab.clock
     omega = speed_mm_s / radius_mm
     base = Carousel(radius_mm, omega)
@@ -231,7 +232,8 @@ def run_rotary_cow(lab: Any, executor: JobExecutor, limits: MotionLimits, cow: i
                   cycle_s=(job["ended_s"] or clock.now_s()) - job["created_s"], errors=job["placement_error_mm"],
                   track_late_ms=planned.get("track_late_ms"), track_delay_ms=planned.get("track_delay_ms"),
                   track_catch_up_ms=planned.get("track_catch_up_ms"), planning_wall_s=planned.get("planning_wall_s"))
-    if job["state"] != "done" and executor.state()["latched_by"]:
+    record["job_id"] = job_id
+    if recover and job["state"] != "done" and executor.state()["latched_by"]:
         executor.reset()
         prepare_lab(lab, limits)
     return record

@@ -4,6 +4,8 @@ floor cameras see it, met where it will be, inside the workspace —
   platform's frame, at the issue's typical 0.1 m/s;
 - with the older chain of rest-to-rest RobotTrack segments (a controller without tracking), slowly."""
 
+import threading
+import time
 from dataclasses import replace
 
 import numpy as np
@@ -107,3 +109,39 @@ def test_an_abort_under_a_tracked_cow_retracts_in_her_frame(stall_mm_s):
     finally:
         executor.close()
         lab.close()
+
+
+def test_an_estop_under_a_tracked_cow_holds_the_arm_with_her_until_reset():
+    """The API E-stop while the cups rise: every device stops; the robot's STOP keeps it following the
+    platform (still relative to the cow), the job ends aborted without a retract, the latch holds, and
+    the reset ends the tracking (the parlour's E-stop has stopped the platform)."""
+    lab, executor, limits = _rotary_lab(True)
+    try:
+        fired = {}
+
+        def on_event(event, chained=executor.on_event):
+            if event.get("type") == "step_started" and event.get("step") == "rise" and not fired:
+                fired["at"] = lab.clock.now_s()
+                threading.Thread(target=executor.estop, args=("test",), daemon=True).start()
+            if chained is not None:
+                chained(event)
+
+        executor.on_event = on_event
+        physics = lab.world.robot_io
+        record = run_rotary_cow(lab, executor, limits, 50005, np.random.default_rng(3),
+                                speed_mm_s=CONVEYOR_STALL_MM_S, lead_s=12.0, timeout_s=120.0, recover=False)
+        assert fired, "the rise never started"
+        job = executor._jobs[record["job_id"]]  # noqa: SLF001
+        assert job.state == "aborted" and "E-stop" in (job.reason or "") and not job.retracted, job.reason
+        assert executor.state()["latched_by"] is not None
+        t = lab.clock.now_s()
+        assert physics.tracking_state(t) == "ON"           # held in C: moving with the platform, not with the legs
+        C_before = lab.robot.pose()[:3, 3]
+        time.sleep(0.3)
+        np.testing.assert_allclose(lab.robot.pose()[:3, 3], C_before, atol=1e-6)
+        executor.reset()
+        assert lab.robot.tracking_state()[0] == "OFF"
+    finally:
+        executor.close()
+        lab.close()
+
