@@ -35,6 +35,21 @@ def _rotary_lab(conveyor: bool):
     return lab, JobExecutor(lab, limits), limits
 
 
+def _when_the_rise_starts(executor, act) -> dict:
+    """Run act() once, from the executor's event thread, when the first rise step starts."""
+    fired: dict = {}
+
+    def on_event(event, chained=executor.on_event):
+        if event.get("type") == "step_started" and event.get("step") == "rise" and not fired:
+            fired["at"] = executor.clock.now_s()
+            act()
+        if chained is not None:
+            chained(event)
+
+    executor.on_event = on_event
+    return fired
+
+
 def test_a_stall_at_0_1_m_s_is_served_with_the_controller_tracking_the_platform():
     lab, executor, limits = _rotary_lab(True)
     try:
@@ -86,16 +101,7 @@ def test_an_abort_under_a_tracked_cow_retracts_in_her_frame(stall_mm_s):
     runs in C (down, fold, out behind her), then TRACK OFF — the job ends aborted and retracted."""
     lab, executor, limits = _rotary_lab(True)
     try:
-        fired = {}
-
-        def on_event(event, chained=executor.on_event):
-            if event.get("type") == "step_started" and event.get("step") == "rise" and not fired:
-                fired["at"] = lab.clock.now_s()
-                lab.world.robot_io.set_input("cow_movement", True)
-            if chained is not None:
-                chained(event)
-
-        executor.on_event = on_event
+        fired = _when_the_rise_starts(executor, lambda: lab.world.robot_io.set_input("cow_movement", True))
         # lead 12 s: the first job's retrieval starts from home (≈ 10 s), so the stall is met near her origin
         record = run_rotary_cow(lab, executor, limits, 50004, np.random.default_rng(2), speed_mm_s=stall_mm_s,
                                 lead_s=12.0, timeout_s=120.0)
@@ -117,16 +123,8 @@ def test_an_estop_under_a_tracked_cow_holds_the_arm_with_her_until_reset():
     the reset ends the tracking (the parlour's E-stop has stopped the platform)."""
     lab, executor, limits = _rotary_lab(True)
     try:
-        fired = {}
-
-        def on_event(event, chained=executor.on_event):
-            if event.get("type") == "step_started" and event.get("step") == "rise" and not fired:
-                fired["at"] = lab.clock.now_s()
-                threading.Thread(target=executor.estop, args=("test",), daemon=True).start()
-            if chained is not None:
-                chained(event)
-
-        executor.on_event = on_event
+        fired = _when_the_rise_starts(
+            executor, lambda: threading.Thread(target=executor.estop, args=("test",), daemon=True).start())
         physics = lab.world.robot_io
         record = run_rotary_cow(lab, executor, limits, 50005, np.random.default_rng(3),
                                 speed_mm_s=CONVEYOR_STALL_MM_S, lead_s=12.0, timeout_s=120.0, recover=False)
