@@ -208,15 +208,22 @@ class RobotTwin:
             return p.Ok()
         raise AssertionError(f"unhandled request {request!r}")  # pragma: no cover
 
-    def _move(self, request: p.MoveL, now: float) -> p.Reply:
-        if request.move_id == self._last_id:
-            return p.Ok(request.move_id)  # a retried MOVEL: already accepted, do not move again
+    def _not_ready(self) -> p.Err | None:
+        """Why a MOVEL / TRACK ON cannot start now (E-stop, fault, a move in progress), or None."""
         if self._fault == p.EVT_ESTOP or self.physics.inputs.get("estop"):
             return p.Err(p.ERR_ESTOP, "E-stop active or latched; release it and RESET")
         if self._fault is not None:
             return p.Err(p.ERR_FAULT, f"controller fault {self._fault}; RESET")
         if self._active_id is not None:
             return p.Err(p.ERR_BUSY, f"move {self._active_id} in progress")
+        return None
+
+    def _move(self, request: p.MoveL, now: float) -> p.Reply:
+        if request.move_id == self._last_id:
+            return p.Ok(request.move_id)  # a retried MOVEL: already accepted, do not move again
+        refusal = self._not_ready()
+        if refusal is not None:
+            return refusal
         tracking = self.physics.tracking_state(now)
         if tracking == "SYNC":
             return p.Err(p.ERR_BUSY, "tracking is synchronising with the platform; wait for STATUS ... ON")
@@ -242,12 +249,9 @@ class RobotTwin:
             if self._track_centre is not None and max(abs(a - b) for a, b in zip(centre, self._track_centre)) < 5e-4:
                 return p.Ok()  # a resent TRACK ON (its OK was lost): already tracking about this centre
             return p.Err(p.ERR_BUSY, "already tracking about another centre; TRACK OFF first")
-        if self._fault == p.EVT_ESTOP or self.physics.inputs.get("estop"):
-            return p.Err(p.ERR_ESTOP, "E-stop active or latched; release it and RESET")
-        if self._fault is not None:
-            return p.Err(p.ERR_FAULT, f"controller fault {self._fault}; RESET")
-        if self._active_id is not None:
-            return p.Err(p.ERR_BUSY, f"move {self._active_id} in progress")
+        refusal = self._not_ready()
+        if refusal is not None:
+            return refusal
         if self.physics.is_moving(now):
             return p.Err(p.ERR_BUSY, "the arm is still decelerating")
         if not self.physics.has_platform_encoder:
