@@ -5,6 +5,7 @@ components, pixel, kalman, misid run with seed 1; accuracy, approach, rotary wit
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -219,3 +220,7 @@ def test_rotary_reports_throughput_beside_the_thesis_context(tmp_path):
     assert values["speed_used_mm_s"] <= 25.0
     assert values["cows"] == 1 and len(values["cycle_s"]) == 1 and values["cycle_s"][0] > 0
     assert values["stall_interval_s"] == pytest.approx(40 * 900.0 / values["speed_used_mm_s"] / 40, rel=1e-6)
+    # attach success is over the cows the cameras saw; the others are counted apart
+    assert values["cows_not_seen"] + sum(s != "not_seen" for s in values["states"]) == values["cows"]
+    success = values["attach_success"]
+    assert math.isnan(success) if values["cows_not_seen"] == values["cows"] else 0.0 <= success <= 1.0
