@@ -8,6 +8,9 @@ import time
 import numpy as np
 import pytest
 
+from dataclasses import replace
+
+from core.planning.limits import MotionLimits
 from drivers.lab import build_lab
 from drivers.sim.clock import RealTimeClock
 from server.executor import JobExecutor, prepare_lab
@@ -69,3 +72,14 @@ def frozen(lab, wall_s: float = 0.15) -> tuple[float, float, float]:
 
 def movel_count(lab) -> int:
     return sum(1 for _, line in list(lab.twins["robot"].received) if line.startswith(b"MOVEL"))
+
+
+def rotary_lab(clock_speed: float, *, conveyor: bool):
+    """A connected sim lab and its motion limits for a rotary job: following the stall, with the
+    controller tracking the platform (`conveyor`) or the RobotTrack segment chain. Close the lab."""
+    lab = build_lab(clock=RealTimeClock(clock_speed), seed=0)
+    lab.connect()
+    limits = replace(MotionLimits.from_mapping(lab.motion_table), rotary_follow_stall=True,
+                     rotary_conveyor_tracking=conveyor)
+    prepare_lab(lab, limits)
+    return lab, limits

@@ -12,27 +12,20 @@ import pytest
 
 from core.effector import joints_from_actuators
 from core.planning.envelope import envelope_violations
-from core.planning.limits import MotionLimits
 from core.planning.mothership import plan_application, plan_retrieval
 from core.tracking.platform import RotaryPlatform, StallPrediction
 from drivers.epos import objects as od
-from drivers.lab import build_lab
-from drivers.sim.clock import RealTimeClock
 from server.bench.bench_rotary import run_rotary_cow
-from server.executor import JobExecutor, prepare_lab
+from server.executor import JobExecutor
 from server.executor.cups import CUP_STATES
+from tests.server.executor.conftest import rotary_lab
 
 STALL_MM_S = 30.0
 
 
 def _lab(speed: float):
-    lab = build_lab(clock=RealTimeClock(speed), seed=0)
-    lab.connect()
     # the RobotTrack segment chain (a controller without conveyor tracking)
-    limits = replace(MotionLimits.from_mapping(lab.motion_table), rotary_follow_stall=True,
-                     rotary_conveyor_tracking=False)
-    prepare_lab(lab, limits)
-    return lab, limits
+    return rotary_lab(speed, conveyor=False)
 
 
 def _slow_servo(lab, name: str, factor: float) -> None:

@@ -6,19 +6,19 @@ floor cameras see it, met where it will be, inside the workspace —
 
 import threading
 import time
-from dataclasses import replace
 
 import numpy as np
 import pytest
 
-from core.planning.limits import MotionLimits
-from drivers.lab import build_lab
-from drivers.sim.clock import RealTimeClock
 from server.bench.bench_rotary import run_rotary_cow
-from server.executor import JobExecutor, prepare_lab
-from tests.server.executor.conftest import movel_count
+from server.executor import JobExecutor
+from tests.server.executor.conftest import movel_count, rotary_lab
 
 CLOCK = 4.0          # a fast clock: planning's wall time × 4 is stall travel — harsher than 1×
+# The abort and E-stop tests: the abort's retract (stop, recover, fold, out) costs links' wall time × the
+# clock's speed while the platform carries the arm on; at 4× under load it can outrun the planner's
+# 4.5 s reserve (a controller WORKSPACE fault — the reserve is for real time). 2× keeps them honest.
+RETRACT_CLOCK = 2.0
 # The segment chain: at 30 mm/s this job aborts on the stall drift (test_rotary_drift.py): the robot stands
 # ~0.7 s under the cow after `enter` (the servos end late, the plan's timeline slides) — 15 mm/s keeps
 # that wait inside the slack. Conveyor tracking has no such wait problem: it runs at 100 mm/s.
@@ -26,12 +26,8 @@ SEGMENTS_STALL_MM_S = 15.0
 CONVEYOR_STALL_MM_S = 100.0
 
 
-def _rotary_lab(conveyor: bool):
-    lab = build_lab(clock=RealTimeClock(CLOCK), seed=0)
-    lab.connect()
-    limits = replace(MotionLimits.from_mapping(lab.motion_table), rotary_follow_stall=True,
-                     rotary_conveyor_tracking=conveyor)
-    prepare_lab(lab, limits)
+def _rotary_lab(conveyor: bool, clock_speed: float = CLOCK):
+    lab, limits = rotary_lab(clock_speed, conveyor=conveyor)
     return lab, JobExecutor(lab, limits), limits
 
 
@@ -99,14 +95,14 @@ def test_a_stall_from_upstream_is_tracked_in_segments_on_the_twins():
 def test_an_abort_under_a_tracked_cow_retracts_in_her_frame(stall_mm_s):
     """The cow-movement input while the cups rise: STOP keeps the arm following the platform, the retract
     runs in C (down, fold, out behind her), then TRACK OFF — the job ends aborted and retracted."""
-    lab, executor, limits = _rotary_lab(True)
+    lab, executor, limits = _rotary_lab(True, RETRACT_CLOCK)
     try:
         fired = _when_the_rise_starts(executor, lambda: lab.world.robot_io.set_input("cow_movement", True))
         # lead 12 s: the first job's retrieval starts from home (≈ 10 s), so the stall is met near her origin
         record = run_rotary_cow(lab, executor, limits, 50004, np.random.default_rng(2), speed_mm_s=stall_mm_s,
                                 lead_s=12.0, timeout_s=120.0)
         lab.world.robot_io.set_input("cow_movement", False)
-        assert fired, "the rise never started"
+        assert fired, ("the rise never started", record.get("state"), record.get("reason") or record.get("reasons"))
         assert record["state"] == "aborted", record
         job = executor._jobs[executor._order[-1]]  # noqa: SLF001
         assert job.retracted and "cow moved" in (job.reason or ""), job.reason
@@ -121,14 +117,14 @@ def test_an_estop_under_a_tracked_cow_holds_the_arm_with_her_until_reset():
     """The API E-stop while the cups rise: every device stops; the robot's STOP keeps it following the
     platform (still relative to the cow), the job ends aborted without a retract, the latch holds, and
     the reset ends the tracking (the parlour's E-stop has stopped the platform)."""
-    lab, executor, limits = _rotary_lab(True)
+    lab, executor, limits = _rotary_lab(True, RETRACT_CLOCK)
     try:
         fired = _when_the_rise_starts(
             executor, lambda: threading.Thread(target=executor.estop, args=("test",), daemon=True).start())
         physics = lab.world.robot_io
         record = run_rotary_cow(lab, executor, limits, 50005, np.random.default_rng(3),
                                 speed_mm_s=CONVEYOR_STALL_MM_S, lead_s=12.0, timeout_s=120.0, recover=False)
-        assert fired, "the rise never started"
+        assert fired, ("the rise never started", record.get("state"), record.get("reason") or record.get("reasons"))
         job = executor._jobs[record["job_id"]]  # noqa: SLF001
         assert job.state == "aborted" and "E-stop" in (job.reason or "") and not job.retracted, job.reason
         assert executor.state()["latched_by"] is not None
