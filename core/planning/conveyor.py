@@ -44,7 +44,7 @@ from core.planning.plan import Plan, sample_states, sample_times, validate
 from core.validation import as_array, as_finite_scalar
 
 __all__ = ["ConveyorFrame", "conveyor_plan_reasons", "conveyor_workspace_excess", "is_conveyor_plan",
-           "plan_conveyor_application"]
+           "plan_conveyor_application", "workspace_in_C"]
 
 WORKSPACE_SAMPLE_S = 0.05   # the drift is ≤ 5 mm between samples at 0.1 m/s; the check pads by that
 _MAX_WAIT_ROUNDS = 6
@@ -103,6 +103,13 @@ class ConveyorFrame:
         dx, dy = p[:, 0] - cx, p[:, 1] - cy
         c, s = math.cos(a), math.sin(a)
         return np.column_stack([cx + c * dx - s * dy, cy + s * dx + c * dy, p[:, 2]])
+
+
+def workspace_in_C(workspace: Any) -> Any:
+    """The box that poses in frame C are checked against: the robot-frame box with its y limits
+    lifted (the platform carries the arm along y; `conveyor_workspace_excess` checks y on the
+    carried path, and the controller on the arm itself)."""
+    return replace(workspace, y_min_mm=-_UNBOUNDED_MM, y_max_mm=_UNBOUNDED_MM)
 
 
 def conveyor_workspace_excess(plan: Plan, frame: ConveyorFrame, workspace: Any, limits: MotionLimits,
@@ -185,7 +192,7 @@ def plan_conveyor_application(predict_tips_at: Callable[[float], ArrayLike], cen
     name = f"application ({schedule}, conveyor tracking)"
     # In C the y limits of the robot-frame workspace do not apply (the platform moves the arm along
     # y); they are checked on the carried path below. x and z are checked both in C and carried.
-    in_C = None if workspace is None else replace(workspace, y_min_mm=-_UNBOUNDED_MM, y_max_mm=_UNBOUNDED_MM)
+    in_C = None if workspace is None else workspace_in_C(workspace)
     waited = 0.0
     plan: Plan | None = None
     for _ in range(_MAX_WAIT_ROUNDS):
@@ -258,7 +265,7 @@ def conveyor_plan_reasons(plan: Plan, workspace: Any, constants: EffectorConstan
         raise ValueError("plan: not a conveyor plan (no info['conveyor']); validate it with core.planning.plan.validate")
     frame: ConveyorFrame = plan.info["conveyor"]
     local: MotionLimits = plan.info["conveyor_limits"]
-    in_C = replace(workspace, y_min_mm=-_UNBOUNDED_MM, y_max_mm=_UNBOUNDED_MM)
+    in_C = workspace_in_C(workspace)
     reasons = list(validate(plan, in_C, constants=constants, limits=local).reasons)
     if plan.steps:
         excess = conveyor_workspace_excess(plan, frame, workspace, local)

@@ -61,7 +61,6 @@ step_done, cups, teats, placement_error, abort, fault, estop, reset, job_finishe
 
 from __future__ import annotations
 
-import dataclasses
 import itertools
 import logging
 import math
@@ -84,7 +83,8 @@ from core.planning.durations import (
     speed_for_duration,
 )
 from core.motion_profile import TrapezoidalProfile
-from core.planning.conveyor import ConveyorFrame, conveyor_plan_reasons, is_conveyor_plan, plan_conveyor_application
+from core.planning.conveyor import (ConveyorFrame, conveyor_plan_reasons, is_conveyor_plan, plan_conveyor_application,
+                                    workspace_in_C)
 from core.planning.limits import MotionLimits
 from core.planning.envelope import envelope_violations
 from core.planning.mothership import _track_step, neutral_pose, plan_application, plan_park, plan_retrieval
@@ -513,7 +513,7 @@ class JobExecutor:
         if is_conveyor_plan(plan):
             # poses in C: the robot-frame y limits are checked on the carried path (check_plan) and by
             # the controller, which faults if tracking ever carries the arm out of its box
-            workspace = dataclasses.replace(workspace, y_min_mm=-1.0e6, y_max_mm=1.0e6)
+            workspace = workspace_in_C(workspace)
         return TargetGuard(workspace, self.lab.effector, plan.ceiling_flange_z_mm, plan.envelope)
 
     def check_plan(self, plan: Plan) -> list[str]:
@@ -1796,7 +1796,7 @@ class JobExecutor:
         workspace = self.lab.robot.workspace
         tracking = run.tracking
         if tracking:  # y is checked on the robot-frame pose by the controller (it faults outside its box)
-            workspace = dataclasses.replace(workspace, y_min_mm=-1.0e6, y_max_mm=1.0e6)
+            workspace = workspace_in_C(workspace)
         guard = TargetGuard(workspace, self.lab.effector)
         limits = self.limits
         fast = limits.robot_fast_speed_mm_s
