@@ -728,6 +728,16 @@ function renderJob() {
     if (step && step.error) item.append(el("div", { class: "step-error", text: String(step.error) }));
     list.append(item);
   }
+  // Cups no teat went into at the top of the rise, tried again (server/executor/reattach.py).
+  const retries = (job.planned && job.planned.reattach && job.planned.reattach.attempts) || job.reattach || [];
+  for (const r of retries) {
+    const cups = (r.missed_cups || []).join(", ");
+    const after = Array.isArray(r.engaged_after) ? (r.missed_cups || []).map((n) => r.engaged_after[n - 1]) : null;
+    const s = after == null ? "running" : after.every(Boolean) ? "done" : "missed";
+    list.append(el("li", { class: `step reattach ${s}` },
+      el("span", { class: "step-name", text: `applying · retry ${r.attempt} for cup ${cups}` }),
+      el("span", { class: "step-status", text: after == null ? "re-aiming" : after.every(Boolean) ? "on" : "not on" })));
+  }
   const cups = job.cups || job.cup_outcomes || job.per_cup || job.outcome;
   if (cups) renderCups(cups);
   renderApply();
@@ -782,7 +792,7 @@ function onEvent(message) {
   if (type === "state") onState(data);
   else if (type.startsWith("job") || type === "step") {
     // An executor event: {type: job_started | state | step_started | step_done | cups | teats |
-    // placement_error | abort | fault | job_finished, job_id, state, ...}.
+    // placement_error | reattach | abort | fault | job_finished, job_id, state, ...}.
     const id = data && data.job_id;
     if (id == null) return;
     const kind = String(data.type || data.kind || "");
@@ -794,6 +804,7 @@ function onEvent(message) {
     const live = (state.stepStatus[id] = state.stepStatus[id] || {});
     if (kind === "step_started" && data.step) live[data.step] = "running";
     if (kind === "step_done" && data.step) live[data.step] = "done";
+    if (kind === "reattach") state.job.reattach = [...(state.job.reattach || []), { attempt: data.attempt, missed_cups: data.missed_cups }];
     if (Array.isArray(data.cups)) renderCups(data.cups);
     if (kind === "job_finished" && data.result) state.job.state = data.result;
     else if (data.state && !isTerminal(state.job)) state.job.state = data.state;

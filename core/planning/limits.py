@@ -40,6 +40,8 @@ _SCALARS: tuple[tuple[str, str, str, float, bool], ...] = (
     ("application", "vacuum_release_s", "vacuum_release_s", 1.0, False),
     ("application", "attachment_check_s", "attachment_check_s", 1.0, False),
     ("application", "teat_movement_abort_mm", "teat_movement_abort_mm", 1.0, True),
+    ("application", "reattach_attempts", "reattach_attempts", 1.0, False),
+    ("application", "reattach_offset_mm", "reattach_offset_mm", 1.0, True),
     ("stand", "phi_deg", "stand_phi_rad", math.pi / 180.0, False),
     ("stand", "approach_below_mm", "stand_approach_below_mm", 1.0, True),
     ("stand", "lift_mm", "stand_lift_mm", 1.0, True),
@@ -88,7 +90,10 @@ class MotionLimits:
     Application: cups start `clearance_mm` below the lowest tip and rise `stroke_mm`;
     `vacuum_on_s` / `vacuum_release_s`: pad vacuum build-up / vent times; `attachment_check_s`:
     reading the cup sensors; `teat_movement_abort_mm`: the executor aborts when a tracked teat
-    moves more than this from its planned position during approach or application (§2.2.1).
+    moves more than this from its planned position during approach or application (§2.2.1);
+    `reattach_attempts`: how many more rises the executor makes for cups whose sensor says no teat
+    went in (0: none), each missed cup re-aimed `reattach_offset_mm` further along the cameras'
+    line of sight, alternately beyond and short of the click (core/planning/reattach.py).
     Stand: the flange pose at contact (cups on the pads, arms folded), approached from
     `stand_approach_below_mm` below and lifted `stand_lift_mm` out of the holders.
     `stand_lift_slow_mm` of the lift (the cups sliding out of their holders) are at the slow speed,
@@ -134,6 +139,8 @@ class MotionLimits:
     vacuum_release_s: float = 0.3
     attachment_check_s: float = 0.1
     teat_movement_abort_mm: float = 10.0
+    reattach_attempts: int = 2
+    reattach_offset_mm: float = 3.0
     stand_contact_flange_xyz_mm: tuple[float, float, float] = (1250.0, 650.0, 250.0)
     stand_phi_rad: float = 0.0
     stand_approach_below_mm: float = 50.0
@@ -170,6 +177,9 @@ class MotionLimits:
             if not positive and value < 0 and not key.endswith("_deg") and key not in _SIGNED_KEYS:
                 raise ValueError(f"{section}.{key}: must be >= 0, got {value}")
             object.__setattr__(self, name, float(value))
+        if not float(self.reattach_attempts).is_integer() or self.reattach_attempts > 10:
+            raise ValueError(f"application.reattach_attempts: expected a whole number 0..10, got {self.reattach_attempts}")
+        object.__setattr__(self, "reattach_attempts", int(self.reattach_attempts))
         for section, key, name in _POINTS:
             value = getattr(self, name)
             try:

@@ -29,6 +29,10 @@ Per simulated cow (world.new_cow(seed), cow mode: the herd's udders, sway, stall
   operator cannot click it; the job is refused with the estimation's own reason) as their own
   figure, and attach success over ALL cows (`attach_success`), over the cows the operator could
   click (`attach_success_clickable`) and over the jobs that ran (`attach_success_jobs_run`);
+- a cup no teat went into at the top of the rise is tried again before its pad lets go
+  (server/executor/reattach.py, `[application] reattach_attempts`): `attach_success_first_rise`
+  is what the first rise alone attached, `reattach_jobs` / `reattach_cups_recovered` what the
+  retries did (their time is in the cups-on figures);
 - every cup not attached with its cause (`_miss_causes`: click error, late commands under load,
   fast sway, sudden movement, following / device residual; lost at the crossing or in the
   insertion), one line each on stderr and counted in `cups_not_attached_*` figures.
@@ -155,14 +159,16 @@ def _run_cow(lab: Any, executor: JobExecutor, limits: MotionLimits, schedule: st
                   last_look_shift_mm=planned.get("last_look_shift_mm"), arm_follow=planned.get("arm_follow"),
                   tracked_shift_mm=planned.get("tracked_shift_mm"), park=planned.get("park"),
                   retrieval_steps=[s["name"] for s in job["steps"] if s["phase"] == "retrieving"],
+                  reattach=planned.get("reattach"),
                   click_error_mm=np.round(tips - world.true_tips_robot(seen_at), 3).tolist(),
-                  seen_at_s=round(seen_at, 4), **_cow_motion(world.cow, start, steps))
+                  seen_at_s=round(seen_at, 4), **_cow_motion(world.cow, start, steps, planned.get("reattach")))
     if job["state"] != "done" and executor.state()["latched_by"]:
         _recover(lab, executor, limits)
     return record
 
 
-def _cow_motion(cow: Any, start_s: float, steps: dict[str, dict[str, Any]]) -> dict[str, Any]:
+def _cow_motion(cow: Any, start_s: float, steps: dict[str, dict[str, Any]],
+                reattach: dict[str, Any] | None = None) -> dict[str, Any]:
     """What the cow did that can cost a cup: her sway (amplitudes, and the udder's horizontal speed
     during the rise, sampled every 20 ms) and whether a sudden movement (a step or kick) lasted
     during the job; and how late the rise ran against its planned duration (host load)."""
@@ -170,11 +176,16 @@ def _cow_motion(cow: Any, start_s: float, steps: dict[str, dict[str, Any]]) -> d
                            "sway_period_s": np.round(cow.sway_period_s, 3).tolist()}
     rise = steps.get("rise")
     if rise is not None:
-        ts = np.arange(rise["started_s"], rise["ended_s"] + 1e-9, 0.02)
+        # with retries (server/executor/reattach.py) the rise step holds them too: the sway that
+        # decided the final capture is the last retry's, the overrun is the first rise's own
+        attempts = (reattach or {}).get("attempts") or []
+        first_end = attempts[0]["started_s"] if attempts else rise["ended_s"]
+        last_start = attempts[-1]["started_s"] if attempts else rise["started_s"]
+        ts = np.arange(last_start, rise["ended_s"] + 1e-9, 0.02)
         w = 2.0 * np.pi / cow.sway_period_s
         velocity = cow.sway_amplitude_mm * w * np.cos(np.outer(ts, w) + cow.sway_phase_rad)  # (K, 3) mm/s
         out["sway_speed_rise_mm_s"] = round(float(np.max(np.hypot(velocity[:, 0], velocity[:, 1]))), 3)
-        out["rise_overrun_s"] = round(rise["ended_s"] - rise["started_s"] - rise["planned_duration_s"], 4)
+        out["rise_overrun_s"] = round(first_end - rise["started_s"] - rise["planned_duration_s"], 4)
     end = steps["release"]["ended_s"] if "release" in steps else start_s + 60.0
     out["sudden_movement"] = bool(cow.moving_between(start_s, end))
     return out
@@ -390,6 +401,7 @@ def _attach_figures(records: dict[str, list[dict[str, Any]]], settings: dict[str
     out.append(Figure(BENCH, "capture_max_after_p95", _percentile(after, 95), "mm", len(after),
                       "largest cup-to-tip distance from the crossing to the 20 mm insertion (95th percentile)",
                       extra={"over_5_mm": int(sum(m > 5.0 for m in after))}))
+    out += _reattach_figures(ran)
     follows = [r["arm_follow"] for r in rows if r.get("arm_follow")]
     if follows:
         per_s = [sum(f["updates"].values()) / max(f["span_s"], 1e-9) for f in follows]
@@ -404,6 +416,32 @@ def _attach_figures(records: dict[str, list[dict[str, Any]]], settings: dict[str
         out.append(Figure(BENCH, "aborted_jobs", float(len(reasons)), "jobs", len(rows),
                           "jobs aborted (both schedules): " + "; ".join(sorted(set(x[:60] for x in reasons)))[:300]))
     return out
+
+
+def _reattach_figures(ran: list[dict[str, Any]]) -> list[Figure]:
+    """What the retries of missed cups did (server/executor/reattach.py), in the jobs that ran:
+    the success the first rise alone would have had, the jobs that made a retry, the cups the
+    retries put on, and the cups-on time of those jobs."""
+    first_missed = sum(len((r.get("reattach") or {}).get("first_missed_cups") or []) for r in ran)
+    retried = [r for r in ran if (r.get("reattach") or {}).get("attempts")]
+    recovered = sum(sum(1 for n in r["reattach"]["first_missed_cups"] if r["cups"][n - 1]["state"] == "attached")
+                    for r in retried)
+    total = 4 * len(ran)
+    times = [r["cups_on_s"] for r in retried if r.get("cups_on_s") is not None]
+    attempts = [len(r["reattach"]["attempts"]) for r in retried]
+    # a job without a retry record either had all four in at the first top or ran no retry at all
+    # (reattach_attempts = 0, no sensor, rotary): then its final misses were first-rise misses too
+    unretried_misses = sum(sum(c["state"] != "attached" for c in r["cups"]) for r in ran if not r.get("reattach"))
+    first_rate = (total - first_missed - unretried_misses) / total if total else float("nan")
+    return [Figure(BENCH, "attach_success_first_rise", 100.0 * first_rate, "%", total,
+                   "cups whose sensor showed a teat inside at the top of the FIRST rise, jobs that ran (what the "
+                   "routine would attach without retries)"),
+            Figure(BENCH, "reattach_jobs", float(len(retried)), "jobs", len(ran),
+                   "jobs that lowered the cups and rose again for a missed cup (server/executor/reattach.py)",
+                   extra={"attempts": attempts, "cups_first_missed": first_missed,
+                          "cups_on_s_median_of_these": float(np.median(times)) if times else None}),
+            Figure(BENCH, "reattach_cups_recovered", float(recovered), "cups", first_missed,
+                   "cups missed at the first top that a retry put on")]
 
 
 # Why a cup did not attach (`_miss_causes`): thresholds of the classification, not of the routine.

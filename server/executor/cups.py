@@ -56,6 +56,12 @@ class WorldCups:
                  "engaged": bool(c.engaged), "opening_mm": [round(v, 3) for v in c.opening_mm], "verified": True}
                 for c in state.cups]
 
+    def engaged(self) -> list[bool] | None:
+        """Per cup 1..4: a teat is inside it while its pad still holds it (the milk-line vacuum's
+        reading on hardware; here the world's), now. The executor's re-attach check."""
+        state = self.world.update(self.clock.now_s())
+        return [bool(c.engaged) for c in state.cups][:4]
+
     def note_pads(self, on: bool, *, at_stand: bool = False, at_top: bool = False) -> None:
         """The world sees the pads itself; bring it up to the switching instant."""
         self.world.update(self.clock.now_s())
@@ -100,6 +106,13 @@ class PadCupModel:
     def observe(self) -> list[dict[str, Any]]:
         return [{"cup": n + 1, "state": self.states[n], "teat": n + 1 if self.states[n] == "attached" else None,
                  "engaged": False, "opening_mm": None, "verified": self.verified[n]} for n in range(4)]
+
+    def engaged(self) -> list[bool] | None:
+        """Per cup: the cup sensor's reading for the held cups (False for the others); None without
+        a sensor (nothing to re-attach by: the executor then releases as planned)."""
+        if self.cup_sensor is None:
+            return None
+        return [self.states[n] == "held" and bool(self.cup_sensor(n)) for n in range(4)]
 
     def note_pads(self, on: bool, *, at_stand: bool = False, at_top: bool = False) -> None:
         for n in range(4):

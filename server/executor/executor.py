@@ -36,6 +36,11 @@ Safety, checked every tick while a plan runs:
 - Arm following (static stall): from the end of the approach to the top of the rise each drive
   re-aims its cup at its teat predicted for when the command takes effect — one thread per drive,
   `ArmFollower` in server/executor/following.py (the robot does not shift: no last look).
+- Re-attach (static stall, arms following): at the top of the rise, before the pads let go, a
+  cup no teat went into (`cups.engaged()`: the milk-line vacuum sensor; the world in simulation)
+  is tried again — the cups go back down the planned rise, the missed cups' arms re-aim along the
+  cameras' line of sight, the rise is made again, up to `limits.reattach_attempts` times, all
+  inside the rise step so every abort check above keeps running (server/executor/reattach.py).
 - Rotary plans keep the older path: a last look before the rise shifts the robot by the udder's
   mean displacement (`_last_look`), and one loop re-aims the arms during the rise (`_follow_arms`).
 - Park: after an application whose cups all left their pads the robot goes to the park pose
@@ -56,7 +61,7 @@ Safety, checked every tick while a plan runs:
 
 Events (`on_event(dict)`, called from the executor's threads one at a time): every event has
 `type`, `seq`, `job_id`, `state`, `t_s` (clock), `wall_time`; types: job_started, state, step_started,
-step_done, cups, teats, placement_error, abort, fault, estop, reset, job_finished.
+step_done, cups, teats, placement_error, reattach, abort, fault, estop, reset, job_finished.
 """
 
 from __future__ import annotations
@@ -123,6 +128,7 @@ from server.executor.errors import (
 from server.executor.estop import StopAll, StopReport
 from server.executor.following import ArmFollower, TeatTrack, backlash_compensated
 from server.executor.guard import TargetGuard
+from server.executor.reattach import reattach_missed_cups
 from server.executor.job import FINAL_STATES, Job
 
 log = logging.getLogger(__name__)
@@ -997,6 +1003,10 @@ class JobExecutor:
                         target[:3, 3] += shift
                         self.actions.robot_move(target, a.speed_mm_s, guard, run.cancel, deadline,
                                                 on_start=(lambda k=k: on_segment(k - 1)) if k > 0 else None)
+                    if step.name == "rise" and arms_follow:  # cups no teat went into: try again (reattach.py)
+                        top = np.array(a.path[-1])
+                        top[:3, 3] += shift
+                        reattach_missed_cups(self, run, top, a.speed_mm_s, guard)
                 if step.name == "rise" and self.cups.ground_truth:
                     errors = self.cups.placement_errors()
                     run.job.placement_error_mm = errors

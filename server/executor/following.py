@@ -268,6 +268,7 @@ class ArmFollower:
         self.ex, self.track, self.guard, self.ready, self.cancel = executor, track, guard, ready, cancel
         self.lab, self.actions, self.limits, self.clock = executor.lab, executor.actions, executor.limits, executor.clock
         self.tips = np.asarray(tips_mm, float)
+        self._clicked = self.tips.copy()
         self.T_place = np.asarray(T_place, float)
         self.phi = math.atan2(self.T_place[1, 0], self.T_place[0, 0])
         self.x_plan = np.asarray(x_plan, float).copy()
@@ -318,6 +319,35 @@ class ArmFollower:
                 "lead_ms_mean": round(1000.0 * float(np.mean(self.lead_s)), 1) if self.lead_s else None,
                 "refused": self.refused,
                 "cpu_fraction": round((time.process_time() - self._cpu0[0]) / max(time.perf_counter() - self._cpu0[1], 1e-9), 2)}
+
+    def set_aim_offsets(self, offsets_xy_mm: NDArray) -> None:
+        """Aim each cup this far (4, 2) (horizontal, robot frame, mm) from where the plan put its tip:
+        the re-attach search (core/planning/reattach.py). Zeros: back to the clicks."""
+        offsets = np.asarray(offsets_xy_mm, float).reshape(4, 2)
+        tips = self._clicked.copy()
+        tips[:, :2] += offsets
+        self.tips = tips  # one assignment: the drive threads read either the old aims or the new
+
+    def wait_aimed(self, arms: tuple[int, ...] | list[int], *, tolerance_mm: float = 1.0,
+                   timeout_s: float = 1.0) -> bool:
+        """Block until the last commands sent to `arms`' drives are within `tolerance_mm` (at the cup)
+        of the aims for now, or `timeout_s` of clock time passed (False). The drives' own profile
+        time is not waited for: the caller's next move is a rise from below the tips."""
+        end = self.clock.now_s() + float(timeout_s)
+        arms = tuple(int(n) for n in arms)
+        while self._running():
+            joints = self._joints_at(self.clock.now_s(), arms)
+            if joints is not None:
+                with self._state_lock:
+                    x_sent, th_sent = self.x_sent.copy(), self.th_sent.copy()
+                off = [abs(float(joints[0][n] - x_sent[n])) + abs(float(joints[1][n] - th_sent[n]))
+                       * self.lab.effector.arms[n].h_mm for n in arms]
+                if all(v <= tolerance_mm for v in off):
+                    return True
+            if self.clock.now_s() >= end:
+                return False
+            self._sleep_clock(0.01)
+        return False
 
     def _running(self) -> bool:
         return not self._stop.is_set() and not self.cancel.is_set() and self.ex._latched_by is None  # noqa: SLF001

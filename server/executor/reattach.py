@@ -1,0 +1,91 @@
+"""At the top of the rise, before the pads let go: try again for the cups no teat went into.
+
+The search itself (where a missed cup aims next, and why along the line of sight) is pure and
+lives in core/planning/reattach.py; this runs it on the devices, from inside the rise step so
+the job stays in "applying" with every abort check of the plan loop still running (E-stop, the
+cow-movement input, the tracked teats, device faults):
+
+1. read each held cup's sensor (`cups.engaged()`; None on hardware without one: nothing to do);
+2. all in, or no retries left: return (the plan releases the pads as planned);
+3. else the robot lowers the cups straight back down the planned rise (to its start pose, the
+   only place it goes: it was planned, validated and guarded), the arm follower re-aims the
+   missed cups' arms, and the robot makes the rise again at the slow speed. Repeat.
+
+Only with the arms following the tracked teats on a static stall (`run.follower`, no rotary
+prediction): on a rotary platform each retry would eat the workspace's abort reserve
+(core/planning/conveyor.py), which the plan did not budget, so there the plan releases as made.
+What happened is kept in `job.planned["reattach"]` and sent as "reattach" events.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from core.motion_profile import TrapezoidalProfile
+from core.planning.reattach import reattach_aim_offsets_mm, stereo_centre_robot_mm
+
+AIM_TIMEOUT_S = 1.0   # clock seconds the re-aim may take before the rise starts anyway (the follower keeps aiming)
+
+
+def _stroke(executor: Any, run: Any, target: NDArray[np.float64], speed_mm_s: float, guard: Any) -> None:
+    limits = executor.limits
+    duration = TrapezoidalProfile(limits.stroke_mm, speed_mm_s, limits.robot_acceleration_mm_s2).duration_s
+    executor.actions.robot_move(target, speed_mm_s, guard, run.cancel, executor.actions.deadline(duration))
+
+
+def reattach_missed_cups(executor: Any, run: Any, top: NDArray[np.float64], rise_speed_mm_s: float,
+                         guard: Any) -> dict[str, Any] | None:
+    """Retry the missed cups (module docstring). `top`: the rise's end pose, where the robot is now.
+    Returns what was done (also in run.job.planned["reattach"]), or None when nothing was to do."""
+    limits, follower = executor.limits, run.follower
+    if limits.reattach_attempts <= 0 or follower is None or run.predict is not None or run.teats is None:
+        return None
+    sensed = executor.cups.engaged()
+    if sensed is None or all(sensed):
+        return None
+    engaged = np.array(sensed, bool)
+    tips = np.asarray(run.teats, float)
+    try:
+        centre = stereo_centre_robot_mm(executor.lab.rig)
+        reattach_aim_offsets_mm(tips, centre, np.zeros(4, int), limits.reattach_offset_mm)
+    except (AttributeError, ValueError) as error:
+        record: dict[str, Any] = {"attempts": [], "all_engaged": False, "skipped": f"no search direction: {error}"}
+        run.job.planned["reattach"] = record
+        return record
+    top = np.array(top, float)
+    down = top.copy()
+    down[2, 3] -= limits.stroke_mm  # the rise's start: clearance below the lowest tip
+    retries = np.zeros(4, int)
+    ever = engaged.copy()  # a cup that went on once keeps the aim that worked
+    attempts: list[dict[str, Any]] = []
+    record = {"attempts": attempts, "all_engaged": False, "first_missed_cups": [int(n) + 1 for n in np.flatnonzero(~engaged)]}
+    run.job.planned["reattach"] = record
+    for attempt in range(1, limits.reattach_attempts + 1):
+        missed = ~engaged
+        retries[missed & ~ever] += 1
+        offsets = reattach_aim_offsets_mm(tips, centre, retries, limits.reattach_offset_mm)
+        entry = {"attempt": attempt, "missed_cups": [int(n) + 1 for n in np.flatnonzero(missed)],
+                 "aim_offsets_mm": np.round(offsets, 3).tolist(), "started_s": round(executor.clock.now_s(), 4)}
+        attempts.append(entry)
+        executor._emit("reattach", run, attempt=attempt, missed_cups=entry["missed_cups"],  # noqa: SLF001
+                       aim_offsets_mm=entry["aim_offsets_mm"])
+        _stroke(executor, run, down, limits.robot_fast_speed_mm_s, guard)
+        follower.set_aim_offsets(offsets)
+        entry["aimed"] = follower.wait_aimed(tuple(int(n) for n in np.flatnonzero(missed)), timeout_s=AIM_TIMEOUT_S)
+        _stroke(executor, run, top, rise_speed_mm_s, guard)
+        sensed = executor.cups.engaged()
+        engaged = np.array(sensed, bool)
+        ever |= engaged
+        entry["engaged_after"] = [bool(e) for e in engaged]
+        entry["ended_s"] = round(executor.clock.now_s(), 4)
+        if engaged.all():
+            break
+    record["all_engaged"] = bool(engaged.all())
+    record["still_missed_cups"] = [int(n) + 1 for n in np.flatnonzero(~engaged)]
+    return record
+
+
+__all__ = ["reattach_missed_cups"]
