@@ -5,6 +5,14 @@ experiments share: triangulate (core/triangulation.py), move into the robot fram
 calibration's T_robot_camera, check the four tips against the cow's stored pattern
 (core/misid/pattern_check.py — repair one misidentified teat, refuse two), then place the
 effector (core/placement.py). Pure computation on its inputs; no devices, no I/O.
+
+A teat not visible in one image (outside it, or hidden by a leg) is a row of NaN in that
+image's pixels. With the cow's stored pattern the pattern's pose is fitted to every click made
+(core/pattern_fit.py) and that teat is placed from it (`TeatEstimate.source == "pattern"`, its
+covariance the fit's plus the pattern's own σ², `PATTERN_SIGMA_MM`); the teats clicked in both
+images stay triangulated ("stereo"). The fit replaces the misidentification check, which needs
+four measured tips: clicks that do not fit the pattern (RMS over `PATTERN_FIT_MAX_RMS_SIGMA`
+click σ) are refused as a misidentification would be.
 """
 
 from __future__ import annotations
@@ -25,12 +33,19 @@ from core.triangulation import triangulate
 from core.validation import as_points
 
 TEAT_IDS = (1, 2, 3, 4)
+# The stored pattern's own 1σ (mm) per axis: what the misidentification check assumes
+# (core/misid/pattern_check.py `pattern_sigma_mm`), added to a pattern-placed teat's covariance.
+PATTERN_SIGMA_MM = 0.5
+# Clicks whose reprojection RMS against the fitted pattern exceeds this many click σ do not fit it.
+PATTERN_FIT_MAX_RMS_SIGMA = 4.0
 
 
 @dataclass(frozen=True, eq=False)
 class TeatEstimate:
     """One teat: camera_mm / robot_mm (3,), sigma_mm (3,) 1σ per robot axis, covariance_robot_mm2
-    (3, 3), residual_px (2,) reprojection error in the left and right image."""
+    (3, 3), residual_px (2,) reprojection error in the left and right image (NaN where it was not
+    clicked); source: "stereo" (clicked in both images, triangulated) or "pattern" (placed from
+    the cow's stored pattern fitted to the clicks)."""
 
     teat: int
     camera_mm: NDArray[np.float64]
@@ -38,6 +53,7 @@ class TeatEstimate:
     sigma_mm: NDArray[np.float64]
     covariance_robot_mm2: NDArray[np.float64]
     residual_px: NDArray[np.float64]
+    source: str = "stereo"
 
 
 @dataclass(frozen=True, eq=False)
@@ -66,16 +82,24 @@ class SelectionResult:
 def estimate_selection(rig: StereoRig, effector: EffectorConstants, pixels_left: ArrayLike, pixels_right: ArrayLike,
                        *, method: str = "optimal", sigma_px: float = 1.0, cow_pattern: TeatPattern | None = None,
                        clearance_mm: float = 30.0, frame_id: int | None = None) -> SelectionResult:
-    """Estimate the four teat tips from pixels (4, 2) per image, in the thesis's teat order 1–4."""
-    left = as_points("left", pixels_left, count=4, dim=2)
-    right = as_points("right", pixels_right, count=4, dim=2)
+    """Estimate the four teat tips from pixels (4, 2) per image, in the thesis's teat order 1–4.
+
+    A row of NaN: that teat is not visible in that image (module docstring; needs `cow_pattern`)."""
+    left = _clicks("left", pixels_left)
+    right = _clicks("right", pixels_right)
     for name, pixels, camera in (("left", left, rig.left), ("right", right, rig.right)):
         for index, (u, v) in enumerate(pixels):
+            if np.isnan(u):
+                continue
             if not (0 <= u <= camera.width_px - 1 and 0 <= v <= camera.height_px - 1):
                 raise ValueError(f"{name}[{index}]: pixel ({u:.1f}, {v:.1f}) is outside the "
                                  f"{camera.width_px}×{camera.height_px} image")
     if rig.T_robot_camera is None:
         raise ValueError("calibration: it has no T_robot_camera; run the camera→robot procedure first")
+    unseen = np.isnan(left[:, 0]) | np.isnan(right[:, 0])
+    if np.any(unseen):
+        return _estimate_with_pattern(rig, effector, left, right, method=method, sigma_px=sigma_px,
+                                      cow_pattern=cow_pattern, clearance_mm=clearance_mm, frame_id=frame_id)
     T = np.asarray(rig.T_robot_camera, dtype=np.float64)
     result = triangulate(rig, left, right, method=method, sigma_px=sigma_px)
     robot = transform_points(T, result.points_mm)
@@ -94,6 +118,68 @@ def estimate_selection(rig: StereoRig, effector: EffectorConstants, pixels_left:
             tips = np.asarray(verdict.tips_mm, dtype=np.float64)
     placement = plan_placement(tips, effector, clearance_mm=clearance_mm)
     return SelectionResult(frame_id, teats, tips.copy(), verdict, placement, method, float(sigma_px),
+                           reproject_tips(rig, tips))
+
+
+def _clicks(name: str, pixels: ArrayLike) -> NDArray[np.float64]:
+    """(4, 2) clicks; a row may be all NaN (not visible in this image), never half NaN or infinite."""
+    array = np.asarray(pixels, dtype=np.float64)
+    if array.shape != (4, 2):
+        raise ValueError(f"{name}: expected shape (4, 2), four [u, v] pixels (teats 1–4); got {array.shape}")
+    for index, (u, v) in enumerate(array):
+        if np.isnan(u) != np.isnan(v) or np.isinf(u) or np.isinf(v):
+            raise ValueError(f"{name}[{index}]: expected a finite [u, v] pixel, or NaN for both coordinates "
+                             f"when teat {index + 1} is not visible in the {name} image; got ({u}, {v})")
+    return array
+
+
+def _estimate_with_pattern(rig: StereoRig, effector: EffectorConstants, left: NDArray[np.float64],
+                           right: NDArray[np.float64], *, method: str, sigma_px: float,
+                           cow_pattern: TeatPattern | None, clearance_mm: float,
+                           frame_id: int | None) -> SelectionResult:
+    """Some teat is not visible in one image: fit the stored pattern to the clicks (module docstring)."""
+    from core.pattern_fit import fit_pattern_to_clicks  # noqa: PLC0415 - only for this path
+
+    both = ~np.isnan(left[:, 0]) & ~np.isnan(right[:, 0])
+    if cow_pattern is None:
+        k = int(np.flatnonzero(~both)[0])
+        side = "left" if np.isnan(left[k, 0]) else "right"
+        raise ValueError(f"{side}[{k}]: teat {k + 1} is not clicked in the {side} image and this cow has no stored "
+                         "teat pattern to place it from; click it in both images, or store her pattern first")
+    fit = fit_pattern_to_clicks(rig, cow_pattern, left, right, sigma_px=sigma_px)
+    T = np.asarray(rig.T_robot_camera, dtype=np.float64)
+    T_camera_robot = np.linalg.inv(T)
+    R = T[:3, :3]
+    stereo = triangulate(rig, left[both], right[both], method=method, sigma_px=sigma_px)
+    stereo_robot = transform_points(T, stereo.points_mm)
+    teats, tips = [], np.array(fit.tips_robot_mm, dtype=np.float64)
+    rows = {int(k): n for n, k in enumerate(np.flatnonzero(both))}
+    for i, teat in enumerate(TEAT_IDS):
+        if i in rows:
+            n = rows[i]
+            cov = R @ stereo.covariance_mm2[n] @ R.T
+            tips[i] = stereo_robot[n]
+            teats.append(TeatEstimate(teat, stereo.points_mm[n].copy(), stereo_robot[n].copy(), np.sqrt(np.diag(cov)),
+                                      cov, stereo.residual_px[n].copy(), "stereo"))
+        else:
+            cov = np.asarray(fit.covariance_robot_mm2[i], dtype=np.float64) + PATTERN_SIGMA_MM**2 * np.eye(3)
+            residual = np.array([fit.residual_px["left"][i], fit.residual_px["right"][i]], dtype=np.float64)
+            teats.append(TeatEstimate(teat, transform_points(T_camera_robot, tips[i:i + 1])[0], tips[i].copy(),
+                                      np.sqrt(np.diag(cov)), cov, residual, "pattern"))
+    where = ", ".join(f"teat {t.teat} ({'left' if np.isnan(left[t.teat - 1, 0]) else 'right'} image)" for t in teats
+                      if t.source == "pattern")
+    limit = PATTERN_FIT_MAX_RMS_SIGMA * float(sigma_px)
+    if fit.rms_px > limit:
+        verdict = MisidVerdict("rejected", f"the clicks do not fit this cow's stored teat pattern (RMS {fit.rms_px:.1f} px "
+                                           f"> {limit:.1f} px): a teat may be misidentified or her udder has changed; "
+                                           "click again, or update her pattern", None,
+                               T_robot_cluster=np.asarray(fit.T_robot_cluster, dtype=np.float64))
+    else:
+        verdict = MisidVerdict("ok", f"not visible: {where}; placed from her stored pattern fitted to the other clicks "
+                                     f"(RMS {fit.rms_px:.2f} px)", tips.copy(),
+                               T_robot_cluster=np.asarray(fit.T_robot_cluster, dtype=np.float64))
+    placement = plan_placement(tips, effector, clearance_mm=clearance_mm)
+    return SelectionResult(frame_id, tuple(teats), tips.copy(), verdict, placement, method, float(sigma_px),
                            reproject_tips(rig, tips))
 
 
@@ -158,7 +244,9 @@ def selection_to_json(result: SelectionResult) -> dict[str, Any]:
         "sigma_px": result.sigma_px,
         "teats": [
             {"id": t.teat, "camera_mm": _list(t.camera_mm), "robot_mm": _list(t.robot_mm),
-             "sigma_mm": _list(t.sigma_mm, 4), "residual_px": _list(t.residual_px, 4)}
+             "sigma_mm": _list(t.sigma_mm, 4),
+             "residual_px": [None if not np.isfinite(r) else round(float(r), 4) for r in t.residual_px],
+             "source": t.source}
             for t in result.teats
         ],
         "tips_robot_mm": _list(result.tips_robot_mm),

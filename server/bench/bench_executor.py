@@ -25,10 +25,13 @@ Per simulated cow (world.new_cow(seed), cow mode: the herd's udders, sway, stall
   schedules and the ratio of the medians; the same figure as planned (the profiles' durations)
   so the executor's own overhead is visible; attach success over all cups of both schedules;
   the horizontal placement error per teat at the top of the stroke (true joints vs true tips);
-- cows out of the floor cameras' view (a true tip outside an image at the click instant: an
-  operator cannot click it; the job is refused with the estimation's own reason) as their own
-  figure, and attach success over ALL cows (`attach_success`), over the cows the operator could
-  click (`attach_success_clickable`) and over the jobs that ran (`attach_success_jobs_run`);
+- cows partly out of the floor cameras' view (a true tip outside an image at the click instant:
+  the operator marks it not visible there and the estimation places it from the cow's stored
+  pattern fitted to her other clicks, `_stored_pattern` / core/pattern_fit.py; a tip outside
+  both images, or clicks that do not fit the pattern, refuse the job with the estimation's own
+  reason) as their own figures, and attach success over ALL cows (`attach_success`), over the
+  cows with every tip in both images (`attach_success_clickable`), over the jobs that ran
+  (`attach_success_jobs_run`) and on the pattern-placed teats (`attach_success_pattern_placed`);
 - a cup no teat went into at the top of the rise is tried again before its pad lets go
   (server/executor/reattach.py, `[application] reattach_attempts`): `attach_success_first_rise`
   is what the first rise alone attached, `reattach_jobs` / `reattach_cups_recovered` what the
@@ -58,12 +61,16 @@ from typing import Any
 
 import numpy as np
 
+from core.frames import transform_points
 from core.planning.limits import MotionLimits
+from core.teat_pattern import TeatPattern
+from core.triangulation import triangulate
 from drivers.lab import build_lab
 from drivers.sim.clock import RealTimeClock
 from drivers.sim.herd import Herd
 from server.bench.registry import BenchContext, Benchmark, Figure
 from server.estimation import estimate_selection
+from server.storage.cows import DEFAULT_ALPHA
 from server.executor import JobExecutor, NoValidPlanError, prepare_lab, return_cups_to_stand, sim_teat_watch
 
 BENCH = "executor"
@@ -93,18 +100,56 @@ def _wait_clock(lab: Any, t_s: float) -> None:
 
 
 def _clicked_tips(lab: Any, limits: MotionLimits, rng: np.random.Generator,
-                  at_s: float | None = None) -> tuple[np.ndarray | None, str | None]:
-    """(tips (4, 3) robot frame, None), or (None, the estimation's ValueError text) when the clicks
-    cannot be triangulated (e.g. a tip outside a camera's image: see `_tips_out_of_view`)."""
-    pixels = lab.world.true_pixels(lab.clock.now_s() if at_s is None else at_s)
-    left = pixels["left"] + rng.normal(0.0, CLICK_SIGMA_PX, (4, 2))
-    right = pixels["right"] + rng.normal(0.0, CLICK_SIGMA_PX, (4, 2))
+                  at_s: float | None = None, cow: int | None = None) -> tuple[np.ndarray | None, str | None]:
+    """(tips (4, 3) robot frame, None), or (None, the estimation's reason) when the clicks cannot
+    be made into tips. The operator clicks each tip that is inside an image (N(0, 1 px), kept
+    inside the image: nobody clicks beyond its edge) and marks the others not visible; then the
+    estimation places those from the cow's stored pattern (`_stored_pattern`)."""
+    t = lab.clock.now_s() if at_s is None else at_s
+    pixels = lab.world.true_pixels(t)
+    clicks, pattern = {}, None
+    for side in ("left", "right"):
+        model = lab.world.camera_model(side)
+        true = np.asarray(pixels[side], float)
+        seen = model.contains_pixels(np.nan_to_num(true, nan=-1e9))
+        noisy = true + rng.normal(0.0, CLICK_SIGMA_PX, (4, 2))
+        noisy[:, 0] = np.clip(noisy[:, 0], 0.0, model.width_px - 1.0)
+        noisy[:, 1] = np.clip(noisy[:, 1], 0.0, model.height_px - 1.0)
+        noisy[~seen] = np.nan
+        clicks[side] = noisy
+    if np.isnan(clicks["left"]).any() or np.isnan(clicks["right"]).any():
+        pattern = _stored_pattern(lab, np.random.default_rng([int(cow or 0), 7]))
     try:
-        result = estimate_selection(lab.rig, lab.effector, left, right, method="optimal", sigma_px=CLICK_SIGMA_PX,
-                                    clearance_mm=limits.clearance_mm)
+        result = estimate_selection(lab.rig, lab.effector, clicks["left"], clicks["right"], method="optimal",
+                                    sigma_px=CLICK_SIGMA_PX, cow_pattern=pattern, clearance_mm=limits.clearance_mm)
     except ValueError as error:
         return None, str(error)
+    if result.misid is not None and result.misid.status == "rejected":
+        return None, result.misid.reason
     return np.asarray(result.tips_robot_mm, float), None
+
+
+# The stored pattern of a cow (server/storage/cows.py): first measured from one selection, then
+# moved 10 % of the way to each application's tips (DEFAULT_ALPHA) over the previous milkings.
+PATTERN_MILKINGS = 20
+
+
+def _stored_pattern(lab: Any, rng: np.random.Generator) -> TeatPattern:
+    """Her pattern as the console would have stored it: PATTERN_MILKINGS earlier selections with
+    1 px clicks at other instants (other sway phases), each triangulated with the software's
+    calibration, folded in with the console's update. The herd's udders do not change between
+    milkings, so its error is the stored estimates' own (≈ 0.3 of one selection's)."""
+    world, rig = lab.world, lab.rig
+    T = np.asarray(rig.T_robot_camera, float)
+    pattern = None
+    for k in range(PATTERN_MILKINGS):
+        pixels = world.true_pixels(float(rng.uniform(0.0, 600.0)))
+        left = pixels["left"] + rng.normal(0.0, CLICK_SIGMA_PX, (4, 2))
+        right = pixels["right"] + rng.normal(0.0, CLICK_SIGMA_PX, (4, 2))
+        tips = transform_points(T, triangulate(rig, left, right, method="optimal", sigma_px=CLICK_SIGMA_PX).points_mm)
+        pattern = TeatPattern.from_tips(tips) if pattern is None else pattern.updated(tips, DEFAULT_ALPHA)
+    assert pattern is not None
+    return pattern
 
 
 def _tips_out_of_view(world: Any, at_s: float) -> list[str]:
@@ -133,7 +178,7 @@ def _run_cow(lab: Any, executor: JobExecutor, limits: MotionLimits, schedule: st
     _wait_clock(lab, known_at)
     seen_at = lab.clock.now_s()  # the images the operator clicks in
     out_of_view = _tips_out_of_view(world, seen_at)
-    tips, why = _clicked_tips(lab, limits, rng, seen_at)
+    tips, why = _clicked_tips(lab, limits, rng, seen_at, cow)
     record: dict[str, Any] = {"cow": cow, "schedule": schedule, "job_id": job_id, "out_of_view": out_of_view}
     try:
         if tips is None:
@@ -344,6 +389,11 @@ def _in_view(record: dict[str, Any]) -> bool:
     return not record.get("out_of_view")
 
 
+def _unseen_teats(record: dict[str, Any]) -> list[int]:
+    """Teat indices 0..3 outside an image ("right[0] at (...)" in `out_of_view`)."""
+    return sorted({int(text.split("[", 1)[1].split("]", 1)[0]) for text in record.get("out_of_view") or []})
+
+
 def _attach_figures(records: dict[str, list[dict[str, Any]]], settings: dict[str, Any]) -> list[Figure]:
     rows = records["overlapped"] + records["sequential"]
     attached, total = _attached(rows)
@@ -354,21 +404,27 @@ def _attach_figures(records: dict[str, list[dict[str, Any]]], settings: dict[str
     ran = [r for r in rows if r.get("state") == "done"]
     r_attached, r_total = _attached(ran)
     hidden = [r for r in rows if not _in_view(r)]
+    placed = [(r, n) for r in hidden if r.get("state") == "done" for n in _unseen_teats(r)]
+    p_attached = sum(r["cups"][n]["state"] == "attached" for r, n in placed)
     out = [Figure(BENCH, "attach_success", 100.0 * rate, "%", total,
-                  "cups attached over ALL cows, both schedules (a cow out of the floor cameras' view is refused "
-                  "and counts as four cups not attached), 1 px clicks, thesis device errors", target=">= 99 %",
+                  "cups attached over ALL cows, both schedules (a job refused counts as four cups not attached; "
+                  "a tip outside one image is placed from her stored pattern), 1 px clicks, thesis device errors",
+                  target=">= 99 %",
                   passed=rate >= 0.99, extra=settings),
            Figure(BENCH, "attach_success_clickable", 100.0 * c_rate, "%", c_total,
-                  "cups attached over the cows the operator could click (all four tips in both floor cameras' "
-                  "images at the click instant), both schedules", target=">= 99 %", passed=c_rate >= 0.99),
+                  "cups attached over the cows with all four tips in both floor cameras' images at the click "
+                  "instant, both schedules", target=">= 99 %", passed=c_rate >= 0.99),
            Figure(BENCH, "attach_success_jobs_run", 100.0 * r_attached / r_total if r_total else float("nan"), "%",
                   r_total, "cups attached in the jobs that ran to the end ('done'), both schedules"),
            Figure(BENCH, "cows_out_of_view", float(len(hidden)), "jobs", len(rows),
-                  "cows out of the floor cameras' view: jobs (both schedules) where a true tip was outside a "
-                  f"camera's image at the click instant ({len({r['cow'] for r in hidden})} distinct cows); an "
-                  "operator cannot click them", extra={"jobs": [{"cow": r["cow"], "schedule": r["schedule"],
+                  "cows partly out of the floor cameras' view: jobs (both schedules) where a true tip was outside "
+                  f"a camera's image at the click instant ({len({r['cow'] for r in hidden})} distinct cows); the "
+                  "operator marks those teats not visible there", extra={"jobs": [{"cow": r["cow"], "schedule": r["schedule"],
                                                                  "state": r.get("state"),
-                                                                 "outside": r["out_of_view"]} for r in hidden]})]
+                                                                 "outside": r["out_of_view"]} for r in hidden]}),
+           Figure(BENCH, "attach_success_pattern_placed", 100.0 * p_attached / len(placed) if placed else float("nan"),
+                  "%", len(placed), "cups on teats outside one floor camera's image, marked not visible and placed "
+                  "from the cow's stored pattern fitted to the other clicks (core/pattern_fit.py), jobs that ran")]
     for n in range(4):
         errors = [e[n]["horizontal_mm"] for r in rows if r.get("errors") for e in [r["errors"]]]
         dx = [e[n]["dx_mm"] for r in rows if r.get("errors") for e in [r["errors"]]]

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from core.planning.limits import MotionLimits
+from core.teat_pattern import TeatPattern
 from drivers.lab import build_lab
 from drivers.sim.clock import ManualClock
 from server.bench import bench_executor as B
@@ -23,17 +24,30 @@ def lab():
     lab.close()
 
 
-def test_a_tip_outside_a_floor_camera_image_is_named_and_the_refusal_gives_the_estimation_reason(lab):
+def test_a_tip_outside_a_floor_camera_image_is_named_and_placed_from_her_stored_pattern(lab):
     limits = MotionLimits.from_mapping(lab.motion_table)
     lab.world.new_cow(OUT_OF_VIEW_COW)
     outside = B._tips_out_of_view(lab.world, 0.0)  # noqa: SLF001
     assert outside and outside[0].startswith("right[0] at ("), outside
-    tips, why = B._clicked_tips(lab, limits, np.random.default_rng(0), 0.0)  # noqa: SLF001
-    assert tips is None and "outside" in why, why
+    assert B._unseen_teats({"out_of_view": outside}) == [0, 2]  # noqa: SLF001 - her rear teats, above the image
+    tips, why = B._clicked_tips(lab, limits, np.random.default_rng(0), 0.0, OUT_OF_VIEW_COW)  # noqa: SLF001
+    assert why is None and tips.shape == (4, 3)
+    # the rear teats placed from the pattern: within a few mm of the truth (1 px clicks on the
+    # other six points, a pattern from 20 milkings; a triangulated teat's own error is up to ~5 mm)
+    error = np.linalg.norm(tips - lab.world.true_tips_robot(0.0), axis=1)
+    assert np.all(error[[0, 2]] < 3.0), error
     lab.world.new_cow(IN_VIEW_COW)
     assert B._tips_out_of_view(lab.world, 0.0) == []  # noqa: SLF001
     tips, why = B._clicked_tips(lab, limits, np.random.default_rng(0), 0.0)  # noqa: SLF001
     assert why is None and tips.shape == (4, 3)
+
+
+def test_the_stored_pattern_is_close_to_her_true_one(lab):
+    lab.world.new_cow(OUT_OF_VIEW_COW)
+    pattern = B._stored_pattern(lab, np.random.default_rng(3))  # noqa: SLF001
+    truth = TeatPattern.from_tips(lab.world.true_tips_robot(0.0))
+    error = np.linalg.norm(pattern.points_mm - truth.points_mm, axis=1)
+    assert 0.05 < float(error.max()) < 2.0, error  # the stored estimates' own error: small, never zero
 
 
 def _cups(states):

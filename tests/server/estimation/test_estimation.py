@@ -58,3 +58,50 @@ def test_bad_pixels_name_the_field():
         estimate_selection(RIG, EFFECTOR, left[:3], right)
     with pytest.raises(ValueError, match="T_robot_camera"):
         estimate_selection(RIG.with_T_robot_camera(None), EFFECTOR, left, right)
+
+
+# -- a teat not visible in one image (placed from her stored pattern, core/pattern_fit.py) --------------
+
+
+def _hide(pixels, *rows):
+    out = np.array(pixels, dtype=float)
+    out[list(rows)] = np.nan
+    return out
+
+
+def test_teats_not_visible_in_one_image_are_placed_from_her_stored_pattern():
+    left, right = _pixels(TIPS)
+    pattern = TeatPattern.from_tips(TIPS)
+    result = estimate_selection(RIG, EFFECTOR, left, _hide(right, 0, 2), cow_pattern=pattern)
+    np.testing.assert_allclose(result.tips_robot_mm, TIPS, atol=1e-4)
+    assert [t.source for t in result.teats] == ["pattern", "stereo", "pattern", "stereo"]
+    assert result.usable and result.misid.status == "ok" and "teat 1 (right image)" in result.misid.reason
+    placed = result.teats[0]
+    assert np.isnan(placed.residual_px[1]) and np.all(placed.sigma_mm >= 0.5)  # the pattern's own σ is in it
+    data = json.loads(json.dumps(selection_to_json(result), allow_nan=False))  # valid JSON: no NaN anywhere
+    assert [t["source"] for t in data["teats"]] == ["pattern", "stereo", "pattern", "stereo"]
+    assert data["teats"][0]["residual_px"][1] is None
+
+
+def test_without_a_stored_pattern_a_teat_not_visible_is_refused_naming_it():
+    left, right = _pixels(TIPS)
+    with pytest.raises(ValueError, match=r"^left\[1\]: teat 2 is not clicked in the left image.*no stored"):
+        estimate_selection(RIG, EFFECTOR, _hide(left, 1), right)
+
+
+@pytest.mark.parametrize("value, match", [((np.nan, 10.0), r"right\[3\].*NaN for both"),
+                                          ((np.inf, 10.0), r"right\[3\].*finite")])
+def test_half_a_pixel_or_an_infinite_one_is_refused(value, match):
+    left, right = _pixels(TIPS)
+    right = np.array(right)
+    right[3] = value
+    with pytest.raises(ValueError, match=match):
+        estimate_selection(RIG, EFFECTOR, left, right, cow_pattern=TeatPattern.from_tips(TIPS))
+
+
+def test_clicks_that_do_not_fit_her_pattern_are_refused_like_a_misidentification():
+    left, right = _pixels(TIPS)
+    other = TIPS.copy()
+    other[1, :2] += (25.0, -15.0)  # her pattern with teat 2 far from where it is clicked now
+    result = estimate_selection(RIG, EFFECTOR, left, _hide(right, 0), cow_pattern=TeatPattern.from_tips(other))
+    assert result.misid.status == "rejected" and "do not fit" in result.misid.reason and not result.usable
