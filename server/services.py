@@ -45,6 +45,11 @@ class NoExecutorError(RuntimeError):
     """The job executor is not available in this build (503)."""
 
 
+def _pixels_json(pixels: np.ndarray) -> list[list[float] | None]:
+    """A selection's (4, 2) pixels for its JSON: null for a NaN row (not visible, as it was sent)."""
+    return [None if np.isnan(p).all() else np.round(p, 4).tolist() for p in pixels]
+
+
 def _now_iso() -> str:
     return datetime.now(UTC).isoformat(timespec="milliseconds")
 
@@ -169,16 +174,26 @@ class Services:
 
     # -- selection --------------------------------------------------------------------------------
 
-    def select(self, frame_id: int, left: list[list[float]], right: list[list[float]], *, snap: bool,
+    def select(self, frame_id: int, left: list[list[float] | None], right: list[list[float] | None], *, snap: bool,
                sigma_px: float | None, actor: str | None) -> dict[str, Any]:
+        """A None in place of a pixel: that teat is not visible in that image (a NaN row for the
+        estimation, which places it from the cow's stored pattern)."""
         from server.estimation import selection_to_json
         from server.selection_compute import compute_selection, image_windows
 
         pair = self.frame_pair(frame_id)
-        raw = {"left": np.asarray(left, dtype=np.float64), "right": np.asarray(right, dtype=np.float64)}
+        raw = {side: np.array([[np.nan, np.nan] if p is None else p for p in pixels], dtype=np.float64).reshape(-1, 2)
+               for side, pixels in (("left", left), ("right", right))}
         for side in SIDES:
             for index, (u, v) in enumerate(raw[side]):
+                if np.isnan(u) and np.isnan(v):
+                    continue  # not visible in this image
                 self.check_pixel(f"{side}[{index}]", side, float(u), float(v))
+        for index, (row_left, row_right) in enumerate(zip(raw["left"], raw["right"])):
+            if np.isnan(row_left).all() and np.isnan(row_right).all():
+                raise BadInput(f"left[{index}]", f"teat {index + 1} is null (not visible) here and in "
+                                                 f"right[{index}]: a teat seen in neither image cannot be placed; "
+                                                 "click it in at least one")
         windows = None
         if snap:
             windows = {side: image_windows(pair.frame(side).image, raw[side], self.settings.snap_radius_px)
@@ -197,13 +212,14 @@ class Services:
         except ValueError as error:
             text = str(error)
             field_name, _, message = text.partition(": ")
+            # The estimation's core names its inputs pixels_left / pixels_right: this API's are left / right.
+            field_name = field_name.replace("pixels_left", "left").replace("pixels_right", "right")
             raise BadInput(field_name if message else "selection", message or text) from None
         body = selection_to_json(result)
         body["cow"] = tag
         body["snap"] = bool(snap)
         body["pixels"] = {
-            side: {"raw": np.round(raw[side], 4).tolist(), "used": np.round(used[side], 4).tolist(),
-                   "snap": snaps[side]}
+            side: {"raw": _pixels_json(raw[side]), "used": _pixels_json(used[side]), "snap": snaps[side]}
             for side in SIDES
         }
         body["timestamp_s"] = pair.left.timestamp_s

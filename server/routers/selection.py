@@ -5,6 +5,14 @@ Pixels are floats in full-resolution image pixels (the client zooms, §5.2), tea
 thesis's order 1–4. `snap` refines each click to the hole's centroid (core/vision/snap_to_tip.py).
 Optional `sigma_px` (> 0) or `covariance_px2` (2×2 symmetric positive definite; its largest
 eigenvalue's root is used as the isotropic click σ) set the pixel uncertainty.
+
+A teat not visible in one image (outside it, or hidden by a leg) is `null` in place of its
+[u, v] in that image's list, e.g. `"right": [null, [u, v], [u, v], [u, v]]`: it becomes a row of
+NaN for the estimation (server/estimation.py), which places that teat from the cow's stored
+pattern fitted to the other clicks (its teat then has `"source": "pattern"`, the others
+`"stereo"`). Snapping skips it (its snap report says "not visible"). Refused with 422 naming
+the field, e.g. `right[0]`: a null when the cow in the stall has no stored pattern, a teat null
+in both images, fewer than two teats clicked in both.
 """
 
 from __future__ import annotations
@@ -25,15 +33,20 @@ from server.services import BadInput
 router = APIRouter(tags=["selection"])
 
 
-def four_pixels(value: Any) -> list[list[float]]:
+def four_pixels(value: Any) -> list[list[float] | None]:
+    """Four [u, v] pixels (finite numbers), or null for a teat not visible in this image."""
     if not isinstance(value, (list, tuple)):
-        raise ValueError("expected four [u, v] pixels (teats 1–4)")
+        raise ValueError("expected four [u, v] pixels (teats 1–4), null for a teat not visible in this image")
     if len(value) != 4:
         raise ValueError(f"expected four [u, v] pixels (teats 1–4), got {len(value)}")
-    pixels = []
+    pixels: list[list[float] | None] = []
     for index, point in enumerate(value):
+        if point is None:  # not visible in this image
+            pixels.append(None)
+            continue
         if not isinstance(point, (list, tuple)) or len(point) != 2:
-            raise ValueError(f"point {index} (teat {index + 1}): expected [u, v], got {point!r:.40}")
+            raise ValueError(f"point {index} (teat {index + 1}): expected [u, v], or null if it is not visible "
+                             f"in this image; got {point!r:.40}")
         pair = []
         for x in point:
             if isinstance(x, bool) or not isinstance(x, (int, float)):
@@ -48,8 +61,8 @@ def four_pixels(value: Any) -> list[list[float]]:
 class Selection(BaseModel):
     model_config = ConfigDict(extra="forbid")
     frame_id: int = Field(ge=0)
-    left: list[list[float]]
-    right: list[list[float]]
+    left: list[list[float] | None]
+    right: list[list[float] | None]
     snap: bool = False
     sigma_px: Annotated[float | None, Field(gt=0, le=100, allow_inf_nan=False)] = None
     covariance_px2: list[list[float]] | None = None
