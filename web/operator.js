@@ -22,10 +22,14 @@ const state = {
   frozen: false,
   frameId: null,           // the frozen pair's frame id
   picks: { left: [null, null, null, null], right: [null, null, null, null] }, // [u, v] per teat
+  // Marked "not visible" in that image (outside it, or hidden by a leg): sent as null, the server
+  // places the teat from the cow's stored pattern. A marked teat has no pick in that image.
+  hidden: { left: [false, false, false, false], right: [false, false, false, false] },
+  activeCam: null,         // the image the pointer was last over: where N marks a teat placed in both
   snapped: { left: [null, null, null, null], right: [null, null, null, null] },
   epipolar: { left: [null, null, null, null], right: [null, null, null, null] }, // polylines drawn IN that camera
   reprojected: { left: [null, null, null, null], right: [null, null, null, null] },
-  history: [],             // undo stack: {cam, index, before}
+  history: [],             // undo stack: {cam, index, before, beforeHidden}
   teat: 1,
   selection: null,         // last POST /selection response
   selectionKey: "",
@@ -195,6 +199,7 @@ function wireFeed(cam) {
   });
   window.addEventListener("mousemove", (event) => {
     if (event.target && vp.contains(event.target)) {
+      state.activeCam = cam;
       const [u, v] = clientToPixel(cam, event.clientX, event.clientY);
       feed.cursorLabel.textContent = `u ${u.toFixed(2)} v ${v.toFixed(2)}`;
     }
@@ -244,20 +249,51 @@ async function onPick(cam, clientX, clientY) {
     try { await freeze(); } catch (e) { setHint(`cannot freeze: ${e.message}`, true); return; }
   }
   const index = state.teat - 1;
-  state.history.push({ cam, index, before: state.picks[cam][index] });
+  state.activeCam = cam;
+  state.history.push({ cam, index, before: state.picks[cam][index], beforeHidden: state.hidden[cam][index] });
   state.picks[cam][index] = [u, v];
+  state.hidden[cam][index] = false;
   state.snapped[cam][index] = null;
   advanceTeat();
   fetchEpipolar(cam, index, u, v);
   picksChanged();
 }
 
+// Teat index i has a click or a "not visible" mark in camera cam.
+function placed(cam, i) {
+  return state.picks[cam][i] !== null || state.hidden[cam][i];
+}
+
+// The image a "not visible" mark of the selected teat goes to: the first one it still needs
+// (left, then right, as the clicks go); once it is placed in both, the image the pointer was last over.
+function markCam() {
+  const missing = CAMS.find((cam) => !placed(cam, state.teat - 1));
+  return missing || state.activeCam;
+}
+
+async function markNotVisible() {
+  const cam = markCam();
+  if (!cam) { setHint(`teat ${state.teat} is placed in both images: point at the image it is not visible in, then N`, true); return; }
+  if (!state.frozen) {
+    // Like a click, the mark belongs to the frame pair it was made on.
+    try { await freeze(); } catch (e) { setHint(`cannot freeze: ${e.message}`, true); return; }
+  }
+  const index = state.teat - 1;
+  state.history.push({ cam, index, before: state.picks[cam][index], beforeHidden: state.hidden[cam][index] });
+  state.picks[cam][index] = null;
+  state.hidden[cam][index] = true;
+  state.snapped[cam][index] = null;
+  state.epipolar[OTHER[cam]][index] = null; // nothing clicked here to draw a curve from
+  advanceTeat();
+  picksChanged();
+}
+
 function advanceTeat() {
   const index = state.teat - 1;
-  if (!(state.picks.left[index] && state.picks.right[index])) { selectTeat(state.teat); return; } // the other image next
+  if (!(placed("left", index) && placed("right", index))) { selectTeat(state.teat); return; } // the other image next
   for (let k = 1; k <= 4; k++) {
     const next = ((index + k) % 4);
-    if (!(state.picks.left[next] && state.picks.right[next])) { selectTeat(next + 1); return; }
+    if (!(placed("left", next) && placed("right", next))) { selectTeat(next + 1); return; }
   }
   selectTeat(state.teat);
 }
@@ -268,10 +304,19 @@ function selectTeat(teat) {
     button.classList.toggle("selected", Number(button.dataset.teat) === teat);
     button.setAttribute("aria-pressed", Number(button.dataset.teat) === teat ? "true" : "false");
   }
-  const missing = CAMS.filter((cam) => !state.picks[cam][teat - 1]);
-  if (missing.length) setHint(`click teat ${teat} in the ${missing.join(" and ")} image`);
-  else if (picksComplete()) setHint(`all eight points are in; a click moves teat ${teat}`);
+  const missing = CAMS.filter((cam) => !placed(cam, teat - 1));
+  if (missing.length) setHint(`click teat ${teat} in the ${missing.join(" and ")} image (N: not visible in the ${missing[0]} image)`);
+  else if (picksComplete()) {
+    const marks = CAMS.reduce((n, cam) => n + state.hidden[cam].filter(Boolean).length, 0);
+    setHint(`all eight points are in${marks ? ` (${marks} marked not visible)` : ""}; a click moves teat ${teat}`);
+  }
   else setHint(`teat ${teat} is placed in both images (a click moves it)`);
+  const button = document.getElementById("not-visible");
+  if (button) {
+    const cam = markCam();
+    button.title = cam ? `Teat ${teat} is not visible in the ${cam} image: place it from her stored pattern (N)`
+      : `Teat ${teat} is not visible in the image the pointer is over: place it from her stored pattern (N)`;
+  }
 }
 
 function setHint(text, error = false) {
@@ -298,6 +343,7 @@ function undo() {
   const last = state.history.pop();
   if (!last) return;
   state.picks[last.cam][last.index] = last.before;
+  state.hidden[last.cam][last.index] = Boolean(last.beforeHidden);
   state.snapped[last.cam][last.index] = null;
   if (!last.before) state.epipolar[OTHER[last.cam]][last.index] = null;
   else fetchEpipolar(last.cam, last.index, last.before[0], last.before[1]);
@@ -308,6 +354,7 @@ function undo() {
 function clearPicks(render = true) {
   for (const cam of CAMS) {
     state.picks[cam] = [null, null, null, null];
+    state.hidden[cam] = [false, false, false, false];
     state.snapped[cam] = [null, null, null, null];
     state.epipolar[cam] = [null, null, null, null];
     state.reprojected[cam] = [null, null, null, null];
@@ -321,13 +368,13 @@ function clearPicks(render = true) {
 }
 
 function picksComplete() {
-  return CAMS.every((cam) => state.picks[cam].every((p) => p !== null));
+  return CAMS.every((cam) => [0, 1, 2, 3].every((i) => placed(cam, i)));
 }
 
 function picksChanged() {
   renderPickTable();
   for (const cam of CAMS) drawOverlay(cam);
-  const count = CAMS.reduce((n, cam) => n + state.picks[cam].filter(Boolean).length, 0);
+  const count = CAMS.reduce((n, cam) => n + [0, 1, 2, 3].filter((i) => placed(cam, i)).length, 0);
   const status = document.getElementById("selection-status");
   if (picksComplete()) submitSelection();
   else {
@@ -339,6 +386,7 @@ function picksChanged() {
       document.querySelector("#results tbody").replaceChildren();
       document.getElementById("misid").textContent = "";
       document.getElementById("placement").textContent = "";
+      document.getElementById("sources").textContent = "";
       for (const cam of CAMS) drawOverlay(cam);
       renderApply();
     }
@@ -352,6 +400,7 @@ function renderPickTable() {
   body.replaceChildren();
   for (let i = 0; i < 4; i++) {
     const cells = CAMS.map((cam) => {
+      if (state.hidden[cam][i]) return el("td", { class: "not-visible", text: `teat ${i + 1} · not visible` });
       const p = state.picks[cam][i];
       const s = state.snapped[cam][i];
       let text = p ? `${p[0].toFixed(2)}, ${p[1].toFixed(2)}` : "—";
@@ -400,9 +449,12 @@ function drawOverlay(cam) {
     }
     if (est) {
       const r = 9 * px;
-      const g = svg("g", { class: `estimate t${i + 1}` });
-      g.append(svg("rect", { x: est[0] - r, y: est[1] - r, width: 2 * r, height: 2 * r, fill: "none", stroke: "#00ff66",
-        "stroke-width": 1.5 * px }));
+      const fromPattern = sourceOf(i) === "pattern";
+      const g = svg("g", { class: `estimate t${i + 1}${fromPattern ? " pattern" : ""}` });
+      // A teat placed from the stored pattern: dashed, in the warning colour (nothing was clicked for it here).
+      g.append(svg("rect", { x: est[0] - r, y: est[1] - r, width: 2 * r, height: 2 * r, fill: "none",
+        stroke: fromPattern ? "#f3b33d" : "#00ff66", "stroke-width": 1.5 * px,
+        ...(fromPattern ? { "stroke-dasharray": `${3 * px} ${2 * px}` } : {}) }));
       overlay.append(g);
     }
     const pick = state.picks[cam][i];
@@ -442,6 +494,22 @@ function residualOf(i, cam) {
   return Number.isFinite(r) ? r : null;
 }
 
+// "stereo" or "pattern" for teat index i in the last selection (null before one).
+function sourceOf(i) {
+  const teats = (state.selection && state.selection.teats) || [];
+  const teat = teats.find((t) => (t.id || t.teat) === i + 1);
+  return (teat && teat.source) || null;
+}
+
+// [[u, v] or null × 4]: per teat, null where the server sent no finite pair (not visible, behind a camera).
+function pairsOrNull(value) {
+  if (!Array.isArray(value) || value.length !== 4) return null;
+  return value.map((p) => {
+    const pair = Array.isArray(p) ? p : p && [p.u, p.v];
+    return pair && Number.isFinite(pair[0]) && Number.isFinite(pair[1]) ? pair : null;
+  });
+}
+
 function pairsOf(value) {
   // [[u, v] × 4] from an array of pairs or {u, v} objects; null otherwise.
   if (!Array.isArray(value) || value.length !== 4) return null;
@@ -471,6 +539,7 @@ async function submitSelection() {
     document.getElementById("misid").textContent = e.message;
     document.querySelector("#results tbody").replaceChildren();
     document.getElementById("placement").textContent = "";
+    document.getElementById("sources").textContent = "";
     renderApply();
   }
 }
@@ -481,11 +550,11 @@ function readSelectionPixels(response) {
   const pixels = response.pixels || {};
   for (const cam of CAMS) {
     const side = pixels[cam] || {};
-    const used = pairsOf(side.used);
+    const used = pairsOrNull(side.used);
     const snaps = Array.isArray(side.snap) ? side.snap : [];
-    state.snapped[cam] = [0, 1, 2, 3].map((i) => (response.snap && used && snaps[i] && snaps[i].found ? used[i] : null));
+    state.snapped[cam] = [0, 1, 2, 3].map((i) => (response.snap && used && used[i] && snaps[i] && snaps[i].found ? used[i] : null));
     const reproj = response.reprojected_px || response.reprojected;
-    state.reprojected[cam] = (reproj && pairsOf(reproj[cam])) || [null, null, null, null];
+    state.reprojected[cam] = (reproj && pairsOrNull(reproj[cam])) || [null, null, null, null];
   }
   for (const teat of response.teats || []) {
     const i = (teat.id || teat.teat) - 1;
@@ -530,6 +599,7 @@ function renderSelection(response) {
   const body = document.querySelector("#results tbody");
   body.replaceChildren();
   const placement = response.placement || null;
+  const patternTeats = [];
   for (const teat of response.teats || []) {
     const id = teat.id || teat.teat;
     const p = teat.robot_mm || [];
@@ -541,13 +611,25 @@ function renderSelection(response) {
       reach = ok ? "yes" : `no: ${reasonsText(arm.reasons)}`;
       reachClass = ok ? "good" : "bad";
     }
-    body.append(el("tr", { class: `t${id}` },
+    const source = teat.source || "stereo";
+    const unseen = CAMS.filter((cam) => state.hidden[cam][id - 1]);
+    const sourceCell = el("td", { class: `source ${source}`, text: source });
+    if (source === "pattern") {
+      sourceCell.title = `placed from her stored teat pattern${unseen.length ? ` (not visible in the ${unseen.join(" and ")} image)` : ""}`;
+      patternTeats.push(`teat ${id}${unseen.length ? ` (not visible in the ${unseen.join(" and ")} image)` : ""}`);
+    }
+    body.append(el("tr", { class: `t${id}${source === "pattern" ? " from-pattern" : ""}` },
       el("td", { text: String(id) }),
       el("td", { class: "num", text: p.map((x) => fmt(x, 1)).join(", ") }),
       el("td", { class: "num", text: sigmaText(teat.sigma_mm) }),
       el("td", { class: "num", text: residualText(teat.residual_px) }),
+      sourceCell,
       el("td", { class: reachClass, text: reach })));
   }
+  const sourcesNode = document.getElementById("sources");
+  sourcesNode.textContent = patternTeats.length
+    ? `Placed from her stored pattern, not triangulated: ${patternTeats.join(", ")}.` : "";
+  sourcesNode.className = `status${patternTeats.length ? " warn" : ""}`;
   const misid = response.misid || response.misidentification || response.verdict;
   const misidNode = document.getElementById("misid");
   if (misid == null) {
@@ -858,6 +940,7 @@ document.addEventListener("keydown", (event) => {
   if (["1", "2", "3", "4"].includes(event.key)) { selectTeat(Number(event.key)); event.preventDefault(); }
   else if (event.key === "z" || event.key === "Z" || event.key === "Backspace") { undo(); event.preventDefault(); }
   else if (event.key === "c" || event.key === "C") { clearPicks(); event.preventDefault(); }
+  else if (event.key === "n" || event.key === "N") { markNotVisible(); event.preventDefault(); }
   else if (event.key === "f" || event.key === "F") { toggleFreeze(); event.preventDefault(); }
   else if (event.key === "s" || event.key === "S") { const box = document.getElementById("snap"); box.checked = !box.checked; box.dispatchEvent(new Event("change")); }
   else if (event.key === "0") { CAMS.forEach(fitView); }
@@ -877,6 +960,7 @@ async function toggleFreeze() {
 async function start() {
   document.getElementById("freeze").addEventListener("click", toggleFreeze);
   document.getElementById("undo").addEventListener("click", undo);
+  document.getElementById("not-visible").addEventListener("click", markNotVisible);
   document.getElementById("clear").addEventListener("click", () => clearPicks());
   document.getElementById("reset-view").addEventListener("click", () => CAMS.forEach(fitView));
   document.getElementById("snap").addEventListener("change", (event) => {
