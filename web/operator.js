@@ -718,7 +718,14 @@ function jobRunning() {
 function renderApply() {
   const button = document.getElementById("apply");
   button.hidden = !isOperator();
-  button.disabled = !selectionUsable() || jobRunning() || estopLatched();
+  button.disabled = !selectionUsable() || jobRunning() || estopLatched() || bringingUp();
+  button.title = bringingUp() ? "the lab is still being brought up (homing)" : "";
+}
+
+// The server refuses Apply (409) while it homes the devices after start-up or a reset.
+function bringingUp() {
+  const s = state.lastState;
+  return Boolean(s && s.bringup && s.bringup.state === "running");
 }
 
 function estopLatched() {
@@ -739,7 +746,7 @@ document.getElementById("apply").addEventListener("click", async () => {
     renderJob();
     pollJob();
   } catch (e) {
-    status.textContent = e.status === 409 ? "busy: a job is already running" : e.status === 422 ? `no valid plan: ${ApiError.text(e.detail)}` : e.message;
+    status.textContent = e.status === 409 ? `refused: ${ApiError.text(e.detail)}` : e.status === 422 ? `no valid plan: ${ApiError.text(e.detail)}` : e.message;
     status.className = "status bad";
   }
 });

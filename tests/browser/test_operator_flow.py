@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import time
+import urllib.error
 
 import numpy as np
 import pytest
@@ -265,10 +266,15 @@ def wait_job(page, states: tuple[str, ...], timeout_s: float) -> dict:
 
 def test_apply_runs_the_job_to_four_cups_attached(operator, console):
     page = operator
-    page.wait_for_function("!document.getElementById('apply').disabled", timeout=10000)
+    # enabled once the selection is usable and the lab's bring-up (homing at start) has ended
+    page.wait_for_function("!document.getElementById('apply').disabled", timeout=40000)
     started = time.monotonic()
     page.click("#apply")
-    page.wait_for_function("window.mothership.jobId !== null")
+    try:
+        page.wait_for_function("window.mothership.jobId !== null", timeout=15000)
+    except Exception as error:  # say why the job did not start (the page's own apply status)
+        raise AssertionError(f"no job started: apply status {page.locator('#apply-status').inner_text()!r}; "
+                             f"state {console.api('GET', '/state')}") from error
     shown = wait_job(page, ("done", "aborted", "fault"), JOB_TIMEOUT_S)
     job = console.api("GET", f"/jobs/{shown['job_id']}")
     print(f"job {job['job_id']} ended {job['state']} after {time.monotonic() - started:.1f} s")
@@ -371,6 +377,22 @@ def test_the_viser_view_loads_in_the_page(operator, console):
     page.wait_for_function("document.getElementById('scene').hidden")
 
 
+def reset_until_accepted(console, timeout_s: float = 10.0) -> None:
+    """POST /reset as an operator would press Reset: again while the executor says why not yet
+    (409: a job still ending, a device coming back), failing with its last reason."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            console.api("POST", "/reset")
+            return
+        except urllib.error.HTTPError as error:
+            reason = error.read().decode(errors="replace")
+            if error.code != 409 or time.monotonic() > deadline:
+                raise AssertionError(f"reset refused ({error.code}): {reason}") from error
+            print(f"reset refused, again: {reason}")
+            time.sleep(0.2)
+
+
 def test_dashboards_for_several_viewers_and_estop_for_every_role(browser, console):
     viewer_token = console.token("viewer")
     pages = [sign_in(browser, console, viewer_token, "dashboard.html") for _ in range(2)]
@@ -388,7 +410,7 @@ def test_dashboards_for_several_viewers_and_estop_for_every_role(browser, consol
             other.wait_for_function("document.getElementById('estop-status').textContent.includes('latched')",
                                     timeout=5000)
         assert console.api("GET", "/state")["estop"]["latched"] is True
-        console.api("POST", "/reset")
+        reset_until_accepted(console)
         for _, other in pages:
             other.wait_for_function("!document.getElementById('estop-status').textContent.includes('latched')",
                                     timeout=5000)
