@@ -482,6 +482,9 @@ def _reattach_figures(ran: list[dict[str, Any]]) -> list[Figure]:
     retried = [r for r in ran if (r.get("reattach") or {}).get("attempts")]
     recovered = sum(sum(1 for n in r["reattach"]["first_missed_cups"] if r["cups"][n - 1]["state"] == "attached")
                     for r in retried)
+    # the price of a retry: the cups that had gone on are pulled off with it and must go on again
+    lost = sum(sum(1 for c in r["cups"] if c["cup"] not in r["reattach"]["first_missed_cups"]
+                   and c["state"] != "attached") for r in retried)
     total = 4 * len(ran)
     times = [r["cups_on_s"] for r in retried if r.get("cups_on_s") is not None]
     attempts = [len(r["reattach"]["attempts"]) for r in retried]
@@ -497,7 +500,10 @@ def _reattach_figures(ran: list[dict[str, Any]]) -> list[Figure]:
                    extra={"attempts": attempts, "cups_first_missed": first_missed,
                           "cups_on_s_median_of_these": float(np.median(times)) if times else None}),
             Figure(BENCH, "reattach_cups_recovered", float(recovered), "cups", first_missed,
-                   "cups missed at the first top that a retry put on")]
+                   "cups missed at the first top that a retry put on"),
+            Figure(BENCH, "reattach_cups_lost", float(lost), "cups", 4 * len(retried) - first_missed,
+                   "cups that had gone on at the first top, pulled off by a retry for another cup and not on "
+                   "again at the end")]
 
 
 # Why a cup did not attach (`_miss_causes`): thresholds of the classification, not of the routine.

@@ -111,3 +111,15 @@ def test_each_cup_not_attached_gets_one_cause():
     assert figures["cups_not_attached_in_jobs_run"].value == 3.0
     assert figures["cups_not_attached_in_jobs_run"].extra["by_teat"] == {"teat1": 1, "teat2": 1, "teat3": 0, "teat4": 1}
     assert figures["cups_not_attached_out_of_the_floor_cameras_view"].value == 4.0
+
+
+def test_the_retry_figures_count_the_first_rise_the_recovered_and_the_collateral_cups():
+    retried = _done(1, ["attached", "attached", "attached", "dropped"], [], [[0.0] * 3] * 4,
+                    reattach={"first_missed_cups": [2], "attempts": [{"attempt": 1}, {"attempt": 2}]})
+    clean = _done(2, ["attached"] * 4, [], [[0.0] * 3] * 4)                     # all on at the first top
+    no_retry = _done(3, ["attached", "dropped", "attached", "attached"], [], [[0.0] * 3] * 4)  # retries off
+    figures = {f.name: f for f in B._reattach_figures([retried, clean, no_retry])}  # noqa: SLF001
+    assert figures["attach_success_first_rise"].value == pytest.approx(100.0 * 10 / 12)  # cup 2 of job 1, cup 2 of job 3
+    assert figures["reattach_jobs"].value == 1 and figures["reattach_jobs"].extra["attempts"] == [2]
+    assert figures["reattach_cups_recovered"].value == 1   # cup 2 went on at a retry
+    assert figures["reattach_cups_lost"].value == 1        # cup 4 was on, pulled off by the retry, not on again
