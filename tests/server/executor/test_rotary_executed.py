@@ -19,6 +19,10 @@ CLOCK = 4.0          # a fast clock: planning's wall time × 4 is stall travel �
 # clock's speed while the platform carries the arm on; at 4× under load it can outrun the planner's
 # 4.5 s reserve (a controller WORKSPACE fault — the reserve is for real time). 2× keeps them honest.
 RETRACT_CLOCK = 2.0
+# The served cow: at 4× one cup in four missed on about one run in ten on a quiet host (2 of 23 here;
+# the links' wall time × 4 lags the arms in C) and a CI run under two workers needed two reruns; at 2×
+# the arms' lag stays twice what 1× (the rotary bench's clock) gives, and all four go on.
+SERVE_CLOCK = 2.0
 # The segment chain: at 30 mm/s this job aborts on the stall drift (test_rotary_drift.py): the robot stands
 # ~0.7 s under the cow after `enter` (the servos end late, the plan's timeline slides) — 15 mm/s keeps
 # that wait inside the slack. Conveyor tracking has no such wait problem: it runs at 100 mm/s.
@@ -47,14 +51,14 @@ def _when_the_rise_starts(executor, act) -> dict:
 
 
 def test_a_stall_at_0_1_m_s_is_served_with_the_controller_tracking_the_platform():
-    lab, executor, limits = _rotary_lab(True)
+    lab, executor, limits = _rotary_lab(True, SERVE_CLOCK)
     try:
         record = run_rotary_cow(lab, executor, limits, 50003, np.random.default_rng(1),
                                 speed_mm_s=CONVEYOR_STALL_MM_S, timeout_s=120.0)
         assert record["state"] == "done", record.get("reason") or record.get("reasons")
         planned = executor._jobs[executor._order[-1]].planned  # noqa: SLF001
         assert planned["conveyor_t_on_s"] > record["start_s"]       # TRACK ON was sent and its instant known
-        assert planned["conveyor_t_on_late_s"] < 2.0   # after the retrieval, which may run late at 4×
+        assert planned["conveyor_t_on_late_s"] < 2.0   # after the retrieval, which may run late on a fast clock
         assert planned["arm_follow_updates"] > 0                    # the arms followed the teats, in C
         assert "track_delay_ms" not in planned                      # no RobotTrack segment chain ran
         assert record["clicked_upstream_mm"] > 0.0
