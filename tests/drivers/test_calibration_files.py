@@ -1,8 +1,9 @@
 """Calibration files on disk: load by extension, atomic save, clear errors, the shipped thesis rig."""
 
-import io
 import os
-import sys
+import re
+import runpy
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -99,10 +100,52 @@ def test_shipped_thesis_rig_matches_table_3_1_and_eq_6_5():
         assert np.linalg.norm(delta @ T[:3, :3] - printed) >= best
 
 
-def test_shipped_file_is_what_the_generator_writes(tmp_path):
-    sys.path.insert(0, str(config_dir() / "calibration"))
-    try:
-        import make_thesis_table_3_1 as generator
-    finally:
-        sys.path.pop(0)
-    assert load_stereo_rig(config_dir() / SHIPPED) == generator.thesis_rig()
+# Numbers the generator computes (T_robot_camera's rotation is an SVD, R is Rodrigues(om)) come out
+# a few ulps apart with another numpy/LAPACK/OpenCV build (seen: 2.2e-16 in T_robot_camera), and
+# OpenCV's YAML writes them to 17 digits, so the file may then differ in the last digit. Floats are
+# compared to 1e-12 relative (about 4500 ulps) plus 1e-12 absolute for entries that are zero or
+# nearly so: far above rounding, far below anything physical (the entries are rotation entries,
+# pixels and millimetres). Everything else in the file (comments, keys and their order, matrix
+# rows/cols/dt, integers) must be the same text.
+_FLOAT_RTOL = 1e-12
+_FLOAT_ATOL = 1e-12
+
+
+def _yaml_skeleton_and_floats(text: str) -> tuple[list[str], np.ndarray]:
+    """The file as tokens with each float replaced by "<float>" (whitespace and line wrapping, which
+    follow the digits' widths, dropped), and the floats in order. A float token has a "." or an
+    exponent, as OpenCV writes every double ("0.", "1.", "-9.0000000000000002e-06")."""
+    skeleton, floats = [], []
+    for line in text.splitlines():
+        if line.lstrip().startswith(("#", "%")):
+            skeleton.append(line)  # comments and the %YAML directive: exactly
+            continue
+        for token in re.findall(r"[^\s,\[\]]+|[,\[\]]", line):
+            if re.fullmatch(r"[-+]?(\d+\.\d*|\.\d+|\d+(\.\d*)?[eE][-+]?\d+)", token):
+                skeleton.append("<float>")
+                floats.append(float(token))
+            else:
+                skeleton.append(token)
+    return skeleton, np.array(floats)
+
+
+def test_shipped_file_is_what_the_generator_writes(tmp_path, capsys):
+    # Run the shipped generator as `python make_thesis_table_3_1.py` would, from a copy in tmp_path
+    # (it writes beside itself), so its comment text is checked too and the shipped file is not touched.
+    script = tmp_path / "make_thesis_table_3_1.py"
+    shutil.copy(config_dir() / "calibration" / script.name, script)
+    runpy.run_path(str(script), run_name="__main__")
+    capsys.readouterr()
+    written = (tmp_path / "thesis_table_3_1.yaml").read_text(encoding="utf-8")
+    shipped = (config_dir() / SHIPPED).read_text(encoding="utf-8")
+    written_skeleton, written_floats = _yaml_skeleton_and_floats(written)
+    shipped_skeleton, shipped_floats = _yaml_skeleton_and_floats(shipped)
+    assert shipped_skeleton == written_skeleton
+    assert len(shipped_floats) > 50  # every matrix of the rig (81 numbers), not an empty parse
+    np.testing.assert_allclose(shipped_floats, written_floats, rtol=_FLOAT_RTOL, atol=_FLOAT_ATOL)
+    # and loaded, the two are the same rig: T_robot_camera to that tolerance; the rest are the thesis's
+    # printed decimals (and their thirds), which the 17-digit text carries to the last bit, so exactly
+    shipped_rig, written_rig = load_stereo_rig(config_dir() / SHIPPED), load_stereo_rig(tmp_path / "thesis_table_3_1.yaml")
+    np.testing.assert_allclose(shipped_rig.T_robot_camera, written_rig.T_robot_camera,
+                               rtol=_FLOAT_RTOL, atol=_FLOAT_ATOL)
+    assert shipped_rig.with_T_robot_camera(None) == written_rig.with_T_robot_camera(None)
