@@ -39,8 +39,10 @@ from numpy.typing import ArrayLike, NDArray
 
 from core.effector import EffectorConstants
 from core.planning.limits import MotionLimits
-from core.planning.mothership import DeviceState, Schedule, plan_application
-from core.planning.plan import Plan, sample_states, sample_times, validate
+from core.planning.model import DeviceState, Plan
+from core.planning.mothership import Schedule, plan_application
+from core.planning.sampling import sample_states, sample_times
+from core.planning.validation import validate
 from core.validation import as_array, as_finite_scalar
 
 __all__ = ["ConveyorFrame", "conveyor_plan_reasons", "conveyor_workspace_excess", "is_conveyor_plan",

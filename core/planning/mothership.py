@@ -75,7 +75,7 @@ EXECUTING A RobotTrack (server/executor): for each `TrackSegment` k in order —
      limits.robot_acceleration_mm_s2, limits.robot_fast_speed_mm_s)` with length
      `robot_segment_length_mm(previous pose, T_robot_flange, limits.robot_rotation_radius_mm)`,
      planned_end = step_start + start_offset_s + the segment's profile duration
-     (`core.planning.plan.track_segment_ends_s`); if that is None (cannot catch up), abort the job
+     (`core.planning.sampling.track_segment_ends_s`); if that is None (cannot catch up), abort the job
      and retract (lateness must not accumulate: each 10 ms costs 1 mm of a ~1.5 mm margin);
   3. check every segment pose against the guard (workspace, ceiling) before the step starts,
      exactly as a RobotMove's path;
@@ -121,7 +121,7 @@ from core.planning.envelope import (
     legs_envelope,
 )
 from core.planning.limits import MotionLimits
-from core.planning.plan import (
+from core.planning.model import (
     CheckAttachment,
     DeviceState,
     LinearMove,
@@ -133,13 +133,11 @@ from core.planning.plan import (
     Step,
     TrackSegment,
     Wait,
-    envelope_reasons,
     resolve_start_times,
-    sample_states,
-    sample_times,
-    track_segment_ends_s,
-    validate,
 )
+from core.planning.sampling import sample_states, sample_times, track_segment_ends_s
+from core.planning.transfer import transfer_violations
+from core.planning.validation import envelope_reasons, validate
 from core.validation import as_array, as_finite_scalar
 
 __all__ = [
@@ -365,8 +363,6 @@ def _to_stand_step(name: str, phase: str, T_from: NDArray, limits: MotionLimits,
 
 def _fast_where_transfer_refused(plan: Plan, constants: EffectorConstants, limits: MotionLimits) -> Plan:
     """Every transfer-class move the zone rule refuses becomes a fast one (same path, re-timed)."""
-    from core.planning.transfer import transfer_violations  # noqa: PLC0415
-
     refused = transfer_violations(plan, constants, limits)
     if not refused:
         return plan

@@ -3,7 +3,7 @@
 Near the animal every robot move is at most the fast speed (250 mm/s, the ISO 10218-1 reduced
 speed, config/motion.toml). Moves that stay away from her — in the aisle beside the legs' outer
 band (the cup stand's side) or behind the stall's rear rail — may use `robot_transfer_speed_mm_s`.
-The rule the validator applies (`transfer_reasons`, from `core.planning.plan.validate`):
+The rule the validator applies (`transfer_reasons`, from `core.planning.validation.validate`):
 
 - the cow's zone is the half-strip x ≥ `cow_zone_rear_x_mm` (the rear rail, worst case) with
   |y − `cow_zone_centre_y_mm`| ≤ `cow_zone_half_width_mm` (the legs' outer sides) in the robot frame,
@@ -25,6 +25,8 @@ import numpy as np
 from core.effector import EffectorConstants
 from core.planning.envelope import effector_parts_flange
 from core.planning.limits import MotionLimits
+from core.planning.model import Plan, RobotMove
+from core.planning.sampling import sample_states
 
 __all__ = ["TRANSFER", "transfer_margin_mm", "zone_clearance_mm", "transfer_reasons", "transfer_violations"]
 
@@ -48,15 +50,13 @@ def zone_clearance_mm(limits: MotionLimits, xy_mm: np.ndarray, radii_mm: np.ndar
     return np.maximum(behind, beside)
 
 
-def transfer_reasons(plan, constants: EffectorConstants, limits: MotionLimits) -> list[str]:  # noqa: ANN001
+def transfer_reasons(plan: Plan, constants: EffectorConstants, limits: MotionLimits) -> list[str]:
     """Why a plan's transfer-class moves are not allowed (empty if they are); see the module docstring."""
     return list(transfer_violations(plan, constants, limits).values())
 
 
-def transfer_violations(plan, constants: EffectorConstants, limits: MotionLimits) -> dict[str, str]:  # noqa: ANN001
+def transfer_violations(plan: Plan, constants: EffectorConstants, limits: MotionLimits) -> dict[str, str]:
     """{step name: reason} for each transfer-class move that comes too near the cow's zone."""
-    from core.planning.plan import RobotMove, sample_states  # noqa: PLC0415 - plan.validate imports this module
-
     reasons: dict[str, str] = {}
     for step in plan.steps:
         a = step.action
