@@ -285,6 +285,46 @@ def _servo_step(name: str, phase: str, th_from: NDArray, th_to: NDArray, axes: t
     return Step(name, phase, ServoMove(targets, axes), duration, after, delay_s)  # type: ignore[arg-type]
 
 
+def _positioning_steps(schedule: str, x_from: NDArray, x_to: NDArray, th_from: NDArray, th_to: NDArray,
+                       limits: MotionLimits, *, after: str, delays: dict[str, float]) -> tuple[list[Step], tuple[str, ...]]:
+    """Each arm to its target: the linear axes and the servos (phase "positioning"), and the names
+    of the steps the rise must wait for.
+
+    sequential (Fig. 2.10): the linear axes once the robot move `after` ends, then all four servos.
+    overlapped: the linear axes, the front servos 2/4 and the rear servos 1/3 each `delays["linear"]`,
+    `delays["front"]`, `delays["rear"]` after the plan's start (found by the envelope search).
+    """
+    if schedule == "sequential":
+        steps = [
+            _linear_step("position_linear", "positioning", x_from, x_to, limits, after=(after,)),
+            _servo_step("position_servos", "positioning", th_from, th_to, (0, 1, 2, 3), limits,
+                        after=("position_linear",)),
+        ]
+        return steps, ("position_servos",)
+    steps = [
+        _linear_step("position_linear", "positioning", x_from, x_to, limits, delay_s=delays["linear"]),
+        _servo_step("position_servos_front", "positioning", th_from, th_to, tuple(FRONT_PAIR), limits,
+                    delay_s=delays["front"]),
+        _servo_step("position_servos_rear", "positioning", th_from, th_to, tuple(REAR_PAIR), limits,
+                    delay_s=delays["rear"]),
+    ]
+    return steps, ("position_linear", "position_servos_front", "position_servos_rear")
+
+
+def _folding_steps(schedule: str, x_from: NDArray, th_from: NDArray, constants: EffectorConstants,
+                   limits: MotionLimits) -> list[Step]:
+    """The arms folded after "retract_down" (phase "retracting"), in the reverse order of positioning:
+    servos first, so a rear cup swung out sideways is never pulled back into the legs band by its
+    linear axis (the validator refuses that order); the linear axes after the servos (sequential)
+    or with them (overlapped)."""
+    x_home, th_home = folded_joints(constants)
+    return [
+        _servo_step("fold_servos", "retracting", th_from, th_home, (0, 1, 2, 3), limits, after=("retract_down",)),
+        _linear_step("fold_linear", "retracting", x_from, x_home, limits,
+                     after=("fold_servos",) if schedule == "sequential" else ("retract_down",)),
+    ]
+
+
 def _check_inputs(constants: Any, limits: Any) -> None:
     if not isinstance(constants, EffectorConstants):
         raise ValueError(f"constants: expected EffectorConstants, got {type(constants).__name__}")
@@ -604,10 +644,8 @@ def _tracking_steps(targets: _Targets, start: DeviceState, limits: MotionLimits,
     hold while the arms finish, rise, hold through the release and the check, lower, hold while
     the arms fold, leave to behind the legs — and a fast move back to neutral."""
     env = targets.envelope
-    x_home, th_home = folded_joints(constants)
     x_target, th_target = targets.arms.x_L_mm, targets.arms.theta_rad
     x_from, th_from = np.array(start.x_L_mm), np.array(start.theta_rad)
-    front, rear = tuple(FRONT_PAIR), tuple(REAR_PAIR)
     stroke, u = limits.stroke_mm, _track_speed_mm_s(env, limits, t0, constants)
 
     def stall_pose(T: NDArray, t: float) -> NDArray[np.float64]:
@@ -633,22 +671,9 @@ def _tracking_steps(targets: _Targets, start: DeviceState, limits: MotionLimits,
 
     Q_entry = stall_pose(entry, last("approach").end_s)
     track("enter", "approaching", ("approach",), Q_under, relative_speed_mm_s=u)
-    if schedule == "sequential":
-        steps += [
-            _linear_step("position_linear", "positioning", x_from, x_target, limits, after=("enter",)),
-            _servo_step("position_servos", "positioning", th_from, th_target, (0, 1, 2, 3), limits,
-                        after=("position_linear",)),
-        ]
-        arms_done: tuple[str, ...] = ("position_servos",)
-    else:
-        steps += [
-            _linear_step("position_linear", "positioning", x_from, x_target, limits, delay_s=delays["linear"]),
-            _servo_step("position_servos_front", "positioning", th_from, th_target, front, limits,
-                        delay_s=delays["front"]),
-            _servo_step("position_servos_rear", "positioning", th_from, th_target, rear, limits,
-                        delay_s=delays["rear"]),
-        ]
-        arms_done = ("position_linear", "position_servos_front", "position_servos_rear")
+    positioning, arms_done = _positioning_steps(schedule, x_from, x_target, th_from, th_target, limits,
+                                                after="enter", delays=delays)
+    steps += positioning
     resolved = resolve_start_times(steps, t0)
     gap = max(s.end_s for s in resolved if s.name in arms_done) - last("enter").end_s
     rise_after = ("enter",) + arms_done
@@ -662,10 +687,7 @@ def _tracking_steps(targets: _Targets, start: DeviceState, limits: MotionLimits,
     track("hold_release", "releasing", ("rise",), Q_top,
           min_duration_s=limits.vacuum_release_s + limits.attachment_check_s)
     track("retract_down", "retracting", ("check_attachment", "hold_release"), Q_under, relative_speed_mm_s=u)
-    steps.append(_servo_step("fold_servos", "retracting", th_target, th_home, (0, 1, 2, 3), limits,
-                             after=("retract_down",)))
-    fold_after = ("fold_servos",) if schedule == "sequential" else ("retract_down",)
-    steps.append(_linear_step("fold_linear", "retracting", x_target, x_home, limits, after=fold_after))
+    steps += _folding_steps(schedule, x_target, th_target, constants, limits)
     Q_exit = np.array(Q_entry)
     Q_exit[2, 3] = Q_under[2, 3]
     before_fold = list(steps)
@@ -709,33 +731,18 @@ def _application_steps(targets: _Targets, start: DeviceState, limits: MotionLimi
                        schedule: str, delays: dict[str, float], t0: float) -> tuple[Step, ...]:
     if targets.follow:
         return _tracking_steps(targets, start, limits, constants, schedule, delays, t0)
-    x_home, th_home = folded_joints(constants)
     x_target = targets.arms.x_L_mm
     th_target = targets.arms.theta_rad
     x_from = np.array(start.x_L_mm)
     th_from = np.array(start.theta_rad)
     arrive = targets.pose("arrive")
     stroke = limits.stroke_mm
-    front, rear = tuple(FRONT_PAIR), tuple(REAR_PAIR)
     steps: list[Step] = [
         _robot_step("approach", "approaching", start.T_robot_flange, arrive, "fast", limits, waypoints=(targets.entry,)),
     ]
-    if schedule == "sequential":
-        steps += [
-            _linear_step("position_linear", "positioning", x_from, x_target, limits, after=("approach",)),
-            _servo_step("position_servos", "positioning", th_from, th_target, (0, 1, 2, 3), limits,
-                        after=("position_linear",)),
-        ]
-        arms_done: tuple[str, ...] = ("position_servos",)
-    else:
-        steps += [
-            _linear_step("position_linear", "positioning", x_from, x_target, limits, delay_s=delays["linear"]),
-            _servo_step("position_servos_front", "positioning", th_from, th_target, front, limits,
-                        delay_s=delays["front"]),
-            _servo_step("position_servos_rear", "positioning", th_from, th_target, rear, limits,
-                        delay_s=delays["rear"]),
-        ]
-        arms_done = ("position_linear", "position_servos_front", "position_servos_rear")
+    positioning, arms_done = _positioning_steps(schedule, x_from, x_target, th_from, th_target, limits,
+                                                after="approach", delays=delays)
+    steps += positioning
     rise_from, rise_after = arrive, ("approach",) + arms_done
     if targets.follow:
         resolved = resolve_start_times(steps, t0)
@@ -762,15 +769,10 @@ def _application_steps(targets: _Targets, start: DeviceState, limits: MotionLimi
         down_from, down_after = released, ("check_attachment", "follow_release")
     down = _raised(targets.pose("down") if targets.follow else down_from, -stroke)
     steps.append(_robot_step("retract_down", "retracting", down_from, down, "fast", limits, after=down_after))
-    # Fold in the reverse order of positioning: servos first, so a rear cup swung out sideways is
-    # never pulled back into the legs band by its linear axis (the validator refuses that order).
-    steps.append(_servo_step("fold_servos", "retracting", th_target, th_home, (0, 1, 2, 3), limits,
-                             after=("retract_down",)))
+    steps += _folding_steps(schedule, x_target, th_target, constants, limits)
     if schedule == "sequential":
-        steps.append(_linear_step("fold_linear", "retracting", x_target, x_home, limits, after=("fold_servos",)))
         out_after, out_delay = ("fold_linear",), 0.0
     else:
-        steps.append(_linear_step("fold_linear", "retracting", x_target, x_home, limits, after=("retract_down",)))
         out_after, out_delay = ("retract_down",), delays["out"]
     out_from = down
     if targets.follow:
