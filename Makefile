@@ -36,7 +36,7 @@ $(UV):
 
 lock: | $(UV)
 	$(UV) pip compile pyproject.toml --extra test --python-version 3.11 \
-	  --python-platform x86_64-unknown-linux-gnu --generate-hashes \
+	  --python-platform x86_64-unknown-linux-gnu --generate-hashes --quiet \
 	  --custom-compile-command 'make lock' $(LOCK_FLAGS) -o $(LOCK)
 
 # Browser tests drive Debian's Chromium; Playwright's own browser download cannot work here.
