@@ -107,7 +107,6 @@ from core.motion_profile import TrapezoidalProfile
 from core.placement import FRONT_PAIR, REAR_PAIR, Placement, centreline_phi_rad, plan_placement
 from core.planning.durations import (
     linear_move_duration_s,
-    robot_segment_length_mm,
     rotation_angle_rad,
     segment_length_mm,
     servo_move_duration_s,
@@ -252,22 +251,6 @@ def _robot_step(name: str, phase: str, T_from: NDArray, target: NDArray, speed: 
         "transfer": limits.robot_transfer_speed_mm_s}[speed]
     move = RobotMove(target, speed, v, waypoints)  # type: ignore[arg-type]
     return Step(name, phase, move, _robot_duration(T_from, move.path, v, limits), after, delay_s)  # type: ignore[arg-type]
-
-
-def _follow_step(name: str, phase: str, T_from: NDArray, target: NDArray, duration_s: float, limits: MotionLimits,
-                 *, after: tuple[str, ...]) -> Step:
-    """A straight move that follows the stall, lasting `duration_s` (as short as it can be if not).
-
-    Its absolute speed is the stall's (plus the slow rise, relative to the cow), so it is a
-    "fast"-class move: no faster than the fast limit, though slow relative to the animal.
-    """
-    length = robot_segment_length_mm(T_from, target, limits.robot_rotation_radius_mm)
-    speed = None
-    if length > 1e-9 and duration_s > 0:
-        speed = speed_for_duration(length, duration_s, limits.robot_acceleration_mm_s2, limits.robot_fast_speed_mm_s)
-    if speed is None:
-        speed = limits.robot_fast_speed_mm_s
-    return _robot_step(name, phase, T_from, target, "fast", limits, after=after, speed_mm_s=speed)
 
 
 def _linear_step(name: str, phase: str, x_from: NDArray, x_to: NDArray, limits: MotionLimits, *,
@@ -511,9 +494,6 @@ class _Targets:
             phis.append(centreline_phi_rad(tips))
         self.envelope = self.envelope.with_track(times, origins, phis)
 
-    def pose(self, key: str) -> NDArray[np.float64]:
-        return (self.placements[key] if self.follow else self.arrive).T_robot_flange
-
 
 class TrackingError(ValueError):
     """A tracking move that the robot cannot make rest to rest within the limits (the reason)."""
@@ -729,72 +709,39 @@ def _tracking_steps(targets: _Targets, start: DeviceState, limits: MotionLimits,
 
 def _application_steps(targets: _Targets, start: DeviceState, limits: MotionLimits, constants: EffectorConstants,
                        schedule: str, delays: dict[str, float], t0: float) -> tuple[Step, ...]:
+    """The application's steps: tracking the stall (`_tracking_steps`) or, the cow standing still
+    (or predicted only), approach through the entry, position the arms, rise slowly by the stroke,
+    release and check, down by the stroke, fold, and back out along the line the robot came in on."""
     if targets.follow:
         return _tracking_steps(targets, start, limits, constants, schedule, delays, t0)
     x_target = targets.arms.x_L_mm
     th_target = targets.arms.theta_rad
-    x_from = np.array(start.x_L_mm)
-    th_from = np.array(start.theta_rad)
-    arrive = targets.pose("arrive")
+    arrive = targets.arrive.T_robot_flange
     stroke = limits.stroke_mm
     steps: list[Step] = [
         _robot_step("approach", "approaching", start.T_robot_flange, arrive, "fast", limits, waypoints=(targets.entry,)),
     ]
-    positioning, arms_done = _positioning_steps(schedule, x_from, x_target, th_from, th_target, limits,
+    positioning, arms_done = _positioning_steps(schedule, np.array(start.x_L_mm), x_target,
+                                                np.array(start.theta_rad), th_target, limits,
                                                 after="approach", delays=delays)
     steps += positioning
-    rise_from, rise_after = arrive, ("approach",) + arms_done
-    if targets.follow:
-        resolved = resolve_start_times(steps, t0)
-        gap = max(s.end_s for s in resolved if s.name in arms_done) - resolved[0].end_s
-        if gap > 1e-3:
-            steps.append(_follow_step("follow_positioning", "positioning", arrive, targets.pose("rise"), gap, limits,
-                                      after=("approach",)))
-            rise_from, rise_after = targets.pose("rise"), ("follow_positioning",) + arms_done
-    top = _raised(targets.pose("top"), stroke)
-    if targets.follow:
-        # As long as the slow rise alone would take, while moving with the stall.
-        rise_s = TrapezoidalProfile(stroke, limits.robot_slow_speed_mm_s, limits.robot_acceleration_mm_s2).duration_s
-        steps.append(_follow_step("rise", "applying", rise_from, top, rise_s, limits, after=rise_after))
-    else:
-        steps.append(_robot_step("rise", "applying", rise_from, top, "slow", limits, after=rise_after))
-    pads_off = SetOutputs({name: False for name in PAD_OUTPUTS})
-    steps.append(Step("release", "releasing", pads_off, limits.vacuum_release_s, ("rise",)))
+    top = _raised(arrive, stroke)
+    steps.append(_robot_step("rise", "applying", arrive, top, "slow", limits, after=("approach",) + arms_done))
+    steps.append(Step("release", "releasing", SetOutputs({name: False for name in PAD_OUTPUTS}),
+                      limits.vacuum_release_s, ("rise",)))
     steps.append(Step("check_attachment", "releasing", CheckAttachment(), limits.attachment_check_s, ("release",)))
-    down_from, down_after = top, ("check_attachment",)
-    if targets.follow:
-        released = _raised(targets.pose("released"), stroke)
-        steps.append(_follow_step("follow_release", "releasing", top, released,
-                                  limits.vacuum_release_s + limits.attachment_check_s, limits, after=("rise",)))
-        down_from, down_after = released, ("check_attachment", "follow_release")
-    down = _raised(targets.pose("down") if targets.follow else down_from, -stroke)
-    steps.append(_robot_step("retract_down", "retracting", down_from, down, "fast", limits, after=down_after))
+    down = _raised(top, -stroke)
+    steps.append(_robot_step("retract_down", "retracting", top, down, "fast", limits, after=("check_attachment",)))
     steps += _folding_steps(schedule, x_target, th_target, constants, limits)
     if schedule == "sequential":
         out_after, out_delay = ("fold_linear",), 0.0
     else:
         out_after, out_delay = ("retract_down",), delays["out"]
-    out_from = down
-    if targets.follow:
-        # Keep moving with the stall while the arms fold, then leave through the gap as it will be.
-        resolved = resolve_start_times(steps, t0)
-        fold_end = max(s.end_s for s in resolved if s.name in ("fold_servos", "fold_linear"))
-        out_from = _raised(targets.pose("folded"), -stroke)
-        steps.append(_follow_step("follow_fold", "retracting", down, out_from, fold_end - _end(resolved, "retract_down"),
-                                  limits, after=("retract_down",)))
-        out_after, out_delay = ("follow_fold", "fold_servos", "fold_linear"), 0.0
-        entry_out = np.array(targets.exit)  # where the gap between the legs will be on the way out
-        entry_out[2, 3] = down[2, 3]
-    else:
-        entry_out = np.array(targets.entry)
-        entry_out[:3, 3] += down[:3, 3] - arrive[:3, 3]  # back out along the line the robot came in on
-    steps.append(_robot_step("retract_out", "retracting", out_from, neutral_pose(limits), "fast", limits,
+    entry_out = np.array(targets.entry)
+    entry_out[:3, 3] += down[:3, 3] - arrive[:3, 3]  # back out along the line the robot came in on
+    steps.append(_robot_step("retract_out", "retracting", down, neutral_pose(limits), "fast", limits,
                              waypoints=(entry_out,), after=out_after, delay_s=out_delay))
     return resolve_start_times(steps, t0)
-
-
-def _end(steps: tuple[Step, ...], name: str) -> float:
-    return next(s.end_s for s in steps if s.name == name)
 
 
 def _build(targets: _Targets, start: DeviceState, limits: MotionLimits, constants: EffectorConstants, schedule: str,
