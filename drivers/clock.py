@@ -84,6 +84,10 @@ class Clock:
         """How many wall seconds a span of clock seconds takes, for a wall-clock API (a socket timeout)."""
         return sim_seconds
 
+    def link_clock(self) -> Clock:
+        """The clock a driver's link waits on when the devices' time is this clock (itself, but see ManualClock)."""
+        return self
+
     def event(self) -> ClockEvent:
         return _PolledEvent(self)
 
@@ -92,6 +96,10 @@ class Clock:
 
     def rlock(self) -> Any:
         return threading.RLock()
+
+    def condition(self, lock: Any = None) -> Any:
+        """threading.Condition's interface over `lock` (an rlock() when None), timeouts in clock seconds."""
+        return _ScaledCondition(self, lock)
 
     def start_thread(self, target: Callable[..., Any], *, name: str, args: tuple = ()) -> ClockThread:
         thread = _WallThread(target=target, name=name, args=args, daemon=True, clock=self)
@@ -160,6 +168,11 @@ class ManualClock(Clock):
     def real_seconds(self, sim_seconds: float) -> float:
         return 0.0
 
+    def link_clock(self) -> Clock:
+        # A test steps the devices' physics; the bytes to and from their twins still take host time
+        # (a timeout on a stepped clock would either fire at once or never).
+        return HOST_CLOCK
+
 
 class _ScaledEvent(threading.Event):
     """A threading.Event whose wait takes clock seconds of a RealTimeClock at `speed`."""
@@ -170,6 +183,17 @@ class _ScaledEvent(threading.Event):
 
     def wait(self, timeout_s: float | None = None) -> bool:  # type: ignore[override]
         return super().wait(None if timeout_s is None else max(0.0, timeout_s) / self._speed)
+
+
+class _ScaledCondition(threading.Condition):
+    """A threading.Condition whose wait takes clock seconds."""
+
+    def __init__(self, clock: Clock, lock: Any = None) -> None:
+        super().__init__(lock)
+        self._clock = clock
+
+    def wait(self, timeout_s: float | None = None) -> bool:  # type: ignore[override]
+        return super().wait(None if timeout_s is None else self._clock.real_seconds(max(0.0, timeout_s)))
 
 
 class _PolledEvent:
@@ -205,6 +229,10 @@ class _WallThread(threading.Thread):
         super().join(None if timeout_s is None else self._clock.real_seconds(max(0.0, timeout_s)))
 
 
+# The host's own time, for a driver built without a clock (hardware, a byte-level test).
+HOST_CLOCK = RealTimeClock(1.0)
+
+
 def make_clock(kind: str = "real", *, speed: float = 1.0) -> Clock:
     """`kind` = "real" (RealTimeClock at `speed`) or "virtual" (VirtualClock): the config's `[sim] clock`."""
     if kind == "real":
@@ -216,5 +244,5 @@ def make_clock(kind: str = "real", *, speed: float = 1.0) -> Clock:
     raise ValueError(f"clock: expected 'real' or 'virtual', got {kind!r}")
 
 
-__all__ = ["Clock", "ClockEvent", "ClockThread", "Deadline", "ManualClock", "RealTimeClock", "SimClock",
+__all__ = ["Clock", "ClockEvent", "ClockThread", "Deadline", "HOST_CLOCK", "ManualClock", "RealTimeClock", "SimClock",
            "make_clock"]

@@ -5,8 +5,9 @@
 cameras, the calibration in use, the effector constants, and — in simulation — the ground-truth
 world and the twins the drivers talk to.
 
-A device's `port = "twin:NAME"` means: in simulation, start the wire-level twin NAME on a pty and
-hand the real driver that pty. The drivers cannot tell a twin from the lab: they open whatever
+A device's `port = "twin:NAME"` means: in simulation, start the wire-level twin NAME and hand the
+real driver its port — a pty on a real-time clock, an in-process link timed by the clock on a
+virtual one (drivers/sim/inproc.py). The drivers cannot tell a twin from the lab: they open whatever
 `serial.serial_for_url` opens. In hardware mode a `twin:` port is an error naming the key.
 """
 
@@ -28,7 +29,8 @@ from drivers.linear import LinearAxes
 from drivers.registry import config_from_table
 from drivers.robot import RobotArm
 from drivers.servo import ServoAxis
-from drivers.sim.clock import RealTimeClock, SimClock
+from drivers.clock import Clock, RealTimeClock
+from drivers.sim.inproc import InProcessEndpoint
 from drivers.sim.transport import TwinEndpoint
 
 # Importing the driver modules registers their config types.
@@ -51,7 +53,7 @@ class Lab:
 
     mode: str
     config: dict[str, Any]
-    clock: SimClock
+    clock: Clock
     robot: RobotArm
     io: DigitalIO
     linear: LinearAxes
@@ -62,7 +64,7 @@ class Lab:
     motion_table: dict[str, Any]
     world: Any = None
     twins: dict[str, Any] = field(default_factory=dict)
-    endpoints: list[TwinEndpoint] = field(default_factory=list)
+    endpoints: list[TwinEndpoint | InProcessEndpoint] = field(default_factory=list)
 
     @property
     def cameras(self) -> dict[str, Camera]:
@@ -112,7 +114,7 @@ def load_lab_config(path: str | os.PathLike[str] | None = None) -> dict[str, Any
 
 
 def build_lab(config: Mapping[str, Any] | str | os.PathLike[str] | None = None, *,
-              clock: SimClock | None = None, seed: int | None = None) -> Lab:
+              clock: Clock | None = None, seed: int | None = None) -> Lab:
     """Build (not connect) the lab described by `config` (a table or a TOML path)."""
     table = dict(config) if isinstance(config, Mapping) else load_lab_config(config)
     mode = table.get("mode", "sim")
@@ -121,7 +123,7 @@ def build_lab(config: Mapping[str, Any] | str | os.PathLike[str] | None = None, 
     motion_table = load_toml(_table(table, "motion", "motion").get("file", "motion.toml"))
     rig = load_stereo_rig(_table(table, "calibration", "calibration").get("file", "calibration/sim_lab.yaml"))
 
-    endpoints: list[TwinEndpoint] = []
+    endpoints: list[TwinEndpoint | InProcessEndpoint] = []
     twins: dict[str, Any] = {}
     world = None
     sim = _table(table, "sim", "sim") if mode == "sim" else {}
@@ -135,6 +137,7 @@ def build_lab(config: Mapping[str, Any] | str | os.PathLike[str] | None = None, 
     else:
         clock = clock or RealTimeClock(1.0)
 
+    link_clock = clock.link_clock()  # what the drivers' timeouts and the twins' links run on
     try:
         def port_for(key: str, device_table: Mapping[str, Any]) -> dict[str, Any]:
             values = dict(device_table)
@@ -147,7 +150,9 @@ def build_lab(config: Mapping[str, Any] | str | os.PathLike[str] | None = None, 
                 if twin_name not in twins:
                     raise ConfigError(f"devices.{key}.port = {port!r}: no twin named {twin_name!r}; "
                                       f"choose one of {sorted(twins)}")
-                endpoint = TwinEndpoint(twins[twin_name])
+                # A virtual clock's twins answer in-process, in clock time; a real-time one's on a pty.
+                endpoint = (InProcessEndpoint(twins[twin_name], link_clock, name=twin_name) if link_clock.is_virtual
+                            else TwinEndpoint(twins[twin_name]))
                 if hasattr(twins[twin_name], "attach_endpoint"):
                     twins[twin_name].attach_endpoint(endpoint)
                 elif hasattr(twins[twin_name], "drop_hook"):
@@ -157,11 +162,12 @@ def build_lab(config: Mapping[str, Any] | str | os.PathLike[str] | None = None, 
             return values
 
         robot_table = port_for("robot", _table(devices, "robot", "devices.robot"))
-        robot = config_from_table("robot", robot_table, where="devices.robot").build()
+        robot = config_from_table("robot", robot_table, where="devices.robot").build(clock=link_clock)
         linear = config_from_table("linear", port_for("linear", _table(devices, "linear", "devices.linear")),
-                                   where="devices.linear").build()
+                                   where="devices.linear").build(clock=link_clock)
         servos = tuple(
-            config_from_table("servo", port_for(key, _table(devices, key, f"devices.{key}")), where=f"devices.{key}").build()
+            config_from_table("servo", port_for(key, _table(devices, key, f"devices.{key}")),
+                              where=f"devices.{key}").build(clock=link_clock)
             for key in SERVO_KEYS
         )
         stereo = _build_cameras(devices, world)
@@ -181,7 +187,7 @@ def build_lab(config: Mapping[str, Any] | str | os.PathLike[str] | None = None, 
                world=world, twins=twins, endpoints=endpoints)
 
 
-def _build_sim_world(sim: Mapping[str, Any], *, clock: SimClock, seed: int, effector: EffectorConstants):
+def _build_sim_world(sim: Mapping[str, Any], *, clock: Clock, seed: int, effector: EffectorConstants):
     """The twins' physics, the twins, and the world that reads the physics."""
     from drivers.sim.effector_state import PhysicsJointState
     from drivers.sim.epos_twin import make_axis_twin

@@ -129,11 +129,74 @@ class VirtualLock(_Channel):
     def locked(self) -> bool:
         return self._owner is not None
 
+    def _release_all(self) -> int:
+        """Let go however deep it is held (for a condition's wait); the depth, to restore."""
+        with self._clock._cv:
+            if self._owner != threading.get_ident():
+                raise RuntimeError("wait on a condition whose lock this thread does not hold")
+            depth, self._owner, self._count = self._count, None, 0
+            self._wake_all()
+            return depth
+
+    def _reacquire(self, depth: int) -> None:
+        self.acquire()
+        self._count = depth
+
     def __enter__(self) -> bool:
         return self.acquire()
 
     def __exit__(self, *exc_info: object) -> None:
         self.release()
+
+
+class VirtualCondition(_Channel):
+    """threading.Condition on the virtual clock, over a VirtualLock (an rlock when none is given)."""
+
+    def __init__(self, clock: VirtualClock, lock: VirtualLock | None = None) -> None:
+        super().__init__(clock)
+        if lock is not None and not isinstance(lock, VirtualLock):
+            raise TypeError("a VirtualCondition needs the virtual clock's own lock (clock.lock() or clock.rlock())")
+        self._lock = lock if lock is not None else VirtualLock(clock, reentrant=True)
+        self._generation = 0
+
+    def acquire(self, *args: Any) -> bool:
+        return self._lock.acquire(*args)
+
+    def release(self) -> None:
+        self._lock.release()
+
+    def __enter__(self) -> bool:
+        return self._lock.acquire()
+
+    def __exit__(self, *exc_info: object) -> None:
+        self._lock.release()
+
+    def wait(self, timeout_s: float | None = None) -> bool:
+        clock = self._clock
+        generation = self._generation
+        depth = self._lock._release_all()
+        try:
+            with clock._cv:
+                deadline = INF if timeout_s is None else clock._now + max(0.0, float(timeout_s))
+                return clock._block(self, lambda: self._generation != generation, deadline, "condition")
+        finally:
+            self._lock._reacquire(depth)
+
+    def wait_for(self, predicate: Callable[[], bool], timeout_s: float | None = None) -> bool:
+        deadline = None if timeout_s is None else self._clock.now_s() + timeout_s
+        while not predicate():
+            remaining = None if deadline is None else deadline - self._clock.now_s()
+            if remaining is not None and remaining <= 0:
+                return predicate()
+            self.wait(remaining)
+        return True
+
+    def notify_all(self) -> None:
+        with self._clock._cv:
+            self._generation += 1
+            self._wake_all()
+
+    notify = notify_all  # waking every waiter is allowed (they re-check), and simpler
 
 
 class VirtualThread:
@@ -211,6 +274,9 @@ class VirtualClock(Clock):
 
     def rlock(self) -> VirtualLock:
         return VirtualLock(self, reentrant=True)
+
+    def condition(self, lock: VirtualLock | None = None) -> VirtualCondition:
+        return VirtualCondition(self, lock)
 
     def start_thread(self, target: Callable[..., Any], *, name: str, args: tuple = ()) -> VirtualThread:
         thread = VirtualThread(self, target, name, args)
@@ -373,4 +439,4 @@ def wall_seconds_since(started_perf_s: float) -> float:
     return time.perf_counter() - started_perf_s
 
 
-__all__ = ["VirtualClock", "VirtualEvent", "VirtualLock", "VirtualThread"]
+__all__ = ["VirtualClock", "VirtualCondition", "VirtualEvent", "VirtualLock", "VirtualThread"]

@@ -16,8 +16,6 @@ from __future__ import annotations
 
 import math
 import socket
-import threading
-import time
 from dataclasses import dataclass
 
 import serial
@@ -37,6 +35,7 @@ from drivers.epos.frames import (
     read_object_request,
     write_object_request,
 )
+from drivers.clock import HOST_CLOCK, Clock
 from drivers.errors import (
     ConfigError,
     DeviceError,
@@ -94,6 +93,7 @@ class EposServo(ServoAxis):
         retries: int = 3,
         resync_s: float = 0.04,
         poll_interval_s: float = 0.01,
+        clock: Clock | None = None,
     ) -> None:
         super().__init__(name, min_angle_rad=min_angle_rad, max_angle_rad=max_angle_rad)
         if not 1 <= node_id <= 127:
@@ -109,6 +109,7 @@ class EposServo(ServoAxis):
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{name}: {label} must be finite and > 0, got {value}")
         self._port = port
+        self.clock = clock or HOST_CLOCK  # waits and deadlines in this clock's seconds
         self.node_id = node_id
         self.encoder_cpt = encoder_cpt
         self.gear_ratio = float(gear_ratio)
@@ -123,7 +124,7 @@ class EposServo(ServoAxis):
         self.retries = retries
         self.resync_s = resync_s
         self.poll_interval_s = poll_interval_s
-        self._lock = threading.RLock()
+        self._lock = self.clock.rlock()  # held across a whole exchange, which waits on the port
         self._mode: int | None = None
         self._target_rad: float | None = None
         self.last_known_state = ServoState.UNKNOWN
@@ -207,7 +208,7 @@ class EposServo(ServoAxis):
             self._write(od.CONTROLWORD, od.CMD_ENABLE_OPERATION, "controlword 0x000F")
             self._write(od.CONTROLWORD, od.CMD_START_HOMING, "start homing (controlword 0x001F)")
             self._target_rad = 0.0
-        deadline = time.monotonic() + timeout_s
+        deadline = self.clock.now_s() + timeout_s
         while True:
             word = self._read_statusword()
             state = od.state_from_statusword(word)
@@ -219,11 +220,11 @@ class EposServo(ServoAxis):
                                        "(photoreflective, sees the shaft's grub screw) and its cable to the EPOS")
             if word & od.SW_HOMING_ATTAINED and word & od.SW_TARGET_REACHED:
                 break
-            if time.monotonic() > deadline:
+            if self.clock.now_s() > deadline:
                 self._write(od.CONTROLWORD, od.CMD_ENABLE_OPERATION | od.CW_HALT, "halt homing")
                 raise DeviceTimeoutError(self.name, f"homing did not find the home sensor within {timeout_s} s; "
                                          "check the sensor and the homing speed, or raise the timeout")
-            time.sleep(self.poll_interval_s)
+            self.clock.sleep_s(self.poll_interval_s)
         with self._lock:
             self._write(od.CONTROLWORD, od.CMD_ENABLE_OPERATION, "controlword 0x000F")
             self._write(od.MODES_OF_OPERATION, od.MODE_PROFILE_POSITION, "profile position mode")
@@ -245,7 +246,7 @@ class EposServo(ServoAxis):
 
     def wait_target_reached(self, timeout_s: float) -> None:
         self._require_connected("wait_target_reached")
-        deadline = time.monotonic() + timeout_s
+        deadline = self.clock.now_s() + timeout_s
         target = "the target" if self._target_rad is None else f"{math.degrees(self._target_rad):.2f}°"
         while True:
             word = self._read_statusword()
@@ -256,11 +257,11 @@ class EposServo(ServoAxis):
                                          f"the drive is now '{state.value}'")
             if word & od.SW_TARGET_REACHED:
                 return
-            if time.monotonic() > deadline:
+            if self.clock.now_s() > deadline:
                 at = math.degrees(self.angle_rad())
                 raise DeviceTimeoutError(self.name, f"{target} not reached within {timeout_s} s (at {at:.2f}°); "
                                          "check for an obstruction, or raise the timeout")
-            time.sleep(self.poll_interval_s)
+            self.clock.sleep_s(self.poll_interval_s)
 
     def angle_rad(self) -> float:
         self._require_connected("angle_rad")
@@ -359,7 +360,7 @@ class EposServo(ServoAxis):
         with self._lock:
             for attempt in range(self.retries + 1):
                 if attempt:
-                    time.sleep(self.resync_s)  # let the drive drop the broken exchange
+                    self.clock.sleep_s(self.resync_s)  # let the drive drop the broken exchange
                 try:
                     self._port.reset_input_buffer()
                     answer = self._exchange(raw)
@@ -468,7 +469,7 @@ class EposServoConfig:
         """Quadcounts per output-shaft turn: encoder CPT × 4 × gear ratio."""
         return self.encoder_cpt * 4 * self.gear_ratio
 
-    def build(self) -> EposServo:
+    def build(self, *, clock: Clock | None = None) -> EposServo:
         try:
             port = serial.serial_for_url(self.port, baudrate=self.baudrate, timeout=self.timeout_s,
                                          write_timeout=self.timeout_s)
@@ -480,5 +481,5 @@ class EposServoConfig:
             min_angle_rad=math.radians(self.min_angle_deg), max_angle_rad=math.radians(self.max_angle_deg),
             speed_rad_s=math.radians(self.speed_deg_s), accel_rad_s2=math.radians(self.accel_deg_s2),
             homing_method=self.homing_method, homing_speed_rad_s=math.radians(self.homing_speed_deg_s),
-            retries=self.retries,
+            retries=self.retries, clock=clock,
         )

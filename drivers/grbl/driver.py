@@ -12,8 +12,6 @@ retried a few times, then a domain error names the device and what to check.
 
 from __future__ import annotations
 
-import threading
-import time
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -21,6 +19,7 @@ from dataclasses import dataclass
 import serial
 
 from drivers.base import requires_connection
+from drivers.clock import HOST_CLOCK, Clock
 from drivers.errors import DeviceProtocolError, DeviceTimeoutError
 from drivers.grbl import protocol as P
 from drivers.linear import (
@@ -40,20 +39,22 @@ class GrblLinearAxes(LinearAxes):
     def __init__(self, port: serial.SerialBase, *, name: str = "linear", travel_min_mm: float = 0.0,
                  travel_max_mm: float = 160.0, max_feed_mm_min: float = 3000.0,
                  command_timeout_s: float = 1.0, status_timeout_s: float = 0.5, home_timeout_s: float = 60.0,
-                 reset_timeout_s: float = 1.0, retries: int = 2, poll_interval_s: float = 0.02) -> None:
+                 reset_timeout_s: float = 1.0, retries: int = 2, poll_interval_s: float = 0.02,
+                 clock: Clock | None = None) -> None:
         super().__init__(name, travel_min_mm=travel_min_mm, travel_max_mm=travel_max_mm,
                          max_feed_mm_min=max_feed_mm_min)
         if retries < 0:
             raise ValueError(f"retries: must be >= 0, got {retries}")
         self._port = port
+        self.clock = clock or HOST_CLOCK  # waits and deadlines in this clock's seconds
         self.command_timeout_s = float(command_timeout_s)
         self.status_timeout_s = float(status_timeout_s)
         self.home_timeout_s = float(home_timeout_s)
         self.reset_timeout_s = float(reset_timeout_s)
         self.retries = int(retries)
         self.poll_interval_s = float(poll_interval_s)
-        self._lock = threading.RLock()          # one line in flight; reading the port
-        self._write_lock = threading.Lock()     # whole writes, so a realtime byte never splits a line
+        self._lock = self.clock.rlock()         # one line in flight; reading the port (waits while held)
+        self._write_lock = self.clock.lock()    # whole writes, so a realtime byte never splits a line
         self._buffer = bytearray()
         self._state = "Unknown"
         self._alarm: int | None = None
@@ -111,7 +112,7 @@ class GrblLinearAxes(LinearAxes):
 
     @requires_connection
     def wait_idle(self, timeout_s: float) -> LinearStatus:
-        deadline = time.monotonic() + float(timeout_s)
+        deadline = self.clock.now_s() + float(timeout_s)
         while True:
             status = self.status()
             if status.state == "Idle":
@@ -120,12 +121,12 @@ class GrblLinearAxes(LinearAxes):
                 if self._alarm is None:
                     self._settle()   # the ALARM:N line may trail the status report that showed it
                 raise self._alarm_error(self._alarm, "while waiting for the move to finish")
-            if time.monotonic() >= deadline:
+            if self.clock.now_s() >= deadline:
                 positions = ", ".join(f"{v:.3f}" for v in status.positions_mm)
                 raise DeviceTimeoutError(
                     self.name, f"still {status.state} after {timeout_s:g} s (positions {positions} mm); "
                     "check for a feed hold (resume()) or an obstruction")
-            time.sleep(self.poll_interval_s)
+            self.clock.sleep_s(self.poll_interval_s)
 
     @requires_connection
     def home(self, timeout_s: float | None = None, *, axes: Sequence[int] | None = None) -> None:
@@ -165,13 +166,13 @@ class GrblLinearAxes(LinearAxes):
         banners = self._banners_seen
         self._write(P.SOFT_RESET)
         with self._lock:
-            deadline = time.monotonic() + self.reset_timeout_s
+            deadline = self.clock.now_s() + self.reset_timeout_s
             while self._banners_seen == banners:
                 if self._read_reply(deadline) is None:
                     self._state = "Unknown"
                     raise DeviceTimeoutError(self.name, f"no banner within {self.reset_timeout_s:g} s after a soft reset; "
                                              "check the cable and that the controller is powered")
-            time.sleep(0.01)   # the lines after the banner ([MSG:...]) follow at once
+            self.clock.sleep_s(0.01)   # the lines after the banner ([MSG:...]) follow at once
             return self._query_status()
 
     @requires_connection
@@ -202,11 +203,11 @@ class GrblLinearAxes(LinearAxes):
         garbled = False
         for attempt in range(attempts):
             if attempt:
-                time.sleep(0.05)   # let a late answer arrive, and drain it, before sending again
+                self.clock.sleep_s(0.05)   # let a late answer arrive, and drain it, before sending again
             self._drain()
             garbage_before = self._garbage_seen
             self._write(line.encode("ascii") + P.LINE_END)
-            deadline = time.monotonic() + timeout_s
+            deadline = self.clock.now_s() + timeout_s
             seen: list[P.Reply] = []
             while (reply := self._read_reply(deadline)) is not None:
                 if reply.kind == "ok":
@@ -214,7 +215,7 @@ class GrblLinearAxes(LinearAxes):
                 if reply.kind == "error":
                     raise self._command_error(reply.code, line, what)
                 if reply.kind == "alarm":
-                    time.sleep(0.02)
+                    self.clock.sleep_s(0.02)
                     self._drain()   # the [MSG:...] lines that come with an alarm
                     raise self._alarm_error(reply.code, f"{what} ({line!r}) ended in ALARM:{reply.code}")
                 seen.append(reply)
@@ -234,7 +235,7 @@ class GrblLinearAxes(LinearAxes):
             self._drain()
             garbage_before = self._garbage_seen
             self._write(P.STATUS_QUERY)
-            deadline = time.monotonic() + self.status_timeout_s
+            deadline = self.clock.now_s() + self.status_timeout_s
             while (reply := self._read_reply(deadline)) is not None:
                 if reply.kind == "status":
                     assert self._last_status is not None
@@ -342,14 +343,14 @@ class GrblLinearAxes(LinearAxes):
                 reply = P.classify_reply(line)
                 self._note(reply)
                 return reply
-            remaining = deadline - time.monotonic()
+            remaining = deadline - self.clock.now_s()
             if remaining <= 0:
                 return None
             self._buffer += self._read_chunk(remaining)
 
     def _settle(self, duration_s: float = 0.05) -> None:
         """Note the lines that arrive within a short while (those that trail an event)."""
-        deadline = time.monotonic() + duration_s
+        deadline = self.clock.now_s() + duration_s
         while self._read_reply(deadline) is not None:
             pass
 
@@ -379,7 +380,7 @@ class GrblLinearConfig:
     home_timeout_s: float = 60.0
     retries: int = 2
 
-    def build(self) -> GrblLinearAxes:
+    def build(self, *, clock: Clock | None = None) -> GrblLinearAxes:
         try:
             port = serial.serial_for_url(self.port, baudrate=self.baudrate, timeout=self.status_timeout_s)
         except (serial.SerialException, OSError, ValueError) as error:
@@ -387,5 +388,5 @@ class GrblLinearConfig:
         return GrblLinearAxes(port, name=self.name, travel_min_mm=self.travel_min_mm, travel_max_mm=self.travel_max_mm,
                               max_feed_mm_min=self.max_feed_mm_min, command_timeout_s=self.command_timeout_s,
                               status_timeout_s=self.status_timeout_s, home_timeout_s=self.home_timeout_s,
-                              retries=self.retries)
+                              retries=self.retries, clock=clock)
 

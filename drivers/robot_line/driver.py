@@ -25,6 +25,7 @@ import math
 import threading
 import time
 from collections.abc import Callable
+from typing import Any
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -33,6 +34,7 @@ from numpy.typing import NDArray
 
 from core.frames import transform_from_xyz_rpy, xyz_rpy_from_transform
 from core.workspace import Workspace
+from drivers.clock import HOST_CLOCK, Clock
 from drivers.digital_io import DEFAULT_INPUT_BITS, DEFAULT_OUTPUT_BITS, DigitalIO, IOChannels
 from drivers.errors import ConfigError, DeviceNotConnectedError, DeviceProtocolError, DeviceTimeoutError
 from drivers.registry import register_device
@@ -57,7 +59,7 @@ class _Slot:
     """A request waiting for its reply."""
 
     accepts: Callable[[object], bool]
-    done: threading.Event = field(default_factory=threading.Event)
+    done: Any  # the clock's event: set when the reply (or a failure) is in
     reply: object | None = None
     failure: str | None = None  # "garbled", "skipped" or "link"
     line: bytes = b""
@@ -76,32 +78,32 @@ class RobotLineDriver(RobotArm, DigitalIO):
     def __init__(self, port: serial.SerialBase, *, name: str = "robot",
                  workspace: Workspace | None = None, speeds: SpeedLimits | None = None,
                  channels: IOChannels | None = None, timeout_s: float = 0.5, retries: int = 2,
-                 heartbeat_s: float = 0.5) -> None:
+                 heartbeat_s: float = 0.5, clock: Clock | None = None) -> None:
         RobotArm.__init__(self, name, workspace=workspace or DEFAULT_WORKSPACE, speeds=speeds or SpeedLimits())
         DigitalIO.__init__(self, name, channels=channels or IOChannels())
         if not (timeout_s > 0 and heartbeat_s > 0 and retries >= 0):
             raise ValueError("timeout_s and heartbeat_s must be > 0, retries >= 0")
         self.port = port
+        self.clock = clock or HOST_CLOCK  # every wait and deadline below is in this clock's seconds
         self.timeout_s = float(timeout_s)
         self.retries = int(retries)
         self.heartbeat_s = float(heartbeat_s)
-        self._write_lock = threading.Lock()
+        self._write_lock = self.clock.lock()
         self._fifo_lock = threading.Lock()
         self._fifo: collections.deque[_Slot] = collections.deque()
         self._moves: collections.OrderedDict[int, _MoveRecord] = collections.OrderedDict()
-        self._moves_cond = threading.Condition()
+        self._moves_cond = self.clock.condition()
         self._active_move: int | None = None
         self._next_id = 1
         self._id_lock = threading.Lock()
-        self._reader: threading.Thread | None = None
+        self._reader: Any = None
         self._reader_stop = threading.Event()
         self._link_error: str | None = None
         self._last_rx = 0.0
         self.stray_lines = 0
         self.last_stop_written_perf_s = 0.0  # perf_counter() right after STOP's bytes were written
-        # Stamps reply arrivals (start_tracking's return value). In simulation a caller may set it to
-        # the lab clock's now_s so the stamp is in clock time.
-        self.time_source: Callable[[], float] = time.monotonic
+        # Stamps reply arrivals (start_tracking's return value), in the clock's time.
+        self.time_source: Callable[[], float] = self.clock.now_s
         self.tracking_poll_s = 0.005
 
     # -- lifecycle ------------------------------------------------------------------------
@@ -113,8 +115,7 @@ class RobotLineDriver(RobotArm, DigitalIO):
         self.port.reset_input_buffer()
         self._link_error = None
         self._reader_stop.clear()
-        self._reader = threading.Thread(target=self._read_loop, name=f"{self.name}-reader", daemon=True)
-        self._reader.start()
+        self._reader = self.clock.start_thread(self._read_loop, name=f"{self.name}-reader")
         self._connected = True  # requests below need it; Device.connect sets it again
         try:
             self.refresh_status()
@@ -130,7 +131,7 @@ class RobotLineDriver(RobotArm, DigitalIO):
     def _stop_reader(self) -> None:
         self._reader_stop.set()
         if self._reader is not None:
-            self._reader.join(timeout=1.0)
+            self._reader.join(1.0)
             self._reader = None
         self._fail_all("link")
 
@@ -138,9 +139,9 @@ class RobotLineDriver(RobotArm, DigitalIO):
 
     def ping(self) -> float:
         self._require_connection("ping")
-        started = time.perf_counter()
+        started = self.clock.now_s()
         self._request(p.Ping(), lambda r: isinstance(r, p.Pong), what="PING")
-        return time.perf_counter() - started
+        return self.clock.now_s() - started
 
     def pose(self) -> NDArray[np.float64]:
         self._require_connection("pose")
@@ -216,7 +217,7 @@ class RobotLineDriver(RobotArm, DigitalIO):
     def _wait_tracking(self, done: Callable[[p.StateReply], bool], what: str, timeout_s: float, *,
                        fail_when_off: bool = False) -> None:
         """Poll STATUS every tracking_poll_s until `done(reply)`; fail_when_off: tracking ending is an error."""
-        deadline = time.monotonic() + timeout_s
+        deadline = self.clock.now_s() + timeout_s
         while True:
             reply = self._sync_status()
             if done(reply):
@@ -226,10 +227,10 @@ class RobotLineDriver(RobotArm, DigitalIO):
                     raise RobotFaultError(self.name, f"tracking ended while synchronising: controller {reply.state} "
                                                      f"{reply.code or ''}; clear the cause, then reset()")
                 raise RobotTrackingError(self.name, "tracking ended while synchronising (a STOP?); start it again")
-            if time.monotonic() > deadline:
+            if self.clock.now_s() > deadline:
                 raise DeviceTimeoutError(self.name, f"no {what} within {timeout_s:.2f} s (controller: {reply.state}, "
                                                     f"tracking {reply.tracking})")
-            time.sleep(self.tracking_poll_s)
+            self.clock.sleep_s(self.tracking_poll_s)
 
     def _status_with_time(self) -> tuple[p.StateReply, float]:
         reply, slot = self._sync_status(with_slot=True)
@@ -331,7 +332,7 @@ class RobotLineDriver(RobotArm, DigitalIO):
         While waiting, a silent line is probed with PING every `heartbeat_s`, so a dead
         controller raises DeviceTimeoutError within about heartbeat_s + (retries+1)·timeout_s.
         """
-        deadline = time.monotonic() + float(timeout_s)
+        deadline = self.clock.now_s() + float(timeout_s)
         while True:
             with self._moves_cond:
                 record = self._moves.get(move_id)
@@ -344,12 +345,12 @@ class RobotLineDriver(RobotArm, DigitalIO):
                 if self._link_error is not None:
                     raise DeviceNotConnectedError(self.name, f"connection lost while move {move_id} was in progress "
                                                              f"({self._link_error}); the arm may still be moving")
-                remaining = deadline - time.monotonic()
+                remaining = deadline - self.clock.now_s()
                 if remaining <= 0:
                     raise DeviceTimeoutError(self.name, f"move {move_id} did not finish within {timeout_s:.1f} s; "
                                                         "the arm may still be moving: call stop()")
                 self._moves_cond.wait(min(remaining, self.heartbeat_s))
-            if time.monotonic() - self._last_rx > self.heartbeat_s:
+            if self.clock.now_s() - self._last_rx > self.heartbeat_s:
                 try:
                     self.ping()
                 except DeviceTimeoutError as error:
@@ -393,7 +394,7 @@ class RobotLineDriver(RobotArm, DigitalIO):
         attempts = 1 + self.retries
         last_failure, last_line = "timeout", b""
         for _ in range(attempts):
-            slot = _Slot(lambda r: isinstance(r, p.Err) or accepts(r))
+            slot = _Slot(lambda r: isinstance(r, p.Err) or accepts(r), self.clock.event())
             self._write(line, slot, is_stop=is_stop)
             if not slot.done.wait(self.timeout_s):
                 with self._fifo_lock:
@@ -454,7 +455,7 @@ class RobotLineDriver(RobotArm, DigitalIO):
                 return
             if not chunk:
                 continue
-            self._last_rx = time.monotonic()
+            self._last_rx = self.clock.now_s()
             buffer += chunk
             while True:
                 cut = buffer.find(b"\n")
@@ -598,8 +599,8 @@ class RobotLineConfig:
     def channels(self) -> IOChannels:
         return IOChannels(outputs=dict(self.outputs), inputs=dict(self.inputs))
 
-    def build(self) -> RobotLineDriver:
+    def build(self, *, clock: Clock | None = None) -> RobotLineDriver:
         port = serial.serial_for_url(self.port, baudrate=self.baudrate, timeout=READ_POLL_S)
         return RobotLineDriver(port, name=self.name, workspace=self.workspace(), speeds=self.speed_limits(),
                                channels=self.channels(), timeout_s=self.timeout_s, retries=self.retries,
-                               heartbeat_s=self.heartbeat_s)
+                               heartbeat_s=self.heartbeat_s, clock=clock)

@@ -194,3 +194,26 @@ def test_real_and_manual_clocks_share_the_interface():
         make_clock("wall")
     with pytest.raises(ValueError, match="speed"):
         RealTimeClock(float("nan"))
+
+
+def test_a_condition_wakes_its_waiter_when_notified_and_times_out_exactly():
+    clock = VirtualClock()
+    cond = clock.condition()
+    box: dict[str, object] = {"value": 0}
+
+    def waiter() -> None:
+        with cond:
+            box["got"] = cond.wait_for(lambda: box["value"] == 2, 10.0)
+            box["at"] = clock.now_s()
+            box["timed_out"] = cond.wait(0.5)
+            box["end"] = clock.now_s()
+
+    with clock.participate():
+        thread = clock.start_thread(waiter, name="waiter")
+        for value in (1, 2):
+            clock.sleep_s(1.0)
+            with cond:
+                box["value"] = value
+                cond.notify_all()
+        thread.join()
+    assert (box["got"], box["at"], box["timed_out"], box["end"]) == (True, 2.0, False, 2.5)

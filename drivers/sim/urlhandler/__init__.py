@@ -1,0 +1,1 @@
+"""pyserial URL handlers for the simulation (pyserial imports `protocol_<scheme>` from here)."""
