@@ -1,7 +1,7 @@
 """The application on a rotary platform with the robot controller tracking the platform (TRACK ON).
 
 Why: a chain of rest-to-rest MOVELs in the fixed robot frame (the `RobotTrack` design in
-core/planning/mothership.py) strays from the stall-relative path by v_stall·v/2a around every rest
+core/planning/stall_tracking.py) strays from the stall-relative path by v_stall·v/2a around every rest
 point — ≈ 5–6 mm at 0.1 m/s, the whole capture radius of a cup — so it attached no cups at the
 issue's typical speed. Industrial controllers solve this with circular (conveyor) tracking from the
 platform's encoder: docs/protocols/robot.md `TRACK ON cx cy`. From the TRACK ON instant t_on the

@@ -101,7 +101,7 @@ class LegsEnvelope:
         a horizontal translation) carrying the band from its reference pose (origin_xy_mm, phi_rad)
         to where its track has it; the identity for a fixed band. A point fixed to the cow is
         p_robot(t) = T_robot_stall(t) @ p_stall, with p_stall its robot-frame position when the
-        band was at its reference pose (core/planning/mothership.py: at the predicted arrival)."""
+        band was at its reference pose (core/planning/application_targets.py: at the predicted arrival)."""
         t = np.atleast_1d(np.asarray(times_s, float))
         origin, phi = self.frame_at(t)
         yaw = phi - self.phi_rad

@@ -116,7 +116,7 @@ class MotionLimits:
     Per cow: with `per_cow_hock_width` a cow whose record gives her hock width w uses
     ±(w/2 − `hock_margin_mm`) between the legs instead of the worst case ±`envelope_half_width_mm`.
     Rotary: `rotary_follow_stall` — on a moving platform the robot tracks the stall from the entry
-    behind the legs to the exit (`RobotTrack` moves, core/planning/mothership.py), moving relative
+    behind the legs to the exit (`RobotTrack` moves, core/planning/stall_tracking.py), moving relative
     to the cow at `track_speed_mm_s` (entering, leaving, lowering the cups; the rise stays at the
     slow speed), in rest-to-rest segments of at most `track_segment_s` (the static rig leaves it off);
     a cow with a wider band than the worst case is tracked faster, up to `track_speed_max_mm_s`

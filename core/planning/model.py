@@ -21,7 +21,7 @@ Device targets (frames and units of core/effector.py):
   segment also carries `T_stall_flange`, the same pose relative to the stall (the cow's frame at
   the plan's t0), and `stall_time_s`, the clock time at which that stall-relative pose is meant.
   An executor that knows the stall's pose live may re-map `T_stall_flange` at `stall_time_s`;
-  one that does not sends `T_robot_flange` (the prediction). See core/planning/mothership.py.
+  one that does not sends `T_robot_flange` (the prediction). See core/planning/stall_tracking.py.
 - `SetOutputs`: digital outputs {name: on} (vacuum_pad_1..4), then `duration_s` of settling.
 - `CheckAttachment`: read which cups attached; `Wait`: nothing moves for `duration_s`.
 

@@ -31,7 +31,7 @@ from core.planning.model import LinearMove, Plan, RobotMove, RobotTrack, ServoMo
 from core.planning.sampling import motion_duration_s, sample_states, sample_times, track_segment_ends_s
 from core.planning.transfer import transfer_reasons
 
-__all__ = ["PlanCheck", "validate", "envelope_reasons"]
+__all__ = ["PlanCheck", "validate", "envelope_reasons", "refused_if_invalid"]
 
 _TOL_S = 1e-6
 _TOL_MM = 1e-6
@@ -210,3 +210,15 @@ def validate(plan: Plan, workspace: Any, *, constants: EffectorConstants, limits
         reasons += envelope_reasons(plan, constants, limits)
         reasons += transfer_reasons(plan, constants, limits)
     return PlanCheck(not reasons, tuple(reasons))
+
+
+def refused_if_invalid(plan: Plan, workspace: Any, constants: EffectorConstants, limits: MotionLimits) -> Plan:
+    """The plan if it may run (or no workspace is given); else the same plan with no steps and
+    `validate`'s reasons (its steps kept in `info["refused_steps"]`)."""
+    if workspace is None:
+        return plan
+    check = validate(plan, workspace, constants=constants, limits=limits)
+    if check.ok:
+        return plan
+    return Plan(plan.name, (), plan.initial, plan.t0_s, check.reasons, plan.envelope, plan.ceiling_flange_z_mm,
+                dict(plan.info, refused_steps=plan.steps or plan.info.get("refused_steps", ())))
