@@ -85,8 +85,12 @@ class Clock:
         return sim_seconds
 
     def link_clock(self) -> Clock:
-        """The clock a driver's link waits on when the devices' time is this clock (itself, but see ManualClock)."""
-        return self
+        """The clock a serial link's timing runs on when the devices' time is this clock.
+
+        Host time, except on a VirtualClock (its twins answer in-process, in its time): the bytes
+        over a pty or a cable take host time however fast a simulation's clock runs, and a timeout on
+        a stepped ManualClock would fire at once or never."""
+        return HOST_CLOCK
 
     def event(self) -> ClockEvent:
         return _PolledEvent(self)
@@ -167,11 +171,6 @@ class ManualClock(Clock):
 
     def real_seconds(self, sim_seconds: float) -> float:
         return 0.0
-
-    def link_clock(self) -> Clock:
-        # A test steps the devices' physics; the bytes to and from their twins still take host time
-        # (a timeout on a stepped clock would either fire at once or never).
-        return HOST_CLOCK
 
 
 class _ScaledEvent(threading.Event):

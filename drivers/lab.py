@@ -137,7 +137,7 @@ def build_lab(config: Mapping[str, Any] | str | os.PathLike[str] | None = None, 
     else:
         clock = clock or RealTimeClock(1.0)
 
-    link_clock = clock.link_clock()  # what the drivers' timeouts and the twins' links run on
+    link_clock = clock.link_clock()  # the drivers' timeouts and the links: host time unless virtual
     try:
         def port_for(key: str, device_table: Mapping[str, Any]) -> dict[str, Any]:
             values = dict(device_table)

@@ -266,6 +266,9 @@ class VirtualClock(Clock):
     def real_seconds(self, sim_seconds: float) -> float:
         return 0.0
 
+    def link_clock(self) -> VirtualClock:
+        return self  # twins on a virtual clock answer in-process, in clock time
+
     def event(self) -> VirtualEvent:
         return VirtualEvent(self)
 

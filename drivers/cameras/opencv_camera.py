@@ -8,12 +8,12 @@ right gets matching ids, as the thesis's 'Grab and Snap' VI did.
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
+from drivers.clock import HOST_CLOCK
 from drivers.camera import Camera, Frame
 from drivers.errors import ConfigError, DeviceError, DeviceTimeoutError
 from drivers.registry import register_device
@@ -33,7 +33,7 @@ class OpenCvCamera(Camera):
         self._capture: cv2.VideoCapture | None = None
         self._resolution = (0, 0)
         self._frame_id = 0
-        self._origin = time.monotonic()
+        self._origin = HOST_CLOCK.now_s()  # a camera on the host stamps frames in host time
 
     @property
     def resolution(self) -> tuple[int, int]:
@@ -72,7 +72,7 @@ class OpenCvCamera(Camera):
         image = np.ascontiguousarray(image, dtype=np.uint8)
         self._resolution = (image.shape[1], image.shape[0])
         self._frame_id += 1
-        return Frame(self.name, self._frame_id, time.monotonic() - self._origin, image)
+        return Frame(self.name, self._frame_id, HOST_CLOCK.now_s() - self._origin, image)
 
 
 def _as_capture_source(source: str | int) -> str | int:

@@ -428,7 +428,7 @@ class RobotLineDriver(RobotArm, DigitalIO):
             except (serial.SerialException, OSError) as error:
                 self._lose_link(f"write failed: {error}")
             if is_stop:
-                self.last_stop_written_perf_s = time.perf_counter()
+                self.last_stop_written_perf_s = time.perf_counter()  # wall time: the E-stop latency figure
 
     def _refusal(self, what: str, err: p.Err) -> Exception:
         text = f"controller refused {what}: {err.code} {err.text}"

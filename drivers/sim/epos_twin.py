@@ -14,7 +14,6 @@ from __future__ import annotations
 import enum
 import math
 import threading
-import time
 from collections.abc import Callable, Iterable
 
 import numpy as np
@@ -85,6 +84,7 @@ class EposTwin:
             raise ValueError(f"node_id: must be 1..127, got {node_id!r}")
         self.physics = physics
         self.clock = clock
+        self._link_clock = clock.link_clock()
         self.node_id = node_id
         self.gear_ratio = float(gear_ratio)
         self.counts_per_rad = encoder_cpt * 4 * gear_ratio / (2 * math.pi)
@@ -171,7 +171,7 @@ class EposTwin:
 
     def data_received(self, data: bytes) -> bytes:
         with self._lock:
-            now = time.monotonic()
+            now = self._link_clock.now_s()  # the link's time: host time on a pty, clock time in-process
             timeout = self.MUTE_TIMEOUT_S if self._rx is _Rx.MUTE else self.FRAME_TIMEOUT_S
             if self._rx is not _Rx.IDLE and now - self._last_byte_s > timeout:
                 self._rx = _Rx.IDLE  # the rest of that exchange is never coming

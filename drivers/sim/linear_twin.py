@@ -292,7 +292,7 @@ class GrblTwin:
     # -- realtime commands -------------------------------------------------------------------
 
     def _realtime(self, byte: int, now: float) -> bytes:
-        self.realtime_received.append((time.perf_counter(), byte))
+        self.realtime_received.append((time.perf_counter(), byte))  # wall time: a log for latency tests
         if byte == P.STATUS_QUERY[0]:
             return self._reply([self._status_line(now)])
         if byte == P.FEED_HOLD[0]:

@@ -115,7 +115,7 @@ class RobotTwin:
                 line, self._buffer = self._buffer[:cut].rstrip(b"\r"), self._buffer[cut + 1:]
                 if not line.strip():
                     continue
-                self.received.append((time.perf_counter(), line))
+                self.received.append((time.perf_counter(), line))  # wall time: a log for latency tests
                 out.append(self._answer(line))
             return b"".join(out)
 
