@@ -122,6 +122,43 @@ class Clock:
             self.sleep_s(min(poll_s, remaining))
 
 
+class ClockBarrier:
+    """threading.Barrier's wait/abort on a clock's condition (timeouts in clock seconds)."""
+
+    def __init__(self, clock: Clock, parties: int) -> None:
+        if parties < 1:
+            raise ValueError(f"parties: must be >= 1, got {parties}")
+        self._clock = clock
+        self._cond = clock.condition(clock.rlock())
+        self.parties = parties
+        self._arrived = 0
+        self._broken = False
+
+    def wait(self, timeout_s: float | None = None) -> None:
+        with self._cond:
+            if self._broken:
+                raise threading.BrokenBarrierError
+            self._arrived += 1
+            if self._arrived >= self.parties:
+                self._cond.notify_all()
+                return
+            deadline = None if timeout_s is None else self._clock.now_s() + timeout_s
+            while self._arrived < self.parties and not self._broken:
+                remaining = None if deadline is None else deadline - self._clock.now_s()
+                if remaining is not None and remaining <= 0:
+                    self._broken = True
+                    self._cond.notify_all()
+                    break
+                self._cond.wait(remaining)
+            if self._broken:
+                raise threading.BrokenBarrierError
+
+    def abort(self) -> None:
+        with self._cond:
+            self._broken = True
+            self._cond.notify_all()
+
+
 # The name the simulation used before there was one clock for everything.
 SimClock = Clock
 
@@ -243,5 +280,5 @@ def make_clock(kind: str = "real", *, speed: float = 1.0) -> Clock:
     raise ValueError(f"clock: expected 'real' or 'virtual', got {kind!r}")
 
 
-__all__ = ["Clock", "ClockEvent", "ClockThread", "Deadline", "HOST_CLOCK", "ManualClock", "RealTimeClock", "SimClock",
+__all__ = ["Clock", "ClockBarrier", "ClockEvent", "ClockThread", "Deadline", "HOST_CLOCK", "ManualClock", "RealTimeClock", "SimClock",
            "make_clock"]

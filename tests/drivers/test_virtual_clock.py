@@ -217,3 +217,31 @@ def test_a_condition_wakes_its_waiter_when_notified_and_times_out_exactly():
                 cond.notify_all()
         thread.join()
     assert (box["got"], box["at"], box["timed_out"], box["end"]) == (True, 2.0, False, 2.5)
+
+
+def test_a_barrier_releases_all_at_the_last_arrival_and_breaks_on_abort_or_timeout():
+    from drivers.clock import ClockBarrier
+
+    clock = VirtualClock()
+    barrier = ClockBarrier(clock, 3)
+    released: list[tuple[str, float]] = []
+
+    def party(name: str, delay_s: float) -> None:
+        clock.sleep_s(delay_s)
+        barrier.wait(10.0)
+        released.append((name, clock.now_s()))
+
+    with clock.participate():
+        threads = [clock.start_thread(party, name=n, args=(n, d)) for n, d in (("a", 0.1), ("b", 0.7), ("c", 0.3))]
+        for thread in threads:
+            thread.join()
+        assert sorted(released) == [("a", 0.7), ("b", 0.7), ("c", 0.7)]
+        lonely = ClockBarrier(clock, 2)
+        with pytest.raises(threading.BrokenBarrierError):
+            lonely.wait(0.5)
+        assert clock.now_s() == pytest.approx(1.2)
+        aborted = ClockBarrier(clock, 2)
+        clock.start_thread(lambda: (clock.sleep_s(0.2), aborted.abort()), name="aborter")
+        with pytest.raises(threading.BrokenBarrierError):
+            aborted.wait(5.0)
+        assert clock.now_s() == pytest.approx(1.4)
