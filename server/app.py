@@ -47,7 +47,8 @@ def _build_executor(services: Services) -> Any:
     except ImportError:
         log.warning("server.executor is not available: apply/jobs answer 503")
         return None
-    return JobExecutor(services.lab, on_event=services.on_executor_event, on_plan=services.on_plan)
+    return JobExecutor(services.lab, on_event=services.on_executor_event, on_plan=services.on_plan,
+                       latch=services.estop_latch)  # one E-stop latch for the console and the executor
 
 
 def _bring_up(services: Services) -> None:
@@ -125,6 +126,8 @@ def create_app(settings: Settings | None = None, *, lab: Any = None, executor: A
                 services.executor = _build_executor(services)
             else:
                 services.executor = executor
+                if executor is not None and getattr(executor, "latch", None) is not None:
+                    services.estop_latch = executor.latch  # its latch is the console's: one latch
             if settings.viser_port is not None:
                 services.scene3d = _start_scene(the_lab, settings)
             services.monitor = StateMonitor(services)

@@ -23,6 +23,7 @@ import numpy as np
 from server.auth import TokenStore
 from server.camera_hub import SIDES, CameraHub, FrameNotBufferedError
 from server.events import EventBus, jsonable
+from server.executor.latch import EstopLatch
 from server.recording import Recorder
 from server.settings import Settings
 from server.storage.cows import CowRecords
@@ -74,7 +75,8 @@ class Services:
     selection: dict[str, Any] | None = None   # the JSON of the latest selection
     selection_result: Any = None              # its SelectionResult (the executor's input)
     faults: deque = field(default_factory=lambda: deque(maxlen=50))
-    estop_latch: dict[str, Any] = field(default_factory=lambda: {"latched": False, "source": None, "at": None})
+    # the one E-stop latch (server/executor/latch.py), shared with the executor (the app gives it this one)
+    estop_latch: EstopLatch = field(default_factory=EstopLatch)
     tracker: Any = None                       # server.teat_tracking.ConsoleTracker (made on first use)
     _lock: threading.RLock = field(default_factory=threading.RLock)
 
@@ -258,10 +260,9 @@ class Services:
                     stopped.append(name)
                 except Exception as error:  # noqa: BLE001 - stop the others anyway
                     errors.append(f"{name}: {error}")
-        latch = {"latched": True, "source": source, "at": _now_iso()}
-        with self._lock:
-            self.estop_latch = latch
-        entry = {**latch, "stopped": stopped, "errors": errors}
+        self.estop_latch.latch(source)  # the executor's estop latched this same object already, if it ran
+        entry = {"latched": True, "source": source, "at": _now_iso(), "latched_by": self.estop_latch.source,
+                 "stopped": stopped, "errors": errors}
         try:
             self.recorder.record("estop", entry, actor=source)
         finally:
@@ -271,7 +272,7 @@ class Services:
     def reset(self, actor: str) -> dict[str, Any]:
         errors: list[str] = []
         if self.executor is not None:
-            self.executor.reset()  # may raise (e.g. a job still running) → the router says why
+            self.executor.reset()  # may raise (e.g. a job still running) → the router says why; clears the latch
         else:
             for name, action in (("robot", lambda: self.lab.robot.reset()),
                                  ("linear", lambda: self.lab.linear.resume()),
@@ -280,28 +281,25 @@ class Services:
                     action()
                 except Exception as error:  # noqa: BLE001
                     errors.append(f"{name}: {error}")
-        with self._lock:
-            self.estop_latch = {"latched": False, "source": None, "at": None}
+            self.estop_latch.clear()  # (with an executor its reset cleared it: clearing again could drop a new stop)
         entry = {"by": actor, "at": _now_iso(), "errors": errors}
         self.recorder.record("reset", entry, actor=actor)
         self.bus.publish("reset", entry)
         return entry
 
     def estop_state(self, executor_state: dict[str, Any] | None = None) -> dict[str, Any]:
-        with self._lock:
-            latch = dict(self.estop_latch)
+        """{latched, source (who latched it first), latched_by (the same), at, last_stop (the executor's report)}."""
+        latch = self.estop_latch
+        source, at = latch.source, latch.at_wall_s
+        state = {"latched": source is not None, "source": source, "latched_by": source,
+                 "at": None if at is None else datetime.fromtimestamp(at, UTC).isoformat(timespec="milliseconds")}
         if self.executor is not None:
             try:
-                state = executor_state if isinstance(executor_state, dict) else self.executor.state()
-                latched_by = state.get("latched_by")
-                latch["latched"] = latched_by is not None
-                latch["latched_by"] = latched_by
-                if latched_by is not None and latch.get("source") is None:
-                    latch["source"] = latched_by
-                latch["last_stop"] = state.get("estop")
+                executor = executor_state if isinstance(executor_state, dict) else self.executor.state()
+                state["last_stop"] = executor.get("estop")
             except Exception:  # noqa: BLE001
                 pass
-        return latch
+        return state
 
 
 class StateMonitor:

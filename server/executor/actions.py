@@ -37,6 +37,7 @@ from drivers.errors import DeviceFaultError, DeviceTimeoutError
 from drivers.servo import ServoState
 from server.executor.errors import EstopLatchedError
 from server.executor.guard import TargetGuard
+from server.executor.latch import EstopLatch
 
 TICK_S = 0.002       # wall seconds between polls near a move's planned end (and of the robot's event flag)
 SLOW_TICK_S = 0.01   # wall seconds between polls of a serial device earlier in the move (faults are still seen)
@@ -51,27 +52,29 @@ class StepTimeout(DeviceTimeoutError):
 
 
 class SendGate:
-    """Closed by a latched E-stop; counts sends so the E-stop path can tell if one slipped through.
+    """Closed while the E-stop latch is latched; counts sends so the E-stop path can tell if one slipped through.
 
     Sends to different devices run at the same time (each device has its own link and driver
     lock; the arm-following threads, server/executor/following.py, send to five drives at once):
     `send()` checks the latch and registers the send in one step, `held()` (the E-stop path)
     waits until no send is in flight — so a send that passed the latch check before the E-stop
-    closed the gate has ended, and bumped `epoch`, before `held()` returns.
+    latched has ended, and bumped `epoch`, before `held()` returns. The latch is the executor's
+    (server/executor/latch.py), not a copy: latching it closes the gate at once.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, latch: EstopLatch) -> None:
+        self.latch = latch
         self._lock = threading.Lock()
         self._idle = threading.Condition(self._lock)
         self._in_flight = 0
-        self.latched_by: str | None = None
         self.epoch = 0
 
     @contextmanager
     def send(self) -> Iterator[None]:
         with self._lock:
-            if self.latched_by is not None:
-                raise EstopLatchedError(self.latched_by)
+            source = self.latch.source
+            if source is not None:
+                raise EstopLatchedError(source)
             self._in_flight += 1
         try:
             yield

@@ -130,6 +130,7 @@ from server.executor.following import ArmFollower, TeatTrack, backlash_compensat
 from server.executor.guard import TargetGuard
 from server.executor.reattach import reattach_missed_cups
 from server.executor.job import FINAL_STATES, Job
+from server.executor.latch import EstopLatch
 
 log = logging.getLogger(__name__)
 
@@ -250,14 +251,17 @@ class JobExecutor:
 
     def __init__(self, lab: Any, limits: MotionLimits | None = None, *, on_event: Callable[[dict], Any] | None = None,
                  cup_sensor: Callable[[int], bool] | None = None,
-                 on_plan: Callable[[Plan, str], Any] | None = None) -> None:
+                 on_plan: Callable[[Plan, str], Any] | None = None, latch: EstopLatch | None = None) -> None:
         self.lab = lab
         # Told each plan as it starts to run ("retrieval" or "application"): the 3D view draws its path.
         self.on_plan = on_plan
         self.limits = limits if limits is not None else MotionLimits.from_mapping(lab.motion_table)
         self.clock = lab.clock
         self.on_event = on_event
-        self.gate = SendGate()
+        # the one E-stop latch (server/executor/latch.py): given by whoever else must see it (the API's
+        # Services), else the executor's own; the send gate reads the same object
+        self.latch = latch if latch is not None else EstopLatch()
+        self.gate = SendGate(self.latch)
         self.cups = cup_source_for(lab, cup_sensor=cup_sensor)
         self._observe_lock = threading.RLock()
         self.actions = DeviceActions(lab, self.limits, self.gate, observe=self._observe_quietly,
@@ -269,7 +273,6 @@ class JobExecutor:
         self._jobs: dict[str, Job] = {}
         self._order: list[str] = []
         self._run: _Run | None = None
-        self._latched_by: str | None = None
         self._last_stop: StopReport | None = None
         self._last_cups: list[dict[str, Any]] | None = None
         self._observed_s = -math.inf  # clock time of the last cup observation (the world brought up to it)
@@ -361,9 +364,7 @@ class JobExecutor:
         """E-stop: stop every device at once, latch, end the job. Returns the stop report (latency)."""
         requested = time.perf_counter()
         epoch = self.gate.epoch
-        self.gate.latched_by = self.gate.latched_by or source  # close the gate before anything else
-        if self._latched_by is None:  # no lock here: a planner holding it must not delay the stop
-            self._latched_by = source
+        self.latch.latch(source)  # closes the gate before anything else; no lock: a planner must not delay the stop
         report = self._stop_all(source, requested_perf_s=requested)
         with self.gate.held():
             if self.gate.epoch != epoch:  # a send was on the wire while the stops went out: stop again
@@ -371,8 +372,6 @@ class JobExecutor:
                 report.written_perf_s.update({f"{k} (again)": v for k, v in again.written_perf_s.items()})
                 report.errors.update(again.errors)
         with self._lock:
-            if self._latched_by is None:
-                self._latched_by = source
             self._last_stop = report
             run = self._run
             if run is not None:
@@ -393,7 +392,7 @@ class JobExecutor:
         with self._lock:
             run = self._run
         if run is not None and run.thread is not None and not run.job.finished:
-            if self._latched_by is None:
+            if not self.latch.is_latched:
                 raise JobBusyError(run.job.job_id, run.job.state)
             run.thread.join(timeout_s)
             if run.thread.is_alive():
@@ -422,9 +421,7 @@ class JobExecutor:
             except DeviceError as error:
                 raise ResetRefusedError(f"the robot controller did not stop tracking the platform: {error}") from error
         with self._lock:
-            was = self._latched_by
-            self._latched_by = None
-            self.gate.latched_by = None
+            was = self.latch.clear()
         self._emit("reset", None, cleared=was)
         return self.state()
 
@@ -443,8 +440,9 @@ class JobExecutor:
         with self._lock:
             run = self._run
             active = run is not None and not run.job.finished
-            if self._latched_by is not None:
-                state = "fault" if self._latched_by.startswith("fault") else "estopped"
+            latched_by = self.latch.source
+            if latched_by is not None:
+                state = "fault" if latched_by.startswith("fault") else "estopped"
             else:
                 state = run.job.state if active else "idle"
             return {
@@ -452,7 +450,7 @@ class JobExecutor:
                 "job_id": run.job.job_id if run is not None else None,
                 "job_state": run.job.state if run is not None else None,
                 "busy": active,
-                "latched_by": self._latched_by,
+                "latched_by": latched_by,
                 "estop": None if self._last_stop is None else self._last_stop.as_dict(),
                 "cups": self._last_cups,
             }
@@ -502,8 +500,9 @@ class JobExecutor:
     # ------------------------------------------------------------------------------------
 
     def _refuse_if_busy_or_latched(self) -> None:
-        if self._latched_by is not None:
-            raise EstopLatchedError(self._latched_by)
+        latched_by = self.latch.source
+        if latched_by is not None:
+            raise EstopLatchedError(latched_by)
         run = self._run
         if run is not None and not run.job.finished:
             raise JobBusyError(run.job.job_id, run.job.state)
@@ -648,23 +647,20 @@ class JobExecutor:
                 self._end_conveyor(run)
                 self._park(run)
             except _Estopped:
-                final, reason = "aborted", f"E-stop ({self._latched_by or self.gate.latched_by})"
+                final, reason = "aborted", f"E-stop ({self.latch.source})"
                 job.retracted = False
                 self._settle_threads(run)
             except _Abort as abort:
                 final, reason = "aborted", str(abort)
                 self._emit("abort", run, reason=reason)
                 job.retracted = self._stop_and_retract(run, reason)
-                if self._latched_by is not None and not job.retracted:
-                    reason += f"; then E-stop ({self._latched_by})"
+                if self.latch.is_latched and not job.retracted:
+                    reason += f"; then E-stop ({self.latch.source})"
             except _Failure as failure:
                 final, reason = "fault", str(failure)
                 self._emit("fault", run, reason=reason)
                 job.retracted = self._stop_and_retract(run, reason, fault=True)
-                with self._lock:
-                    if self._latched_by is None:
-                        self._latched_by = f"fault: {reason}"[:300]
-                        self.gate.latched_by = self._latched_by
+                self.latch.latch(f"fault: {reason}"[:300])  # kept if an E-stop latched first
         except Exception as error:  # noqa: BLE001 - whatever happens, the job must end and report
             log.exception("job %s: unexpected error", job.job_id)
             final, reason = "fault", f"executor error: {type(error).__name__}: {error}"
@@ -1369,7 +1365,7 @@ class JobExecutor:
         cancel = threading.Event()
 
         def check() -> None:
-            if self._latched_by is not None:
+            if self.latch.is_latched:
                 raise _Estopped()
 
         def follow(name: str, T_from: NDArray[np.float64], Q_to: NDArray[np.float64], **kw: Any) -> NDArray[np.float64]:
@@ -1525,7 +1521,7 @@ class JobExecutor:
         feed = self.limits.linear_speed_mm_s * 60.0
         sent = 0
         try:
-            while not stop.is_set() and not run.cancel.is_set() and self._latched_by is None:
+            while not stop.is_set() and not run.cancel.is_set() and not self.latch.is_latched:
                 tick = self.clock.now_s()
                 seen = run.teat_watch()  # type: ignore[misc]
                 if seen is not None:
@@ -1622,7 +1618,7 @@ class JobExecutor:
     def _fail_step(self, run: _Run, step: Step, error: BaseException) -> None:
         if isinstance(error, _Abort):
             raise error
-        if isinstance(error, EstopLatchedError) or self._latched_by is not None:
+        if isinstance(error, EstopLatchedError) or self.latch.is_latched:
             raise _Estopped()
         kind = "timeout" if isinstance(error, (StepTimeout, TimeoutError)) or "Timeout" in type(error).__name__ else "fault"
         raise _Failure(f"step {step.name!r} ({step.phase}): device {kind}: {type(error).__name__}: {error}", error)
@@ -1665,7 +1661,7 @@ class JobExecutor:
     # -- safety --------------------------------------------------------------------------
 
     def _check_safety(self, run: _Run) -> None:
-        if self._latched_by is not None or self.gate.latched_by is not None:
+        if self.latch.is_latched:
             raise _Estopped()
         if run.abort_reason is not None:
             raise _Abort(run.abort_reason)
@@ -1730,7 +1726,7 @@ class JobExecutor:
         report = self._stop_all(f"{'fault' if fault else 'abort'}: {reason}"[:200])
         run.job.stop = report.as_dict()
         self._settle_threads(run)
-        if self._latched_by is not None:
+        if self.latch.is_latched:
             return False
         try:
             self._recover_devices()
@@ -1749,10 +1745,7 @@ class JobExecutor:
             return False
 
     def _latch_after_failure(self, run: _Run, why: str) -> None:
-        with self._lock:
-            if self._latched_by is None:
-                self._latched_by = f"fault: {why}"[:300]
-                self.gate.latched_by = self._latched_by
+        self.latch.latch(f"fault: {why}"[:300])
         self._emit("fault", run, reason=why)
 
     def _recover_devices(self, timeout_s: float = 5.0) -> None:
@@ -1812,7 +1805,7 @@ class JobExecutor:
         fast = limits.robot_fast_speed_mm_s
 
         def check() -> None:
-            if self._latched_by is not None:
+            if self.latch.is_latched:
                 raise _Estopped()
 
         def move_to(pose: NDArray[np.float64], guard: TargetGuard = guard) -> None:

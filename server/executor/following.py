@@ -350,7 +350,7 @@ class ArmFollower:
         return False
 
     def _running(self) -> bool:
-        return not self._stop.is_set() and not self.cancel.is_set() and self.ex._latched_by is None  # noqa: SLF001
+        return not self._stop.is_set() and not self.cancel.is_set() and not self.ex.latch.is_latched
 
     def _guarded(self, fn: Callable[..., None], args: tuple) -> None:
         try:
