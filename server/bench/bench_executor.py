@@ -201,7 +201,7 @@ def _run_cow(lab: Any, executor: JobExecutor, limits: MotionLimits, schedule: st
     record.update(state=job["state"], reason=job["reason"], cups=job["cups"], cups_on_s=job["cups_on_time_s"],
                   planned_cups_on_s=planned_on, errors=job["placement_error_mm"], from_neutral_s=from_neutral,
                   planned_from_neutral_s=planned["application_to_release_s"],
-                  last_look_shift_mm=planned.get("last_look_shift_mm"), arm_follow=planned.get("arm_follow"),
+                  arm_follow=planned.get("arm_follow"),
                   tracked_shift_mm=planned.get("tracked_shift_mm"), park=planned.get("park"),
                   retrieval_steps=[s["name"] for s in job["steps"] if s["phase"] == "retrieving"],
                   reattach=planned.get("reattach"),

@@ -6,8 +6,9 @@ links' wall-clock time count × speed in simulated time, during which the stall 
 faster clock is a harsher test than the hardware would see), with the default motion limits of config/motion.toml and
 `rotary.follow_stall = true` (printed, and in each figure's `extra`). By default the robot
 controller tracks the platform from its encoder (`rotary.conveyor_tracking`, TRACK ON:
-core/planning/conveyor.py, server/executor/conveyor.py); `MOTHERSHIP_BENCH_ROTARY_CONVEYOR=0` runs
-the older chain of rest-to-rest MOVEL segments instead, for comparison.
+core/planning/conveyor.py, server/executor/conveyor.py) — the only way the executor runs a rotary
+job (the older chain of rest-to-rest MOVEL segments is retired from the executor; its planned
+figures are still in the cycle bench).
 
 What a rotary installation does, per stall (`run_rotary_cow`):
 - the carousel turns continuously (drivers.sim.herd.Carousel: the stall comes in from upstream,
@@ -230,8 +231,7 @@ def run_rotary_cow(lab: Any, executor: JobExecutor, limits: MotionLimits, cow: i
             record["conveyor"]["wait_s"] = plan.info.get("conveyor_wait_s")
     record.update(state=job["state"], reason=job["reason"], cups=job["cups"], cups_on_s=job["cups_on_time_s"],
                   cycle_s=(job["ended_s"] or clock.now_s()) - job["created_s"], errors=job["placement_error_mm"],
-                  track_late_ms=planned.get("track_late_ms"), track_delay_ms=planned.get("track_delay_ms"),
-                  track_catch_up_ms=planned.get("track_catch_up_ms"), planning_wall_s=planned.get("planning_wall_s"))
+                  planning_wall_s=planned.get("planning_wall_s"))
     record["job_id"] = job_id
     if recover and job["state"] != "done" and executor.state()["latched_by"]:
         executor.reset()
@@ -275,12 +275,10 @@ def _figures(kind: str, all_rows: list[dict[str, Any]], extra: dict[str, Any], w
     cups_on = [float(r["cups_on_s"]) for r in rows if r.get("cups_on_s") is not None and r["state"] == "done"]
     cycles = [float(r["cycle_s"]) for r in rows if r.get("cycle_s") is not None and r["state"] == "done"]
     refusals = [f"cow {r['cow']}: {(r.get('reasons') or [r.get('reason')])[0]}" for r in rows if r["state"] != "done"]
-    late = [max(r["track_late_ms"].values()) for r in rows if r.get("track_late_ms")]
     ex = {**extra, "states": states, "not_done": refusals[:10],
           "hock_widths_mm": [r.get("hock_width_mm") for r in rows],
           "clicked_upstream_mm": [r.get("clicked_upstream_mm") for r in rows],
-          "bands": sorted({str(r.get("band")) for r in rows if r.get("band")})[:3],
-          "track_late_ms_max": max(late) if late else None}
+          "bands": sorted({str(r.get("band")) for r in rows if r.get("band")})[:3]}
     speed = extra["stall_speed_mm_s"]
     return [
         Figure(BENCH, f"{kind}_attach_success", 100.0 * rate, "%", total,
@@ -316,8 +314,6 @@ def run(context: BenchContext) -> list[Figure]:
     figures: list[Figure] = []
     try:
         limits = replace(MotionLimits.from_mapping(lab.motion_table), rotary_follow_stall=True)
-        if _env("CONVEYOR", 1.0) == 0.0:
-            limits = replace(limits, rotary_conveyor_tracking=False)
         ws = lab.robot.workspace
         extra = {"limits": limits.to_mapping(), "clock_speed": clock_speed, "stall_speed_mm_s": stall_speed,
                  "platform_radius_mm": ROTARY_RADIUS_MM, "click_sigma_px": CLICK_SIGMA_PX, "seed": context.seed,

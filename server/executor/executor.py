@@ -33,29 +33,23 @@ Safety, checked every tick while a plan runs:
   soft reset/unlock, servo fault reset/enable); if they come back, retract as for an abort; the
   job ends `fault` and the executor latches (source "fault: ...") until `reset()` — an operator
   must look at a fault before the next cow. If they do not come back, nothing moves.
-- Arm following (static stall): from the end of the approach to the top of the rise each drive
-  re-aims its cup at its teat predicted for when the command takes effect — one thread per drive,
-  `ArmFollower` in server/executor/following.py (the robot does not shift: no last look).
+- Arm following: from the end of the approach to the top of the rise each drive re-aims its cup
+  at its teat predicted for when the command takes effect — one thread per drive, `ArmFollower` in
+  server/executor/following.py (the robot itself never shifts).
 - Re-attach (static stall, arms following): at the top of the rise, before the pads let go, a
   cup no teat went into (`cups.engaged()`: the milk-line vacuum sensor; the world in simulation)
   is tried again — the cups go back down the planned rise, the missed cups' arms re-aim along the
   cameras' line of sight, the rise is made again, up to `limits.reattach_attempts` times, all
   inside the rise step so every abort check above keeps running (server/executor/reattach.py).
-- Rotary plans keep the older path: a last look before the rise shifts the robot by the udder's
-  mean displacement (`_last_look`), and one loop re-aims the arms during the rise (`_follow_arms`).
+- Rotary (a platform prediction, `predict_tips_at`): only with the controller tracking the
+  platform (TRACK ON, server/executor/conveyor.py): the static routine runs in the platform's
+  frame C, arms following included. Without `[rotary] follow_stall` and `conveyor_tracking` a
+  rotary job is refused (the RobotTrack segment chain and the predicted static plan with its last
+  look are retired); a plan with a RobotTrack step, or any action the executor does not know, is
+  refused by check_plan, never skipped. If TRACK ON comes late and the plan for the actual
+  instant finds no valid plan, the job aborts with the planner's reasons.
 - Park: after an application whose cups all left their pads the robot goes to the park pose
   below the stand (`limits.park_at_stand`, `_park`); the next retrieval starts there.
-- RobotTrack (rotary): segments in order, each after its offset and the previous EVT DONE, late
-  ones re-solve their speed, abort when the stall cannot be caught, see `_robot_track`. A plan
-  with an action the executor does not know is refused (check_plan), never skipped.
-- Stall drift (rotary, tracked plans): whenever the robot stands still (between two MOVELs, or
-  waiting for late arms) with part of the effector between the hind legs, the plan's stall motion
-  says where it is relative to the cow; the job aborts as soon as the drift by the time its next
-  move can start (link + the abort's own reaction) would exceed the slack the plan leaves beside
-  the effector in the band over the next move, less DRIFT_MARGIN_MM (`_stall_drift_check`; the
-  reason names both in mm). The retract then follows the stall (`_retract_with_stall`: down by the
-  stroke, hold while the arms fold, leave to the exit behind the legs, out to neutral).
-- A late rotary start whose re-plan finds no valid plan aborts with the planner's reasons.
 - Cups: every state change of any cup is an event; each job reports its four cups at the end,
   with their placement errors at the top of the stroke where the world (ground truth) is known.
 
@@ -72,29 +66,22 @@ import math
 import threading
 import time
 import uuid
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from core.effector import actuator_targets_from_joints, arm_inverse, joints_from_actuators
-from core.planning.durations import (
-    linear_move_duration_s,
-    robot_segment_length_mm,
-    servo_move_duration_s,
-    speed_for_duration,
-)
+from core.effector import joints_from_actuators
+from core.planning.durations import robot_segment_length_mm
 from core.motion_profile import TrapezoidalProfile
 from core.planning.conveyor import (ConveyorFrame, conveyor_plan_reasons, is_conveyor_plan, plan_conveyor_application,
                                     workspace_in_C)
 from core.planning.limits import MotionLimits
 from core.planning.envelope import envelope_violations
-from core.planning.mothership import _track_step, neutral_pose, plan_application, plan_park, plan_retrieval
+from core.planning.mothership import neutral_pose, plan_application, plan_park, plan_retrieval
 from core.planning.plan import (
-    PHASES,
     CheckAttachment,
     DeviceState,
     LinearMove,
@@ -105,9 +92,6 @@ from core.planning.plan import (
     SetOutputs,
     Step,
     Wait,
-    sample_states,
-    sample_times,
-    track_segment_ends_s,
     validate,
 )
 from core.validation import as_array
@@ -126,10 +110,10 @@ from server.executor.errors import (
     TargetRefusedError,
 )
 from server.executor.estop import StopAll, StopReport
-from server.executor.following import ArmFollower, TeatTrack, backlash_compensated
+from server.executor.following import ArmFollower, TeatTrack
 from server.executor.guard import TargetGuard
 from server.executor.reattach import reattach_missed_cups
-from server.executor.job import FINAL_STATES, Job
+from server.executor.job import Job
 from server.executor.latch import EstopLatch
 
 log = logging.getLogger(__name__)
@@ -137,32 +121,11 @@ log = logging.getLogger(__name__)
 SCHEDULES = ("sequential", "overlapped")
 COW_PHASES = ("approaching", "positioning", "applying", "releasing")  # cow-movement input aborts here
 WATCH_PHASES = ("approaching", "positioning", "applying")             # tracked teats abort here (§2.2.1)
-LAST_LOOK_SAMPLES = 5     # tracked-tip reads averaged for the last look before the rise
-LAST_LOOK_MIN_MM = 0.3    # smaller shifts are not worth a move
 APPLICATION_PHASES = ("approaching", "positioning", "applying", "releasing", "retracting")
 INPUT_POLL_S = 0.01       # wall seconds between reads of the estop / cow_movement inputs
 OBSERVE_S = 0.02          # wall seconds between cup observations while nothing is sent
-KNOWN_ACTIONS = (RobotMove, RobotTrack, LinearMove, ServoMove, SetOutputs, CheckAttachment, Wait)
-ROBOT_ACTIONS = (RobotMove, RobotTrack)
-TRACK_LATE_S = 0.001      # a tracking segment sent later than this re-solves its speed to end on time
-TRACK_CATCH_UP_LINK_S = 0.01  # clock s assumed between solving a catch-up move and the robot starting it
-# Stall drift (a tracked plan, the effector between the legs): while the robot stands still the stall
-# carries the cow sideways past it; `_stall_drift_check` aborts once the drift by the time the next
-# move can start would use up the band's slack (no fixed allowed lateness: slack / stall speed).
-DRIFT_MARGIN_MM = 1.0        # kept free beside the effector beyond the plan's own excursions
-DRIFT_LINK_S = 0.05          # clock s: a MOVEL's link, and the robot ramping up to the stall's speed (v / a)
-# wall s an abort takes to stop, recover and plan the retract (× clock speed). Measured on the twins (2
-# cores, load ≈ 1-2), decision → the retract's first MOVEL accepted: 0.027 s at 1×, 0.215 s of clock at 4×
-# (0.054 s wall, before the retract stopped reading every drive first); with room for a busier host
-# (0.05 s wall let the true effector out of the band by 0.2 mm at 4× with a second job running).
-DRIFT_REACTION_WALL_S = 0.07
-DRIFT_WINDOW_S = 0.1         # clock s before a rest's planned time whose arm states count (arms run late)
-DRIFT_CHECK_WALL_S = 0.005   # wall s between drift checks from the plan loop (numpy holds the GIL)
-TRACK_MAX_END_LATE_S = 0.1  # ...and one that cannot, even flat out, ends at most this late, else the job aborts
-FOLLOW_PERIOD_S = 0.05   # clock seconds between arm-following updates during the rise
-FOLLOW_HISTORY = 5       # watch samples in the constant-velocity fit (0.25 s at 20 reads/s)
-FOLLOW_LINK_S = 0.03     # clock seconds from a following command to the drives moving (links, profile)
-FOLLOW_MIN_MM = 0.1      # smaller arm corrections are not sent
+KNOWN_ACTIONS = (RobotMove, LinearMove, ServoMove, SetOutputs, CheckAttachment, Wait)
+ROBOT_ACTIONS = (RobotMove,)
 TeatWatch = Callable[[], "ArrayLike | None"]
 TipsPredictor = Callable[[float], ArrayLike]
 
@@ -175,34 +138,10 @@ class _Abort(Exception):
     pass
 
 
-@dataclass
-class _StallRest:
-    """Where the robot stands relative to the moving stall, between two moves of a tracked plan.
-
-    `pose` (4, 4): the robot frame pose it stands at since clock `since_s` (None: moving);
-    `slack_mm`: the room the plan leaves beside the effector in the legs band over the next move
-    (its own excursions and DRIFT_MARGIN_MM taken off); `base_mm`: the worst excess (≤ 0) of the
-    standing effector at `since_s`; `x_L` / `theta` (K, 4): the arm states that may be there;
-    `next_s`: when the next move is due (None: as soon as possible)."""
-
-    plan: Plan
-    pose: NDArray[np.float64] | None = None
-    since_s: float = 0.0
-    slack_mm: float = math.inf
-    base_mm: float = -math.inf
-    x_L: NDArray[np.float64] | None = None
-    theta: NDArray[np.float64] | None = None
-    next_s: float | None = None
-    lateral_mm_s: float = 0.0
-    plan_time_s: float = 0.0
-    ready: bool = False
-    where: str = ""
-
-
-class _WorkspaceEnd(Exception):
-    """Following the stall out would take the robot past its workspace (the stall went too far)."""
-
-
+# Why a rotary job (a platform prediction) is refused when the controller is not to track the platform.
+ROTARY_NEEDS_CONVEYOR = ("a rotary job (a platform prediction) runs only with the controller tracking the platform: "
+                         "set [rotary] follow_stall = true and conveyor_tracking = true, and give a prediction that "
+                         "knows its platform (core.tracking.platform.StallPrediction)")
 # Clock seconds from TRACK ON to the plan that runs: the controller's synchronisation (0.24 s at
 # 0.1 m/s, docs/protocols/robot.md) and one STATUS; the re-plan's own time is added per job.
 CONVEYOR_SYNC_ALLOWANCE_S = 0.35
@@ -535,6 +474,11 @@ class JobExecutor:
         guard = self.guard_for(plan)
         for step in plan.steps:
             a = step.action
+            if isinstance(a, RobotTrack):  # retired: the controller tracks the platform (conveyor.py)
+                reasons.append(f"step {step.name!r}: the executor no longer runs RobotTrack segment chains; a "
+                               "rotary plan runs with the controller tracking the platform ([rotary] "
+                               "follow_stall = true, conveyor_tracking = true)")
+                continue
             if not isinstance(a, KNOWN_ACTIONS):  # never skip a step silently: refuse the plan
                 reasons.append(f"step {step.name!r}: the executor does not know the action {type(a).__name__}")
                 continue
@@ -542,9 +486,6 @@ class JobExecutor:
                 if isinstance(a, RobotMove):
                     for pose in a.path:
                         guard.check_robot(pose)
-                elif isinstance(a, RobotTrack):  # every segment's pose, before the step starts
-                    for seg in a.segments:
-                        guard.check_robot(seg.T_robot_flange)
             except TargetRefusedError as error:
                 reasons.append(f"step {step.name!r}: {error}")
         return list(dict.fromkeys(reasons))
@@ -572,9 +513,10 @@ class JobExecutor:
                                              schedule=run.schedule,  # type: ignore[arg-type]
                                              start=run.retrieval.final_state(), workspace=self.lab.robot.workspace)
             return self._checked(plan, "application plan")
+        if predict is not None:  # the RobotTrack segment chain and the predicted static plan are retired
+            raise NoValidPlanError([ROTARY_NEEDS_CONVEYOR], "application plan")
         plan = plan_application(tips, self.lab.effector, self.limits, schedule=run.schedule,  # type: ignore[arg-type]
-                                start=run.retrieval.final_state(), t0_s=t0_s, predict_tips_at=predict,
-                                workspace=self.lab.robot.workspace)
+                                start=run.retrieval.final_state(), t0_s=t0_s, workspace=self.lab.robot.workspace)
         return self._checked(plan, "application plan")
 
     def _application_t0(self, run: _Run) -> float:
@@ -715,40 +657,13 @@ class JobExecutor:
         self._check_safety(run)
 
     def _application_now(self, run: _Run) -> Plan:
-        """The application plan for now: static plans run at once; rotary ones at their t0 (replanned if late)."""
+        """The application plan for now: static plans run at once; rotary ones once the controller tracks the platform."""
         assert run.application is not None and run.teats is not None
         plan = run.application
         if run.predict is None:
             return plan
-        if is_conveyor_plan(plan):
-            return self._start_conveyor(run, plan)
-        for _ in range(3):
-            now = self.clock.now_s()
-            if now <= plan.t0_s + 0.02:
-                while self.clock.now_s() < plan.t0_s:
-                    self._check_safety(run)
-                    time.sleep(0.001)
-                return plan
-            # late: the targets were predicted for an earlier start — plan again from now
-            late_ms = (now - plan.t0_s) * 1000.0
-            try:
-                started = time.perf_counter()
-                probe_t0 = now + 0.05
-                plan = self._plan_application_at(run, run.teats, run.predict, probe_t0)
-                cost = (time.perf_counter() - started) * self._speed()
-                plan = self._plan_application_at(run, run.teats, run.predict, self.clock.now_s() + 2.0 * cost + 0.05)
-            except NoValidPlanError as error:
-                # the stall went on while the retrieval ran late: refuse this cow (abort, cups held, the
-                # robot back to neutral), never a fault — nothing failed, the plan is just gone
-                run.job.planned["replan_refused"] = list(error.reasons)
-                raise _Abort(f"the application started {late_ms:.0f} ms late and the re-plan found no valid "
-                             f"plan: " + "; ".join(error.reasons)) from error
-            except ValueError as error:  # the planner's own refusal of its inputs (e.g. TrackingError)
-                run.job.planned["replan_refused"] = [str(error)]
-                raise _Abort(f"the application started {late_ms:.0f} ms late and the re-plan found no valid "
-                             f"plan: {error}") from error
-            run.application = plan
-        return plan
+        assert is_conveyor_plan(plan), "a platform prediction is planned with the controller tracking it"
+        return self._start_conveyor(run, plan)
 
     def _start_conveyor(self, run: _Run, plan: Plan) -> Plan:
         """TRACK ON when the plan says the stall is in reach, then the plan for the actual instant.
@@ -905,9 +820,8 @@ class JobExecutor:
 
     def _static_following(self, run: _Run, plan: Plan) -> bool:
         """The arms follow the tracked teats from the end of the approach (server/executor/following.py)
-        on a static stall; a rotary plan keeps the robot-tracking path (`_follow_arms`, `_last_look`)."""
+        on a static stall, and in the platform's frame C when the controller tracks it (server/executor/conveyor.py)."""
         return (run.track is not None and (run.predict is None or run.conveyor is not None) and run.teats is not None
-                and not any(isinstance(s.action, RobotTrack) for s in plan.steps)
                 and any(s.name == "rise" for s in plan.steps) and any(s.name == "approach" for s in plan.steps))
 
     def _follow_from_approach(self, run: _Run, plan: Plan, guard: TargetGuard, ended: dict[str, float]) -> None:
@@ -958,10 +872,6 @@ class JobExecutor:
         T = np.array(plan.initial.T_robot_flange)
         for step in sorted(plan.steps, key=lambda s: s.start_s):
             a = step.action
-            if isinstance(a, RobotTrack):
-                out[step.name] = tuple(seg.start_offset_s for seg in a.segments[1:])
-                T = np.array(a.segments[-1].T_robot_flange)
-                continue
             if not isinstance(a, RobotMove):
                 continue
             t, starts = 0.0, []
@@ -980,44 +890,21 @@ class JobExecutor:
             deadline = self.actions.deadline(step.duration_s)
             a = step.action
             if isinstance(a, RobotMove):
-                shift = np.zeros(3)
-                # static stall: the arms already follow the tracked teats (run.follower, from the end of
-                # the approach), so no last-look robot shift; otherwise the old rise-only loop
+                # the arms follow the tracked teats (run.follower, from the end of the approach): the robot
+                # itself never shifts
                 arms_follow = run.follower is not None
-                with self._following(run, guard, step.name == "rise" and not arms_follow):  # last look to the top
-                    if step.name == "rise":
-                        self.cups.set_fine(True)
-                        if arms_follow:
-                            run.follower.precise.set()  # type: ignore[union-attr]
-                            moved = run.track.movement_mm() if run.track is not None else None
-                            if moved is not None:  # the udder's tracked shift the arms absorb (no robot shift)
-                                run.job.planned["tracked_shift_mm"] = np.round(moved.mean(axis=0), 3).tolist()
-                        if not arms_follow:
-                            shift = self._last_look(run, guard)
-                    for k, pose in enumerate(a.path):
-                        target = np.array(pose)
-                        target[:3, 3] += shift
-                        self.actions.robot_move(target, a.speed_mm_s, guard, run.cancel, deadline,
-                                                on_start=(lambda k=k: on_segment(k - 1)) if k > 0 else None)
-                    if step.name == "rise" and arms_follow:  # cups no teat went into: try again (reattach.py)
-                        top = np.array(a.path[-1])
-                        top[:3, 3] += shift
-                        reattach_missed_cups(self, run, top, a.speed_mm_s, guard)
-                if step.name == "rise" and self.cups.ground_truth:
-                    errors = self.cups.placement_errors()
-                    run.job.placement_error_mm = errors
-                    self._emit("placement_error", run, cups=errors)
-            elif isinstance(a, RobotTrack):
-                shift = np.zeros(3)
-                # No arm following on a tracked rise: `_follow_arms` solves the arms' IK for the robot's
-                # pose as read while the robot chases the stall segment by segment, and put the cups
-                # 6-34 mm off the teats (bench_rotary, 50-100 mm/s); without it 2-4 mm. The arms keep the
-                # plan's targets, predicted for the rise.
-                with self._following(run, guard, False):
-                    if step.name == "rise":
-                        self.cups.set_fine(True)
-                        shift = self._last_look(run, guard)
-                    self._robot_track(run, step, a, guard, deadline, box["start_s"], shift, on_segment)
+                if step.name == "rise":
+                    self.cups.set_fine(True)
+                    if arms_follow:
+                        run.follower.precise.set()  # type: ignore[union-attr]
+                        moved = run.track.movement_mm() if run.track is not None else None
+                        if moved is not None:  # the udder's tracked shift the arms absorb (no robot shift)
+                            run.job.planned["tracked_shift_mm"] = np.round(moved.mean(axis=0), 3).tolist()
+                for k, pose in enumerate(a.path):
+                    self.actions.robot_move(np.array(pose), a.speed_mm_s, guard, run.cancel, deadline,
+                                            on_start=(lambda k=k: on_segment(k - 1)) if k > 0 else None)
+                if step.name == "rise" and arms_follow:  # cups no teat went into: try again (reattach.py)
+                    reattach_missed_cups(self, run, np.array(a.path[-1]), a.speed_mm_s, guard)
                 if step.name == "rise" and self.cups.ground_truth:
                     errors = self.cups.placement_errors()
                     run.job.placement_error_mm = errors
@@ -1047,573 +934,6 @@ class JobExecutor:
             box["error"] = error
         finally:
             box["end_s"] = self.clock.now_s()
-
-    def _robot_track(self, run: _Run, step: Step, track: RobotTrack, guard: TargetGuard, deadline: float,
-                     step_start_s: float, shift: NDArray[np.float64], on_segment: Callable[[int], None]) -> None:
-        """Follow the stall: each segment k, in order, as its own MOVEL (plan.py `RobotTrack`).
-
-        Segment k is sent once the previous one's EVT DONE came back (robot_move blocks on it) and
-        not before step start + `start_offset_s`; one sent more than TRACK_LATE_S late (or longer
-        than planned: the robot was not where the plan had it) gets the speed that still ends it at
-        its planned end (`speed_for_duration` on its length, within the fast limit); if none can,
-        flat out if that ends it at most TRACK_MAX_END_LATE_S late (a short segment cannot absorb a
-        few ms of link latency), else the job aborts (and retracts) — the robot cannot catch the stall.
-        `shift` (the last look's correction, for `rise`) moves every segment.
-
-        On a moving platform (a rotary application plan: made for clock time t0 and run from t0 by
-        `_application_now`, so its step times are clock times, with a moving legs band) the targets
-        are where the stall WILL BE when each segment ends, not where the plan predicted it at the
-        planned time: a step that starts δ late (its predecessor ran long — servos a few tenths of
-        a second over their profile, the last look, a loaded host) runs its stall-relative path δ
-        later, segment k sent at its planned time + δ to T_robot_stall(stall_time_s + δ) ·
-        T_stall_flange (the plan's stall motion, `plan.envelope.T_robot_stall`); the first segment
-        catches up the distance the stall went on meanwhile. Sending the planned poses instead put
-        the cups where the teats had been — at 0.1 m/s, 100 mm upstream of them per second late.
-        The cow-relative path, hence the legs band, is the plan's; the guard checks every target
-        (workspace, ceiling) as it is sent. Early, a step waits for its planned time. Other plans
-        (no platform prediction; the unit tests' tracks) keep the step's own start and poses.
-        """
-        limits = self.limits
-        current = np.asarray(self.lab.robot.pose(), float)
-        ends = track_segment_ends_s(current, track, limits)
-        plan = run.application
-        stall_pose = None
-        delay = 0.0
-        if (run.predict is not None and plan is not None and any(s is step for s in plan.steps)
-                and plan.envelope is not None and plan.envelope.moving):
-            stall_pose = plan.envelope.T_robot_stall
-            delay = max(0.0, self.clock.now_s() - float(step.start_s))
-            # Can the first segment absorb the lateness (re-solved speed, at most TRACK_MAX_END_LATE_S
-            # over)? Else first catch the stall-relative start pose with one move of its own.
-            # standing where the previous step left it: has the stall already carried it too far?
-            self._stall_drift_check(run, force=True)
-            first = track.segments[0]
-            target0 = stall_pose([first.stall_time_s + delay])[0] @ np.asarray(first.T_stall_flange, float)
-            target0[:3, 3] += shift
-            span = ends[0][1] - first.start_offset_s
-            need = TrapezoidalProfile(robot_segment_length_mm(current, target0, limits.robot_rotation_radius_mm),
-                                      limits.robot_fast_speed_mm_s, limits.robot_acceleration_mm_s2).duration_s
-            if delay > TRACK_LATE_S and need > span + TRACK_MAX_END_LATE_S:
-                self._note_moving(run)
-                delay, current = self._track_catch_up(run, plan, step, guard, deadline, shift, current)
-                self._note_rest(run, plan, current, float(step.start_s), f"before {step.name!r}")
-                ends = track_segment_ends_s(current, track, limits)
-            step_start_s = float(step.start_s) + delay
-            run.job.planned.setdefault("track_delay_ms", {})[step.name] = round(delay * 1000.0, 1)
-        for k, seg in enumerate(track.segments):
-            if stall_pose is not None:
-                target = stall_pose([seg.stall_time_s + delay])[0] @ np.asarray(seg.T_stall_flange, float)
-            else:
-                target = np.array(seg.T_robot_flange)
-            target[:3, 3] += shift
-            send_at = step_start_s + seg.start_offset_s
-            if stall_pose is not None:
-                rest = getattr(run, "_stall_rest", None)
-                if rest is not None and rest.plan is plan:
-                    rest.next_s = send_at  # the robot stands (at least) until then: planned, not drift
-            while self.clock.now_s() < send_at:
-                if run.cancel.is_set():
-                    raise Cancelled("tracking")
-                time.sleep(min(0.001, max(self.clock.real_seconds(send_at - self.clock.now_s()), 0.0002)))
-            now = self.clock.now_s()
-            speed = float(seg.speed_mm_s)
-            length = robot_segment_length_mm(current, target, limits.robot_rotation_radius_mm)
-            planned_length = robot_segment_length_mm(
-                np.asarray(track.segments[k - 1].T_robot_flange, float) if k > 0 else current,
-                np.asarray(seg.T_robot_flange, float), limits.robot_rotation_radius_mm)
-            late = now - send_at
-            longer = stall_pose is not None and length > planned_length + 0.5
-            if (late > TRACK_LATE_S or longer) and length > 1e-6:
-                remaining = step_start_s + ends[k][1] - now
-                solved = (speed_for_duration(length, remaining, limits.robot_acceleration_mm_s2,
-                                             limits.robot_fast_speed_mm_s) if remaining > 0 else None)
-                if solved is None:  # even flat out it ends late: tolerate a little (the next segment catches up)
-                    fastest = TrapezoidalProfile(length, limits.robot_fast_speed_mm_s,
-                                                 limits.robot_acceleration_mm_s2).duration_s
-                    if now + fastest - (step_start_s + ends[k][1]) <= TRACK_MAX_END_LATE_S:
-                        solved = limits.robot_fast_speed_mm_s
-                if solved is None and stall_pose is not None:
-                    # On the platform: fall further behind the plan's clock rather than give up — the rest
-                    # of the step runs `extra` later, to where the stall-relative targets will then be —
-                    # as long as the robot, standing until it can move, keeps within the band's slack
-                    # (the drift check), and by no more than that slack lasts at the stall's speed.
-                    self._stall_drift_check(run, force=True)
-                    allowed_s = self._allowed_late_s(run)
-                    extra = 0.0
-                    for _ in range(12):
-                        extra += max(0.02, now + fastest - (step_start_s + extra + ends[k][1]))
-                        target = stall_pose([seg.stall_time_s + delay + extra])[0] @ np.asarray(seg.T_stall_flange,
-                                                                                                float)
-                        target[:3, 3] += shift
-                        length = robot_segment_length_mm(current, target, limits.robot_rotation_radius_mm)
-                        fastest = TrapezoidalProfile(length, limits.robot_fast_speed_mm_s,
-                                                     limits.robot_acceleration_mm_s2).duration_s
-                        if now + fastest <= step_start_s + extra + ends[k][1] + 1e-6:
-                            break
-                    if extra <= allowed_s and now + fastest <= step_start_s + extra + ends[k][1] + 1e-6:
-                        delay += extra
-                        step_start_s += extra
-                        remaining = step_start_s + ends[k][1] - now
-                        solved = (speed_for_duration(length, remaining, limits.robot_acceleration_mm_s2,
-                                                     limits.robot_fast_speed_mm_s) or limits.robot_fast_speed_mm_s)
-                        run.job.planned.setdefault("track_delay_ms", {})[step.name] = round(delay * 1000.0, 1)
-                if solved is None:
-                    raise _Abort(f"step {step.name!r}: tracking segment {k + 1} is {late * 1000:.0f} ms late and the "
-                                 f"robot cannot catch the stall within the fast limit "
-                                 f"({limits.robot_fast_speed_mm_s:g} mm/s): {length:.1f} mm to go in "
-                                 f"{max(remaining, 0.0) * 1000:.0f} ms (the step started {delay * 1000:.0f} ms late)")
-                speed = max(speed, solved) if not longer else solved
-            run.job.planned.setdefault("track_late_ms", {})[step.name] = round(max(
-                run.job.planned.get("track_late_ms", {}).get(step.name, 0.0), late * 1000.0), 2)
-            if stall_pose is None:
-                self.actions.robot_move(target, speed, guard, run.cancel, deadline,
-                                        on_start=(lambda k=k: on_segment(k - 1)) if k > 0 else None)
-            else:
-                def started(k: int = k) -> None:  # the MOVEL is accepted: the robot moves, no longer drifts
-                    self._note_moving(run)
-                    if k > 0:
-                        on_segment(k - 1)
-
-                self.actions.robot_move(target, speed, guard, run.cancel, deadline, on_start=started)
-                self._note_rest(run, plan, target, float(seg.stall_time_s),  # type: ignore[arg-type]
-                                f"{step.name!r} segment {k + 1}/{len(track.segments)}")
-            current = target
-
-    def _track_catch_up(self, run: _Run, plan: Plan, step: Step, guard: TargetGuard, deadline: float,
-                        shift: NDArray[np.float64], current: NDArray[np.float64]) -> tuple[float, NDArray[np.float64]]:
-        """A tracking step that starts late: the robot stood still while the stall went on. One MOVEL
-        back to the step's stall-relative start pose where the stall will be when the move ends (the
-        shortest rest-to-rest move that gets there, solved by a few fixed-point rounds within the
-        fast limit); returns (the step's delay from then on, the robot's pose)."""
-        limits = self.limits
-        M = plan.envelope.T_robot_stall  # type: ignore[union-attr]
-        previous = [s for s in plan.steps if isinstance(s.action, (RobotMove, RobotTrack)) and s is not step
-                    and s.end_s <= step.start_s + 1e-6]
-        if not previous:
-            return max(0.0, self.clock.now_s() - float(step.start_s)), current
-        before = max(previous, key=lambda s: s.end_s)
-        if isinstance(before.action, RobotTrack):
-            Q_start = np.asarray(before.action.segments[-1].T_stall_flange, float)
-        else:
-            Q_start = np.linalg.solve(M([before.end_s])[0], np.asarray(before.action.T_robot_flange, float))
-        a, v_max = limits.robot_acceleration_mm_s2, limits.robot_fast_speed_mm_s
-        now = self.clock.now_s() + TRACK_CATCH_UP_LINK_S
-        tau, target, speed = 0.1, None, v_max
-        for _ in range(12):
-            target = M([now + tau])[0] @ Q_start
-            target[:3, 3] += shift
-            length = robot_segment_length_mm(current, target, limits.robot_rotation_radius_mm)
-            need = TrapezoidalProfile(length, v_max, a).duration_s
-            if need <= tau + 1e-3:
-                speed = speed_for_duration(length, tau, a, v_max) or v_max
-                break
-            tau = need
-        assert target is not None
-        run.job.planned.setdefault("track_catch_up_ms", {})[step.name] = round(tau * 1000.0, 1)
-        self.actions.robot_move(target, speed, guard, run.cancel, deadline)
-        return max(0.0, now + tau - float(step.start_s)), target
-
-    # -- the robot relative to the moving stall (a tracked plan, the effector between the legs) --------
-
-    def _note_rest(self, run: _Run, plan: Plan, pose: NDArray[np.float64], plan_time_s: float, where: str = "") -> None:
-        """The robot stands at `pose` from now (its EVT DONE came back); `plan_time_s`: the clock time
-        the plan has it there. Cheap (the step thread's): the drift check completes it."""
-        run._stall_rest = _StallRest(plan, np.array(pose, float), self.clock.now_s(),  # type: ignore[attr-defined]
-                                     plan_time_s=float(plan_time_s), where=where)
-
-    def _note_moving(self, run: _Run) -> None:
-        rest = getattr(run, "_stall_rest", None)
-        if rest is not None:
-            rest.pose = None
-
-    def _drift_samples(self, plan: Plan) -> dict[str, NDArray[np.float64]]:
-        """The plan sampled every envelope_sample_dt_s (once per plan): times, arm states and the
-        worst excess over the moving legs band of the planned effector (≤ 0 inside, −inf outside)."""
-        cached = getattr(self, "_drift_cache", None)
-        if cached is not None and cached[0] is plan:
-            return cached[1]
-        t = sample_times(plan, self.limits.envelope_sample_dt_s)
-        T, x_L, theta = sample_states(plan, t, self.limits)
-        _, worst = envelope_violations(plan.envelope, self.lab.effector, T, x_L, theta, times_s=t)
-        out = {"t": t, "x_L": x_L, "theta": theta, "worst": worst}
-        self._drift_cache = (plan, out)
-        return out
-
-    def _rest_excess(self, rest: _StallRest, pose: NDArray[np.float64], times_s: list[float]) -> NDArray[np.float64]:
-        """(len(times_s),) worst excess over the band of the effector standing at `pose` (robot frame)
-        at those clock times, over the arm states `rest` allows (−inf: no part between the legs)."""
-        assert rest.x_L is not None and rest.theta is not None
-        k, n = rest.x_L.shape[0], len(times_s)
-        T = np.broadcast_to(pose, (n * k, 4, 4))
-        _, worst = envelope_violations(rest.plan.envelope, self.lab.effector, T, np.tile(rest.x_L, (n, 1)),  # type: ignore[arg-type]
-                                       np.tile(rest.theta, (n, 1)), times_s=np.repeat(np.asarray(times_s, float), k))
-        return worst.reshape(n, k).max(axis=1)
-
-    def _complete_rest(self, rest: _StallRest, pose: NDArray[np.float64]) -> None:
-        """The rest's slack (the plan's own room beside the effector over the next move, its excursions
-        and DRIFT_MARGIN_MM taken off), the standing effector's excess when it stopped, and how fast
-        the stall carries it sideways."""
-        data = self._drift_samples(rest.plan)
-        t = data["t"]
-        lo, hi = rest.plan_time_s - DRIFT_WINDOW_S, rest.plan_time_s + self.limits.track_segment_s + DRIFT_WINDOW_S
-        sel = (t >= lo) & (t <= hi)
-        if not sel.any():
-            sel = np.zeros(t.size, bool)
-            sel[int(np.argmin(np.abs(t - rest.plan_time_s)))] = True
-        states = np.unique(np.round(np.hstack([data["x_L"][sel], data["theta"][sel]]), 4), axis=0)
-        if len(states) > 8:
-            states = states[np.linspace(0, len(states) - 1, 8).round().astype(int)]
-        rest.x_L, rest.theta = states[:, :4], states[:, 4:]
-        base, later = self._rest_excess(rest, pose, [rest.since_s, rest.since_s + 1.0])
-        planned = float(np.max(data["worst"][sel]))
-        room = min(-planned if math.isfinite(planned) else math.inf, -float(base))
-        rest.base_mm = float(base)
-        rest.slack_mm = room - DRIFT_MARGIN_MM
-        rest.lateral_mm_s = max(float(later - base), 0.0) if math.isfinite(base) else 0.0
-        rest.ready = True
-
-    def _drift_reaction_s(self) -> float:
-        """Clock s from a drift abort to the retract moving: the link, plus stop/recover/plan at this clock's speed."""
-        speed = self._speed()
-        wall = DRIFT_REACTION_WALL_S + DRIFT_CHECK_WALL_S
-        return DRIFT_LINK_S + (wall * speed if math.isfinite(speed) else 0.0)
-
-    def _allowed_late_s(self, run: _Run) -> float:
-        """How much longer than planned the robot may stand still where it stands: the slack over the
-        stall's sideways speed, less the reaction time (inf when nothing of it is between the legs)."""
-        rest = getattr(run, "_stall_rest", None)
-        pose = rest.pose if rest is not None else None
-        if rest is None or pose is None:
-            return math.inf
-        if not rest.ready:
-            self._complete_rest(rest, pose)
-        if not math.isfinite(rest.base_mm) or rest.lateral_mm_s <= 1e-9:
-            return math.inf
-        return max(0.0, rest.slack_mm / rest.lateral_mm_s - self._drift_reaction_s())
-
-    def _stall_drift_check(self, run: _Run, *, force: bool = False) -> None:
-        """Abort if the robot, standing still with part of the effector between the hind legs, would be
-        carried (relative to the cow) out of the band's slack by the time its next move can start.
-
-        The stall-relative position is the plan's prediction (the legs band's motion,
-        `plan.envelope.T_robot_stall`: the StallPrediction's carried teats) applied to where the robot
-        stands since its last EVT DONE (`_StallRest`, set by `_robot_track`); the next move can start
-        at max(now, its planned send) + the link + the abort's own reaction (`_drift_reaction_s`)."""
-        rest = getattr(run, "_stall_rest", None)
-        if rest is None or not run.under_cow:
-            return
-        pose = rest.pose
-        if pose is None:  # moving: the plan's (re-solved) segment is running
-            return
-        wall = time.monotonic()
-        if not force and wall - getattr(run, "_drift_checked", 0.0) < DRIFT_CHECK_WALL_S:
-            return
-        run._drift_checked = wall  # type: ignore[attr-defined]
-        if not rest.ready:
-            self._complete_rest(rest, pose)
-        if not math.isfinite(rest.base_mm):  # no part of the effector between the legs
-            return
-        now = self.clock.now_s()
-        due = rest.next_s if rest.next_s is not None else now
-        t_next = max(now, due) + self._drift_reaction_s()
-        drift = float(self._rest_excess(rest, pose, [t_next])[0]) - rest.base_mm
-        planned = run.job.planned
-        planned["stall_drift_max_mm"] = round(max(planned.get("stall_drift_max_mm", 0.0), drift), 2)
-        if drift > rest.slack_mm:
-            envelope = rest.plan.envelope
-            drift_now = float(self._rest_excess(rest, pose, [now])[0]) - rest.base_mm
-            planned["stall_drift_abort"] = {
-                "drift_now_mm": round(drift_now, 2), "drift_at_next_move_mm": round(drift, 2),
-                "slack_mm": round(rest.slack_mm, 2), "margin_mm": DRIFT_MARGIN_MM,
-                "stood_s": round(now - rest.since_s, 3), "reaction_s": round(t_next - max(now, due), 3),
-                "where": rest.where, "band_half_width_mm": round(float(envelope.half_width_mm), 2),  # type: ignore[union-attr]
-                "decided_s": round(now, 4)}
-            allowed = (rest.slack_mm / rest.lateral_mm_s if rest.lateral_mm_s > 1e-9 else math.inf)
-            raise _Abort(
-                f"stall drift: the robot stands still between the hind legs (after {rest.where or 'a move'}, "
-                f"{run.phase}) and the stall would carry the cow "
-                f"{drift:.1f} mm sideways relative to it by the time its next move can start "
-                f"({(t_next - rest.since_s) * 1000:.0f} ms after it stopped), more than the {rest.slack_mm:.1f} mm "
-                f"slack beside the effector (band ±{envelope.half_width_mm:g} mm, the plan's own excursions and "  # type: ignore[union-attr]
-                f"{DRIFT_MARGIN_MM:g} mm margin kept; at {rest.lateral_mm_s:.0f} mm/s that allows "
-                f"{allowed * 1000:.0f} ms)")
-
-    def _retract_with_stall(self, run: _Run) -> bool:
-        """After an abort of a tracked plan with the effector between the legs: retract as the plan's
-        own retract does, following the stall — down by the stroke (back onto the plan's stall-relative
-        path), hold under the udder while the arms fold, leave to the exit behind the legs, then out to
-        neutral. False (nothing done) when the plan is not a tracked one or nothing is between the legs."""
-        rest = getattr(run, "_stall_rest", None)
-        run._stall_rest = None  # type: ignore[attr-defined]
-        plan = run.application
-        if (not run.under_cow or plan is None or run.predict is None or plan.envelope is None
-                or not plan.envelope.moving or not any(isinstance(s.action, RobotTrack) for s in plan.steps)):
-            return False
-        lab, limits, env = self.lab, self.limits, plan.envelope
-        M = env.T_robot_stall
-        T = np.asarray(lab.robot.pose(), float)
-        now = self.clock.now_s()
-        state = None
-        if rest is None or not rest.ready or not math.isfinite(rest.base_mm):  # not known to stand between the legs
-            state = self.device_state()  # (reads every drive: only when the drift check did not know)
-            _, worst = envelope_violations(env, lab.effector, T[None], np.asarray(state.x_L_mm, float)[None],
-                                           np.asarray(state.theta_rad, float)[None], along_margin_mm=50.0,
-                                           times_s=[now])
-            if not math.isfinite(float(worst[0])):
-                return False  # behind the legs (the approach): the static retract is safe
-        guard = TargetGuard(lab.robot.workspace, lab.effector)
-        cancel = threading.Event()
-
-        def check() -> None:
-            if self.latch.is_latched:
-                raise _Estopped()
-
-        def follow(name: str, T_from: NDArray[np.float64], Q_to: NDArray[np.float64], **kw: Any) -> NDArray[np.float64]:
-            """A tracked move planned from now (`_track_step`: rest-to-rest segments on the stall-relative
-            path); each segment goes to its stall-relative pose where the stall will be when it ends —
-            sent late (the host, the links), the rest of the move runs that much later (the cow-relative
-            path kept, never cut short)."""
-            check()
-            t_start = self.clock.now_s()  # at once: a late first send is absorbed below (the delay)
-            step = _track_step(name, "retracting", T_from, t_start, Q_to, env, limits, **kw)
-            track = step.action
-            assert isinstance(track, RobotTrack)
-            ends = track_segment_ends_s(T_from, track, limits)
-            delay, current = 0.0, np.asarray(T_from, float)
-            for k, seg in enumerate(track.segments):
-                check()
-                send_at = t_start + seg.start_offset_s + delay
-                while self.clock.now_s() < send_at:
-                    time.sleep(min(0.001, max(self.clock.real_seconds(send_at - self.clock.now_s()), 0.0002)))
-                now_k = self.clock.now_s()
-                delay += max(0.0, now_k - send_at)
-                span = ends[k][1] - seg.start_offset_s
-                target = M([seg.stall_time_s + delay])[0] @ np.asarray(seg.T_stall_flange, float)
-                length = robot_segment_length_mm(current, target, limits.robot_rotation_radius_mm)
-                speed = (speed_for_duration(length, span, limits.robot_acceleration_mm_s2, limits.robot_fast_speed_mm_s)
-                         if length > 1e-6 else None) or limits.robot_fast_speed_mm_s
-                reason = guard.robot_reason(target)
-                if reason is not None and "workspace" in reason:
-                    raise _WorkspaceEnd(reason)
-                self.actions.robot_move(target, speed, guard, cancel, self.actions.deadline(span + 1.0),
-                                        on_start=lambda: run.job.planned.setdefault(
-                                            "retract_moving_s", round(self.clock.now_s(), 4)))
-                current = target
-            run.job.planned.setdefault("retract_track_delay_ms", {})[name] = round(delay * 1000.0, 1)
-            return current
-
-        folded: dict[str, BaseException] = {}
-        folding: threading.Thread | None = None
-        try:
-            Q_now = np.linalg.solve(M([now])[0], T)
-            Q_down = Q_now.copy()
-            if rest is not None and rest.plan is plan:  # back onto the plan's stall-relative path, sideways
-                T_plan = sample_states(plan, [rest.plan_time_s], limits)[0][0]
-                Q_down = np.linalg.solve(M([rest.plan_time_s])[0], T_plan)
-            Q_down[2, 3] = max(T[2, 3] - limits.stroke_mm, lab.robot.workspace.z_min_mm)
-            u = limits.track_speed_mm_s
-            T_cur = follow("abort_down", T, Q_down, relative_speed_mm_s=u)
-            if state is None:
-                state = self.device_state()
-            x_home = np.array([arm.linear_home_mm for arm in lab.effector.arms])
-            th_home = np.array([arm.theta_home_rad for arm in lab.effector.arms])
-
-            def fold() -> None:
-                try:
-                    self.actions.servo_move(th_home, (0, 1, 2, 3), guard, cancel, self.actions.deadline(2.0))
-                    if np.any(np.abs(np.asarray(state.x_L_mm, float) - x_home) > 0.01):
-                        self.actions.linear_move(x_home, guard, cancel, self.actions.deadline(4.0))
-                except BaseException as error:  # noqa: BLE001 - handed back below
-                    folded["error"] = error
-
-            folding = threading.Thread(target=fold, name="abort-fold", daemon=True)
-            folding.start()
-            fold_s = (servo_move_duration_s(state.theta_rad, th_home, limits.servo_speed_rad_s,
-                                            limits.servo_acceleration_rad_s2)
-                      + linear_move_duration_s(state.x_L_mm, x_home, limits.linear_speed_mm_s,
-                                               limits.linear_acceleration_mm_s2))
-            try:
-                T_cur = follow("abort_hold_fold", T_cur, Q_down, min_duration_s=max(fold_s, limits.track_segment_s))
-                give_up = time.monotonic() + 6.0
-                while folding.is_alive() and time.monotonic() < give_up:  # the fold runs late: keep holding
-                    T_cur = follow("abort_hold_fold", T_cur, Q_down, min_duration_s=limits.track_segment_s)
-            except _WorkspaceEnd:
-                folding.join(6.0)  # the arms must be folded before the robot leaves the band
-                raise
-            finally:
-                if folding.is_alive():
-                    cancel.set()
-                folding.join(2.0)
-            if "error" in folded:
-                raise folded["error"]
-            leave = next((s for s in plan.steps if s.name == "leave"), None)
-            if leave is not None and isinstance(leave.action, RobotTrack):
-                Q_exit = np.array(leave.action.segments[-1].T_stall_flange, float)
-            else:
-                Q_exit = np.linalg.solve(M([plan.t0_s])[0], np.asarray(plan.info["entry_pose"], float))
-            Q_exit[2, 3] = Q_down[2, 3]
-            T_cur = follow("abort_leave", T_cur, Q_exit, relative_speed_mm_s=u)
-            how = "followed the stall"
-        except _WorkspaceEnd as end:
-            # The stall has carried the robot to the edge of its workspace: it cannot follow her out.
-            # Stopping there (an E-stop) would leave it between the legs of a cow that keeps moving, so
-            # it leaves straight back along her centreline at the fast speed (the shortest time in the
-            # band) — not proved against the band: said in the job's record.
-            if folding is None:  # still unfolded (the stall went too far while lowering): fold here
-                state = state if state is not None else self.device_state()
-                x_home = np.array([arm.linear_home_mm for arm in lab.effector.arms])
-                th_home = np.array([arm.theta_home_rad for arm in lab.effector.arms])
-                self.actions.servo_move(th_home, (0, 1, 2, 3), guard, cancel, self.actions.deadline(2.0))
-                if np.any(np.abs(np.asarray(state.x_L_mm, float) - x_home) > 0.01):
-                    self.actions.linear_move(x_home, guard, cancel, self.actions.deadline(4.0))
-            if "error" in folded:
-                raise _Failure(f"retract following the stall: the fold failed: {folded['error']}") from end
-            T_cur = np.asarray(lab.robot.pose(), float)
-            how = f"followed the stall to the workspace limit ({end}), then straight out"
-        except ValueError as error:  # TrackingError: no rest-to-rest move keeps up
-            raise _Failure(f"retract following the stall: {error}") from error
-        fast = limits.robot_fast_speed_mm_s
-        back = T_cur.copy()
-        back[0, 3] = min(back[0, 3], limits.neutral_xyz[0])
-        for pose in ([back] if back[0, 3] < T_cur[0, 3] - 1e-6 else []) + [neutral_pose(limits)]:
-            check()
-            length = float(np.linalg.norm(pose[:3, 3] - lab.robot.pose()[:3, 3]))
-            self.actions.robot_move(pose, fast, guard, cancel, self.actions.deadline(length / fast + 2.0))
-        run.job.planned["retract"] = how
-        self._observe()
-        return True
-
-    @contextmanager
-    def _following(self, run: _Run, guard: TargetGuard, active: bool) -> Iterator[None]:
-        """While the body runs (the rise), a thread keeps each arm's cup under its swaying teat."""
-        if not active or run.teat_watch is None:
-            yield
-            return
-        stop = threading.Event()
-        thread = threading.Thread(target=self._follow_arms, args=(run, guard, stop), name="arm-follow", daemon=True)
-        thread.start()
-        try:
-            yield
-        finally:
-            stop.set()
-            thread.join(2.0)
-
-    def _follow_arms(self, run: _Run, guard: TargetGuard, stop: threading.Event) -> None:
-        """Close the loop on the ARMS during the rise (the udder sways a few mm at up to ~8 mm/s).
-
-        Every FOLLOW_PERIOD_S: read the teat watch (its samples are `watch.latency_s` old), fit a
-        constant velocity to the last FOLLOW_HISTORY samples, predict each tip to when a command
-        sent now takes effect (now + FOLLOW_LINK_S), solve each arm's IK for the robot's current
-        flange pose (`arm_inverse`, flange-centred frame, φ from the pose), correct it
-        (`DeviceActions.corrected`), guard it and send it — small moves, the drives take a new
-        target while moving. An arm stops following once its cup is taken (the simulated world
-        reports it engaged); all stop when the rise ends. A failing watch or drive ends the
-        following only (the abort checks still run in the plan loop); nothing here raises.
-        """
-        lab, constants = self.lab, self.lab.effector
-        latency = float(getattr(run.teat_watch, "latency_s", 0.0))
-        self._follow_base: dict[int, float] = {}   # last uncompensated servo command per axis
-        self._follow_flank: dict[int, int] = {}    # the gear flank in contact (+-1; approach direction at start)
-        history: list[tuple[float, NDArray[np.float64]]] = []
-        last_x = last_th = None
-        taken = np.zeros(4, bool)
-        world = getattr(lab, "world", None)
-        feed = self.limits.linear_speed_mm_s * 60.0
-        sent = 0
-        try:
-            while not stop.is_set() and not run.cancel.is_set() and not self.latch.is_latched:
-                tick = self.clock.now_s()
-                seen = run.teat_watch()  # type: ignore[misc]
-                if seen is not None:
-                    history.append((tick - latency, np.asarray(seen, float).reshape(4, 3)))
-                    del history[:-FOLLOW_HISTORY]
-                if world is not None and self.cups.ground_truth:
-                    taken |= np.array([c.engaged or c.state.name == "ATTACHED" for c in world.state(tick).cups][:4])
-                if len(history) >= 2 and not taken.all():
-                    ts = np.array([t for t, _ in history])
-                    ps = np.stack([p for _, p in history])
-                    t_mean = ts.mean()
-                    v = np.tensordot(ts - t_mean, ps - ps.mean(axis=0), axes=(0, 0)) / max(
-                        float(np.sum((ts - t_mean) ** 2)), 1e-9)
-                    tips = ps.mean(axis=0) + v * (tick + FOLLOW_LINK_S - t_mean)
-                    T = np.asarray(lab.robot.pose(), float)
-                    phi = math.atan2(T[1, 0], T[0, 0])
-                    sols = [arm_inverse(arm, phi, tips[n, :2] - T[:2, 3]) for n, arm in enumerate(constants.arms)]
-                    x_L = np.array([s.x_L_mm for s in sols])
-                    th = np.array([s.theta_rad for s in sols])
-                    if last_x is not None:  # a taken cup's arm stays where it was last sent
-                        x_L = np.where(taken, last_x, x_L)
-                        th = np.where(taken, last_th, th)
-                    if all(s.reachable for s in sols):
-                        last_x, last_th = self._follow_send(guard, x_L, th, last_x, last_th, taken, feed)
-                        sent += 1
-                stop.wait(max(self.clock.real_seconds(FOLLOW_PERIOD_S - (self.clock.now_s() - tick)), 0.001))
-        except Exception as error:  # noqa: BLE001 - following is best effort; safety is checked elsewhere
-            log.warning("arm following stopped: %s: %s", type(error).__name__, error)
-        finally:
-            run.job.planned["arm_follow_updates"] = sent
-
-    def _follow_send(self, guard: TargetGuard, x_L: NDArray, th: NDArray, last_x: NDArray | None,
-                     last_th: NDArray | None, taken: NDArray, feed: float) -> tuple[NDArray, NDArray]:
-        lab, actions = self.lab, self.actions
-        linear_true, servo_true = actuator_targets_from_joints(lab.effector, x_L, th)
-        d = actions.corrected(linear_true, servo_true)
-        arms = lab.effector.arms
-        if last_x is None or np.any(np.abs(x_L - last_x) > FOLLOW_MIN_MM):
-            guard.check_linear(d.linear_mm, lab.linear)
-            checked = lab.linear.check_targets(d.linear_mm)
-            with actions.gate.send():
-                lab.linear.move_to_mm(checked, feed_mm_min=feed)
-            last_x = x_L.copy()
-        previous = last_th
-        last_th = th.copy() if previous is None else previous.copy()
-        for i, servo in enumerate(lab.servos):
-            moved_mm = math.inf if previous is None else abs(th[i] - previous[i]) * arms[i].h_mm
-            if taken[i] or moved_mm <= FOLLOW_MIN_MM:
-                continue
-            # backlash compensation (Table 5.3): the correction's map holds on the approach flank; a
-            # following move against the approach direction lands on the other flank, trailing by
-            # the backlash, so it is commanded that much further
-            target = backlash_compensated(actions.correction.servos[i], float(d.servo_rad[i]), i,
-                                          self._follow_base, self._follow_flank)
-            guard.check_servo(i, target, servo)
-            servo.check_angle_rad(target)
-            with actions.gate.send():
-                servo.move_to_angle_rad(target)
-            actions.servo_command_rad[i] = target
-            last_th[i] = th[i]
-        return last_x, last_th
-
-    def _last_look(self, run: _Run, guard: TargetGuard) -> NDArray[np.float64]:
-        """With the arms in place, just before the rise: where are the teats now?
-
-        The udder sways as one body (a few mm over a few seconds), so the executor reads the
-        tracked tips (`teat_watch`, averaged over LAST_LOOK_SAMPLES reads) and shifts the robot
-        horizontally by the mean displacement of the four tips from where the plan put the cups
-        (a slow move of a few mm in front of the legs band; the rise is shifted with it). A
-        displacement beyond `teat_movement_abort_mm` aborts. Returns the shift (3,), z = 0.
-        """
-        shift = np.zeros(3)
-        if run.teat_watch is None:
-            return shift
-        seen = [np.asarray(s, float).reshape(4, 3) for s in (run.teat_watch() for _ in range(LAST_LOOK_SAMPLES))
-                if s is not None]
-        expected = run.expected_tips(self.clock.now_s())
-        if not seen or expected is None:
-            return shift
-        delta = np.mean(seen, axis=0) - expected
-        moved = float(np.max(np.linalg.norm(delta, axis=1)))
-        if moved > self.limits.teat_movement_abort_mm:
-            raise _Abort(f"the teats moved {moved:.1f} mm from where the plan put the cups "
-                         f"(> {self.limits.teat_movement_abort_mm:g} mm) before the rise")
-        shift[:2] = delta[:, :2].mean(axis=0)
-        run.job.planned["last_look_shift_mm"] = np.round(shift[:2], 3).tolist()
-        if float(np.hypot(*shift[:2])) > LAST_LOOK_MIN_MM:
-            T = np.asarray(self.lab.robot.pose(), float)
-            T[:3, 3] += shift
-            self.actions.robot_move(T, self.limits.robot_slow_speed_mm_s, guard, run.cancel,
-                                    self.actions.deadline(1.0))
-        return shift
 
     def _fail_step(self, run: _Run, step: Step, error: BaseException) -> None:
         if isinstance(error, _Abort):
@@ -1679,7 +999,6 @@ class JobExecutor:
                 raise _Abort(f"the cow moved (cow_movement input) while {run.phase}")
             if run.teat_watch is not None and run.phase in WATCH_PHASES:
                 self._check_teats(run)
-        self._stall_drift_check(run)
 
     def _check_teats(self, run: _Run) -> None:
         track = run.track
@@ -1793,8 +1112,6 @@ class JobExecutor:
         behind her legs, then TRACK OFF — from there her legs pass it sideways, never backwards —
         and straight back to the neutral distance and to neutral in the robot frame."""
         self._set_state(run, "retracting")
-        if self._retract_with_stall(run):  # a tracked plan between the legs: follow the stall out
-            return
         cancel = threading.Event()
         workspace = self.lab.robot.workspace
         tracking = run.tracking

@@ -74,12 +74,12 @@ def movel_count(lab) -> int:
     return sum(1 for _, line in list(lab.twins["robot"].received) if line.startswith(b"MOVEL"))
 
 
-def rotary_lab(clock_speed: float, *, conveyor: bool):
-    """A connected sim lab and its motion limits for a rotary job: following the stall, with the
-    controller tracking the platform (`conveyor`) or the RobotTrack segment chain. Close the lab."""
+def rotary_lab(clock_speed: float):
+    """A connected sim lab and its motion limits for a rotary job: following the stall with the
+    controller tracking the platform (TRACK ON, the only way the executor runs one). Close the lab."""
     lab = build_lab(clock=RealTimeClock(clock_speed), seed=0)
     lab.connect()
     limits = replace(MotionLimits.from_mapping(lab.motion_table), rotary_follow_stall=True,
-                     rotary_conveyor_tracking=conveyor)
+                     rotary_conveyor_tracking=True)
     prepare_lab(lab, limits)
     return lab, limits

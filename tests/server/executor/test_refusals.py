@@ -1,5 +1,6 @@
 """Plans and targets the executor refuses, with the reason, before a single byte goes to a device."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -7,7 +8,8 @@ import pytest
 
 from core.effector import EffectorConstants, flange_pose
 from core.planning.envelope import LegsEnvelope
-from core.planning.plan import DeviceState, Plan, RobotMove, Step
+from core.planning.mothership import plan_retrieval
+from core.planning.plan import Plan, RobotMove, RobotTrack, Step, TrackSegment, Wait
 from drivers.config_files import load_toml
 from core.workspace import Workspace
 from server.executor import NoValidPlanError, TargetGuard, TargetRefusedError
@@ -105,3 +107,36 @@ def test_guard_refuses_joint_targets_outside_their_limits(constants):
     guard.check_servo(0, math.radians(90.0), Servo())
     with pytest.raises(TargetRefusedError, match="arm 1"):
         guard.check_servo(0, math.radians(125.0), Servo())
+
+
+def test_a_plan_with_an_unknown_action_is_refused(rig):
+    lab, executor, _ = rig
+    plan = plan_retrieval(lab.effector, executor.limits, start=executor.device_state(), workspace=lab.robot.workspace)
+    step = dataclasses.replace(plan.steps[-1], action=Wait())
+    object.__setattr__(step, "action", object())  # an action type newer than this executor
+    bad = dataclasses.replace(plan, steps=plan.steps[:-1] + (step,))
+    reasons = executor.check_plan(bad)
+    assert any("does not know the action" in r for r in reasons), reasons
+
+
+def test_a_robot_track_segment_chain_is_refused_it_is_retired(rig):
+    """Rotary plans run with the controller tracking the platform; a RobotTrack chain is not run any more."""
+    lab, executor, _ = rig
+    plan = plan_retrieval(lab.effector, executor.limits, start=executor.device_state(), workspace=lab.robot.workspace)
+    T = np.asarray(lab.robot.pose(), float)
+    track = RobotTrack((TrackSegment(T, 50.0, 0.0, T, 0.0),))
+    robot_step = next(s for s in plan.steps if s.devices == ("robot",))
+    step = dataclasses.replace(robot_step)
+    object.__setattr__(step, "action", track)
+    bad = dataclasses.replace(plan, steps=tuple(step if s is robot_step else s for s in plan.steps))
+    reasons = executor.check_plan(bad)
+    assert any("no longer runs RobotTrack" in r and "conveyor_tracking" in r for r in reasons), reasons
+
+
+def test_a_rotary_job_without_conveyor_tracking_is_refused_before_anything_moves(rig):
+    lab, executor, _ = rig
+    before = movel_count(lab)
+    tips = lab.world.true_tips_robot()
+    with pytest.raises(NoValidPlanError, match="controller tracking the platform"):
+        executor.start_job(teats_robot_mm=tips, predict_tips_at=lambda t: tips)
+    assert executor.jobs() == [] and movel_count(lab) == before

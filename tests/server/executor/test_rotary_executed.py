@@ -1,8 +1,7 @@
 """The rotary routine executed on the twins end to end: a stall coming in from upstream, clicked when the
 floor cameras see it, met where it will be, inside the workspace —
-- with the controller tracking the platform (TRACK ON, the default): the static routine in the
-  platform's frame, at the issue's typical 0.1 m/s;
-- with the older chain of rest-to-rest RobotTrack segments (a controller without tracking), slowly."""
+with the controller tracking the platform (TRACK ON): the static routine in the platform's frame, at
+the issue's typical 0.1 m/s."""
 
 import threading
 import time
@@ -12,9 +11,8 @@ import pytest
 
 from server.bench.bench_rotary import run_rotary_cow
 from server.executor import JobExecutor
-from tests.server.executor.conftest import movel_count, rotary_lab
+from tests.server.executor.conftest import rotary_lab
 
-CLOCK = 4.0          # a fast clock: planning's wall time × 4 is stall travel — harsher than 1×
 # The abort and E-stop tests: the abort's retract (stop, recover, fold, out) costs links' wall time × the
 # clock's speed while the platform carries the arm on; at 4× under load it can outrun the planner's
 # 4.5 s reserve (a controller WORKSPACE fault — the reserve is for real time). 2× keeps them honest.
@@ -23,15 +21,11 @@ RETRACT_CLOCK = 2.0
 # the links' wall time × 4 lags the arms in C) and a CI run under two workers needed two reruns; at 2×
 # the arms' lag stays twice what 1× (the rotary bench's clock) gives, and all four go on.
 SERVE_CLOCK = 2.0
-# The segment chain: at 30 mm/s this job aborts on the stall drift (test_rotary_drift.py): the robot stands
-# ~0.7 s under the cow after `enter` (the servos end late, the plan's timeline slides) — 15 mm/s keeps
-# that wait inside the slack. Conveyor tracking has no such wait problem: it runs at 100 mm/s.
-SEGMENTS_STALL_MM_S = 15.0
 CONVEYOR_STALL_MM_S = 100.0
 
 
-def _rotary_lab(conveyor: bool, clock_speed: float = CLOCK):
-    lab, limits = rotary_lab(clock_speed, conveyor=conveyor)
+def _rotary_lab(clock_speed: float):
+    lab, limits = rotary_lab(clock_speed)
     return lab, JobExecutor(lab, limits), limits
 
 
@@ -51,7 +45,7 @@ def _when_the_rise_starts(executor, act) -> dict:
 
 
 def test_a_stall_at_0_1_m_s_is_served_with_the_controller_tracking_the_platform():
-    lab, executor, limits = _rotary_lab(True, SERVE_CLOCK)
+    lab, executor, limits = _rotary_lab(SERVE_CLOCK)
     try:
         record = run_rotary_cow(lab, executor, limits, 50003, np.random.default_rng(1),
                                 speed_mm_s=CONVEYOR_STALL_MM_S, timeout_s=120.0)
@@ -60,7 +54,6 @@ def test_a_stall_at_0_1_m_s_is_served_with_the_controller_tracking_the_platform(
         assert planned["conveyor_t_on_s"] > record["start_s"]       # TRACK ON was sent and its instant known
         assert planned["conveyor_t_on_late_s"] < 2.0   # after the retrieval, which may run late on a fast clock
         assert planned["arm_follow_updates"] > 0                    # the arms followed the teats, in C
-        assert "track_delay_ms" not in planned                      # no RobotTrack segment chain ran
         assert record["clicked_upstream_mm"] > 0.0
         assert record["band"].startswith("own hock width")
         attached = sum(c["state"] == "attached" for c in record["cups"])
@@ -75,31 +68,11 @@ def test_a_stall_at_0_1_m_s_is_served_with_the_controller_tracking_the_platform(
         lab.close()
 
 
-def test_a_stall_from_upstream_is_tracked_in_segments_on_the_twins():
-    lab, executor, limits = _rotary_lab(False)
-    try:
-        before = movel_count(lab)
-        record = run_rotary_cow(lab, executor, limits, 50003, np.random.default_rng(1),
-                                speed_mm_s=SEGMENTS_STALL_MM_S, timeout_s=120.0)
-        assert record["state"] == "done", record.get("reason") or record.get("reasons")
-        planned = executor._jobs[executor._order[-1]].planned  # noqa: SLF001
-        assert "stall_drift_max_mm" in planned  # the robot's stall-relative drift was watched between the legs
-        assert record["clicked_upstream_mm"] > 0.0
-        delays = planned.get("track_delay_ms", {})
-        assert {"enter", "rise", "leave"} <= set(delays), delays   # every tracked step ran as RobotTrack
-        assert movel_count(lab) - before > 15                      # segment after segment
-        attached = sum(c["state"] == "attached" for c in record["cups"])
-        assert attached >= 3, (record["cups"], record.get("errors"))
-    finally:
-        executor.close()
-        lab.close()
-
-
 @pytest.mark.parametrize("stall_mm_s", [CONVEYOR_STALL_MM_S])
 def test_an_abort_under_a_tracked_cow_retracts_in_her_frame(stall_mm_s):
     """The cow-movement input while the cups rise: STOP keeps the arm following the platform, the retract
     runs in C (down, fold, out behind her), then TRACK OFF — the job ends aborted and retracted."""
-    lab, executor, limits = _rotary_lab(True, RETRACT_CLOCK)
+    lab, executor, limits = _rotary_lab(RETRACT_CLOCK)
     try:
         fired = _when_the_rise_starts(executor, lambda: lab.world.robot_io.set_input("cow_movement", True))
         # lead 12 s: the first job's retrieval starts from home (≈ 10 s), so the stall is met near her origin
@@ -121,7 +94,7 @@ def test_an_estop_under_a_tracked_cow_holds_the_arm_with_her_until_reset():
     """The API E-stop while the cups rise: every device stops; the robot's STOP keeps it following the
     platform (still relative to the cow), the job ends aborted without a retract, the latch holds, and
     the reset ends the tracking (the parlour's E-stop has stopped the platform)."""
-    lab, executor, limits = _rotary_lab(True, RETRACT_CLOCK)
+    lab, executor, limits = _rotary_lab(RETRACT_CLOCK)
     try:
         fired = _when_the_rise_starts(
             executor, lambda: threading.Thread(target=executor.estop, args=("test",), daemon=True).start())
