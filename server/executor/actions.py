@@ -24,7 +24,6 @@ own waits would sit out their timeouts.
 from __future__ import annotations
 
 import threading
-import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from typing import Any
@@ -38,6 +37,7 @@ from drivers.servo import ServoState
 from server.executor.errors import EstopLatchedError
 from server.executor.guard import TargetGuard
 from server.executor.latch import EstopLatch
+from server.executor.waits import Waits
 
 TICK_S = 0.002       # wall seconds between polls near a move's planned end (and of the robot's event flag)
 SLOW_TICK_S = 0.01   # wall seconds between polls of a serial device earlier in the move (faults are still seen)
@@ -98,8 +98,9 @@ class DeviceActions:
 
     def __init__(self, lab: Any, limits: Any, gate: SendGate, *, observe: Callable[[], Any] | None = None,
                  io_lock: Any = None, tick_s: float = TICK_S, slow_tick_s: float = SLOW_TICK_S,
-                 correction: ActuatorCorrection | None = None) -> None:
+                 correction: ActuatorCorrection | None = None, waits: Waits | None = None) -> None:
         self.lab, self.limits, self.gate = lab, limits, gate
+        self.waits = waits if waits is not None else Waits(lab.clock)
         if correction is None:
             from server.calibration.actuator_calibration import load_actuator_correction  # noqa: PLC0415
 
@@ -120,33 +121,26 @@ class DeviceActions:
     def _poll_pause(self, expected_end_s: float | None) -> None:
         """Sleep one poll interval: slow until 0.1 s (clock) before the planned end, then fast."""
         if expected_end_s is not None and self.clock.now_s() < expected_end_s - 0.1:
-            time.sleep(self.slow_tick_s)
+            self.waits.sleep_wall(self.slow_tick_s)
         else:
-            time.sleep(self.tick_s)
+            self.waits.sleep_wall(self.tick_s)
 
     # -- deadlines -----------------------------------------------------------------------
 
     def deadline(self, duration_s: float, *, margin_wall_s: float = 3.0) -> float:
         """Wall-clock deadline for a step planned to take `duration_s` clock seconds: twice that plus 2 s
         of clock time, plus `margin_wall_s` of wall time for the links (and a loaded simulation host)."""
-        return time.monotonic() + self.clock.real_seconds(2.0 * float(duration_s) + 2.0) + margin_wall_s
+        return self.waits.step_deadline(duration_s, margin_wall_s=margin_wall_s)
 
     def _check(self, cancel: threading.Event, deadline: float, what: str) -> None:
         if cancel.is_set():
             raise Cancelled(what)
-        if time.monotonic() > deadline:
+        if self.waits.wall_past(deadline):
             raise StepTimeout("executor", f"{what} did not finish in time (step timeout)")
 
     def sleep(self, duration_s: float, cancel: threading.Event) -> None:
         """Sleep `duration_s` of clock time, waking for a cancel."""
-        end = self.clock.now_s() + float(duration_s)
-        while True:
-            remaining = end - self.clock.now_s()
-            if remaining <= 0:
-                return
-            if cancel.is_set():
-                raise Cancelled("wait")
-            time.sleep(min(self.tick_s, max(self.clock.real_seconds(remaining), 0.0005)))
+        self.waits.sleep_clock(duration_s, cancel.is_set, lambda: Cancelled("wait"), tick_wall_s=self.tick_s)
 
     # -- the robot ----------------------------------------------------------------------
 
@@ -163,7 +157,7 @@ class DeviceActions:
         what = f"robot move {move_id} to {np.round(T_robot_flange[:3, 3], 1).tolist()}"
         while robot.is_moving:  # a flag the driver's reader thread clears on EVT DONE/ERR: cheap to poll
             self._check(cancel, deadline, what)
-            time.sleep(0.001)
+            self.waits.sleep_wall(0.001)
         robot.wait_done(move_id, 1.0)  # returns, or RobotMoveError with the controller's code
         self.observe()
 
@@ -244,11 +238,9 @@ class DeviceActions:
                 except BaseException as error:  # noqa: BLE001 - re-raised below
                     errors.append(error)
 
-            threads = [threading.Thread(target=run, args=(i,), name=f"servo{i + 1}-move", daemon=True) for i in axes]
+            threads = [self.waits.start_thread(run, name=f"servo{i + 1}-move", args=(i,)) for i in axes]
             for thread in threads:
-                thread.start()
-            for thread in threads:
-                thread.join()
+                self.waits.join_wall(thread, None)
             if errors and started is not None:
                 started.abort()
             if errors:
@@ -277,10 +269,7 @@ class DeviceActions:
                 started.abort()  # the other axes must not wait for this one
             raise
         if started is not None:
-            try:
-                started.wait(max(0.0, deadline - time.monotonic()))
-            except threading.BrokenBarrierError:
-                pass
+            self.waits.wait_barrier_until(started, deadline)
         self._wait_servo(i, cancel, deadline, expected_end_s)
 
     def _wait_servo(self, i: int, cancel: threading.Event, deadline: float, expected_end_s: float | None) -> None:

@@ -19,37 +19,41 @@ What happened is kept in `job.planned["reattach"]` and sent as "reattach" events
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from core.motion_profile import TrapezoidalProfile
 from core.planning.reattach import reattach_aim_offsets_mm, stereo_centre_robot_mm
+from server.executor.run_state import JobRun
+
+if TYPE_CHECKING:
+    from server.executor.context import ExecutorContext
 
 AIM_TIMEOUT_S = 1.0   # clock seconds the re-aim may take before the rise starts anyway (the follower keeps aiming)
 
 
-def _stroke(executor: Any, run: Any, target: NDArray[np.float64], speed_mm_s: float, guard: Any) -> None:
-    limits = executor.limits
+def _stroke(ctx: ExecutorContext, run: JobRun, target: NDArray[np.float64], speed_mm_s: float, guard: Any) -> None:
+    limits = ctx.limits
     duration = TrapezoidalProfile(limits.stroke_mm, speed_mm_s, limits.robot_acceleration_mm_s2).duration_s
-    executor.actions.robot_move(target, speed_mm_s, guard, run.cancel, executor.actions.deadline(duration))
+    ctx.actions.robot_move(target, speed_mm_s, guard, run.cancel, ctx.waits.step_deadline(duration))
 
 
-def reattach_missed_cups(executor: Any, run: Any, top: NDArray[np.float64], rise_speed_mm_s: float,
+def reattach_missed_cups(ctx: ExecutorContext, run: JobRun, top: NDArray[np.float64], rise_speed_mm_s: float,
                          guard: Any) -> dict[str, Any] | None:
     """Retry the missed cups (module docstring). `top`: the rise's end pose, where the robot is now.
     Returns what was done (also in run.job.planned["reattach"]), or None when nothing was to do."""
-    limits, follower = executor.limits, run.follower
+    limits, follower = ctx.limits, run.follower
     if limits.reattach_attempts <= 0 or follower is None or run.predict is not None or run.teats is None:
         return None
-    sensed = executor.cups.engaged()
+    sensed = ctx.cups.engaged()
     if sensed is None or all(sensed):
         return None
     engaged = np.array(sensed, bool)
     tips = np.asarray(run.teats, float)
     try:
-        centre = stereo_centre_robot_mm(executor.lab.rig)
+        centre = stereo_centre_robot_mm(ctx.lab.rig)
         reattach_aim_offsets_mm(tips, centre, np.zeros(4, int), limits.reattach_offset_mm)
     except (AttributeError, ValueError) as error:
         record: dict[str, Any] = {"attempts": [], "all_engaged": False, "skipped": f"no search direction: {error}"}
@@ -68,19 +72,19 @@ def reattach_missed_cups(executor: Any, run: Any, top: NDArray[np.float64], rise
         retries[missed & ~ever] += 1
         offsets = reattach_aim_offsets_mm(tips, centre, retries, limits.reattach_offset_mm)
         entry = {"attempt": attempt, "missed_cups": [int(n) + 1 for n in np.flatnonzero(missed)],
-                 "aim_offsets_mm": np.round(offsets, 3).tolist(), "started_s": round(executor.clock.now_s(), 4)}
+                 "aim_offsets_mm": np.round(offsets, 3).tolist(), "started_s": round(ctx.waits.now_s(), 4)}
         attempts.append(entry)
-        executor._emit("reattach", run, attempt=attempt, missed_cups=entry["missed_cups"],  # noqa: SLF001
-                       aim_offsets_mm=entry["aim_offsets_mm"])
-        _stroke(executor, run, down, limits.robot_fast_speed_mm_s, guard)
+        ctx.events.emit("reattach", run, attempt=attempt, missed_cups=entry["missed_cups"],
+                        aim_offsets_mm=entry["aim_offsets_mm"])
+        _stroke(ctx, run, down, limits.robot_fast_speed_mm_s, guard)
         follower.set_aim_offsets(offsets)
         entry["aimed"] = follower.wait_aimed(tuple(int(n) for n in np.flatnonzero(missed)), timeout_s=AIM_TIMEOUT_S)
-        _stroke(executor, run, top, rise_speed_mm_s, guard)
-        sensed = executor.cups.engaged()
+        _stroke(ctx, run, top, rise_speed_mm_s, guard)
+        sensed = ctx.cups.engaged()
         engaged = np.array(sensed, bool)
         ever |= engaged
         entry["engaged_after"] = [bool(e) for e in engaged]
-        entry["ended_s"] = round(executor.clock.now_s(), 4)
+        entry["ended_s"] = round(ctx.waits.now_s(), 4)
         if engaged.all():
             break
     record["all_engaged"] = bool(engaged.all())

@@ -8,7 +8,8 @@ import pytest
 from core.effector import arm_inverse
 from core.planning.mothership import plan_application
 from drivers.sim.clock import ManualClock
-from server.executor.following import REFERENCE_S, WATCH_PERIOD_S, ArmFollower, TeatTrack
+from server.executor.following import ArmFollower
+from server.executor.teat_track import REFERENCE_S, WATCH_PERIOD_S, TeatTrack
 
 TIPS = np.array([[1595.0, 102.0, 674.0], [1725.0, 142.0, 677.0], [1595.0, 12.0, 674.0], [1725.0, -28.0, 677.0]])
 VELOCITY = np.array([6.0, -4.0, 1.0])  # mm/s, the udder as one body
@@ -68,7 +69,7 @@ def test_a_failing_watch_is_reported_and_a_refused_selection_clears_the_referenc
 
     track = TeatTrack(broken, clock)
     track.start()
-    track._thread.join(1.0)  # noqa: SLF001 - the reader ends on the first failure
+    track.join(1.0)  # the reader ends on the first failure
     assert isinstance(track.failed, RuntimeError)
     watch, clicked = _moving_watch(clock, np.zeros((4, 3)))
     track = TeatTrack(watch, clock)
@@ -90,24 +91,24 @@ def test_the_follower_aims_each_cup_at_its_teat_predicted_at_the_given_instant(r
     assert plan.ok, plan.reasons
     placement = plan.info["arm_placement"]
     T = np.asarray(plan.step("rise").action.T_robot_flange)
-    follower = ArmFollower(executor, track, clicked, T, placement.x_L_mm, placement.theta_rad,
+    follower = ArmFollower(executor.context, track, clicked, T, placement.x_L_mm, placement.theta_rad,
                            executor.guard_for(plan), lambda device: True, threading.Event())
     phi = float(np.arctan2(T[1, 0], T[0, 0]))
     t_aim = clock.now_s() + 0.3
-    x_L, th = follower._joints_at(t_aim)  # noqa: SLF001
+    x_L, th = follower.joints_at(t_aim)
     for n, arm in enumerate(lab.effector.arms):
         sol = arm_inverse(arm, phi, clicked[n, :2] + VELOCITY[:2] * t_aim - T[:2, 3])
         assert x_L[n] == pytest.approx(sol.x_L_mm, abs=1e-6) and th[n] == pytest.approx(sol.theta_rad, abs=1e-9)
     # at the plan's own instant (no displacement) it is the plan's targets
-    x0, th0 = follower._joints_at(0.0)  # noqa: SLF001
+    x0, th0 = follower.joints_at(0.0)
     np.testing.assert_allclose(x0, placement.x_L_mm, atol=1e-6)
     np.testing.assert_allclose(th0, placement.theta_rad, atol=1e-9)
     # never further from the plan than the abort threshold: a far prediction is clamped to it
-    x_far, th_far = follower._joints_at(100.0)  # noqa: SLF001  (≈ 720 mm of drift predicted)
+    x_far, th_far = follower.joints_at(100.0)  # (≈ 720 mm of drift predicted)
     limit = executor.limits.teat_movement_abort_mm
     direction = VELOCITY[:2] / np.linalg.norm(VELOCITY[:2])
     sol = arm_inverse(lab.effector.arms[1], phi, clicked[1, :2] + limit * direction - T[:2, 3])
     assert x_far[1] == pytest.approx(sol.x_L_mm, abs=1e-6) and th_far[1] == pytest.approx(sol.theta_rad, abs=1e-9)
     # each arm alone: the others keep the plan's targets
-    x1, th1 = follower._joints_at(t_aim, (2,))  # noqa: SLF001
+    x1, th1 = follower.joints_at(t_aim, (2,))
     assert th1[2] == pytest.approx(th[2]) and th1[0] == pytest.approx(placement.theta_rad[0])

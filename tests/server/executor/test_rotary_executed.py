@@ -50,7 +50,7 @@ def test_a_stall_at_0_1_m_s_is_served_with_the_controller_tracking_the_platform(
         record = run_rotary_cow(lab, executor, limits, 50003, np.random.default_rng(1),
                                 speed_mm_s=CONVEYOR_STALL_MM_S, timeout_s=120.0)
         assert record["state"] == "done", record.get("reason") or record.get("reasons")
-        planned = executor._jobs[executor._order[-1]].planned  # noqa: SLF001
+        planned = executor.jobs()[-1]["planned"]
         assert planned["conveyor_t_on_s"] > record["start_s"]       # TRACK ON was sent and its instant known
         assert planned["conveyor_t_on_late_s"] < 2.0   # after the retrieval, which may run late on a fast clock
         assert planned["arm_follow_updates"] > 0                    # the arms followed the teats, in C
@@ -81,8 +81,8 @@ def test_an_abort_under_a_tracked_cow_retracts_in_her_frame(stall_mm_s):
         lab.world.robot_io.set_input("cow_movement", False)
         assert fired, ("the rise never started", record.get("state"), record.get("reason") or record.get("reasons"))
         assert record["state"] == "aborted", record
-        job = executor._jobs[executor._order[-1]]  # noqa: SLF001
-        assert job.retracted and "cow moved" in (job.reason or ""), job.reason
+        job = executor.jobs()[-1]
+        assert job["retracted"] and "cow moved" in (job["reason"] or ""), job["reason"]
         assert lab.robot.tracking_state()[0] == "OFF"
         assert executor.state()["latched_by"] is None              # an abort is not a fault: no latch
     finally:
@@ -102,8 +102,8 @@ def test_an_estop_under_a_tracked_cow_holds_the_arm_with_her_until_reset():
         record = run_rotary_cow(lab, executor, limits, 50005, np.random.default_rng(3),
                                 speed_mm_s=CONVEYOR_STALL_MM_S, lead_s=12.0, timeout_s=120.0, recover=False)
         assert fired, ("the rise never started", record.get("state"), record.get("reason") or record.get("reasons"))
-        job = executor._jobs[record["job_id"]]  # noqa: SLF001
-        assert job.state == "aborted" and "E-stop" in (job.reason or "") and not job.retracted, job.reason
+        job = executor.job(record["job_id"])
+        assert job["state"] == "aborted" and "E-stop" in (job["reason"] or "") and not job["retracted"], job["reason"]
         assert executor.state()["latched_by"] is not None
         t = lab.clock.now_s()
         assert physics.tracking_state(t) == "ON"           # held in C: moving with the platform, not with the legs

@@ -1,0 +1,93 @@
+"""The checks of every tick while a job runs (thesis §2.2.1, §2.2.3): raise to end the job.
+
+- E-stop — the latch is latched (the API, the `estop` input, a fault that could not be
+  recovered): `Estopped`, the job ends where it stands. The `estop` input itself trips the
+  executor's E-stop (`estop("estop input")`: every device stopped at once, latched).
+- Abort — `abort(job_id)` (its reason); the cow-movement input while the effector is at or under
+  the cow (approaching to releasing); the tracked teats more than `limits.teat_movement_abort_mm`
+  from where the plan put the cups (approaching to applying): the displacement since the click
+  instant, averaged over three reads (teat_track.py), so neither the click's own error nor one
+  frame's noise counts as movement — before the track has fitted the click's offset, the raw
+  watch against the plan's tips; a watch that fails aborts too (a blind tracker must not hide a
+  moving cow). `Aborted` with the reason.
+- The inputs are read at most every INPUT_POLL_S wall seconds (each read is a serial exchange).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from drivers.errors import DeviceError
+from server.executor.context import ExecutorContext
+from server.executor.run_state import Aborted, Estopped, Failed, JobRun
+
+__all__ = ["SafetyMonitor", "COW_PHASES", "WATCH_PHASES", "INPUT_POLL_S"]
+
+COW_PHASES = ("approaching", "positioning", "applying", "releasing")  # cow-movement input aborts here
+WATCH_PHASES = ("approaching", "positioning", "applying")             # tracked teats abort here (§2.2.1)
+INPUT_POLL_S = 0.01       # wall seconds between reads of the estop / cow_movement inputs
+
+
+class SafetyMonitor:
+    """estop(source): the executor's E-stop, for the `estop` input."""
+
+    def __init__(self, ctx: ExecutorContext, estop: Callable[[str], Any]) -> None:
+        self.ctx = ctx
+        self.estop = estop
+
+    def check(self, run: JobRun) -> None:
+        ctx = self.ctx
+        if ctx.latch.is_latched:
+            raise Estopped()
+        if run.abort_reason is not None:
+            raise Aborted(run.abort_reason)
+        now_wall = ctx.waits.wall_now()
+        if now_wall - run.last_input_poll_wall_s >= INPUT_POLL_S:
+            run.last_input_poll_wall_s = now_wall
+            try:
+                inputs = ctx.lab.io.inputs()
+            except DeviceError as error:
+                raise Failed(f"cannot read the inputs: {error}", error) from error
+            if inputs.get("estop"):
+                self.estop("estop input")
+                raise Estopped()
+            if inputs.get("cow_movement") and run.phase in COW_PHASES:
+                raise Aborted(f"the cow moved (cow_movement input) while {run.phase}")
+            if run.teat_watch is not None and run.phase in WATCH_PHASES:
+                self.check_teats(run)
+
+    def check_teats(self, run: JobRun) -> None:
+        limit = self.ctx.limits.teat_movement_abort_mm
+        track = run.track
+        if track is not None and track.failed is not None:
+            error = track.failed
+            raise Aborted(f"the teat watch failed ({type(error).__name__}: {error}); cannot see the teats")
+        if track is not None and track.ready:
+            # the tracked displacement since the click (the click's own error is not a movement)
+            moved_mm = track.movement_mm()
+            if moved_mm is None:
+                return
+            moved = np.linalg.norm(moved_mm, axis=1)
+            worst = int(np.argmax(moved))
+            if moved[worst] > limit:
+                raise Aborted(f"teat {worst + 1} moved {moved[worst]:.1f} mm from where the plan put its cup "
+                              f"(> {limit:g} mm) while {run.phase}")
+            return
+        try:
+            seen = run.teat_watch()  # type: ignore[misc]
+        except Exception as error:  # noqa: BLE001 - a broken tracker must not hide a moving cow
+            raise Aborted(f"the teat watch failed ({type(error).__name__}: {error}); cannot see the teats") from error
+        if seen is None:
+            return
+        tips = np.asarray(seen, float).reshape(4, 3)
+        expected = run.expected_tips(self.ctx.waits.now_s())
+        if expected is None:
+            return
+        moved = np.linalg.norm(tips - expected, axis=1)
+        worst = int(np.argmax(moved))
+        if moved[worst] > limit:
+            raise Aborted(f"teat {worst + 1} moved {moved[worst]:.1f} mm from where the plan put its cup "
+                          f"(> {limit:g} mm) while {run.phase}")

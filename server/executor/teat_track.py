@@ -1,0 +1,213 @@
+"""The tracker's view of the udder's motion since the teats became known (thesis §2.2.1: the teats move).
+
+`TeatTrack` — the tracker's view of the motion since the teats became known. One thread reads
+the watch every `WATCH_PERIOD_S` of clock time (a 20 Hz camera tracker); each sample is the tips
+`watch.latency_s` ago. The motion is RELATIVE: at the click instant the watch and the clicks
+disagree by a fixed offset (the click's pixel error; on hardware also the calibration, which a
+camera tracker shares with the clicks), `reference` fits it from the first `REFERENCE_S` of
+samples, and every later sample is the displacement from there. So the aim is "clicked tips +
+tracked displacement": the watch's knowledge of the true tips (it is world truth + noise in
+simulation) never corrects the click, as a real tracker could not either.
+- `movement_mm()`: per teat, the displacement averaged over the last `MOVEMENT_SAMPLES` reads
+  (the executor's teat-movement abort, thesis §2.2.1: one noisy frame is not a movement);
+- `predict_mm(t)`: the udder's displacement predicted at clock time t — the udder sways as one
+  body, so the four teats' mean displacement (half the noise of one) is fitted with a constant
+  velocity over the last `FIT_S` (offline, against the herd's sway with 80 ms latency and
+  0.25 mm noise: 0.45 mm mean / 1.1 mm p99 error 0.1 s ahead, 0.65 / 1.6 mm 0.2 s ahead; a
+  constant-acceleration fit needs a 1 s window to do as well, and a longer one lags).
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from server.executor.waits import Waits
+
+__all__ = ["TeatTrack", "WATCH_PERIOD_S", "REFERENCE_S", "MOVEMENT_SAMPLES"]
+
+WATCH_PERIOD_S = 0.05      # clock seconds between watch reads (a 20 Hz tracker)
+REFERENCE_S = 0.4          # clock seconds either side of the click: the udder's offset there (local fit)
+SHAPE_S = 1.0              # clock seconds after the click over which each teat's offset from the udder is averaged
+HISTORY_S = 2.0            # clock seconds of samples kept
+FIT_S = 0.35               # constant-velocity fit window (≈ 7 samples)
+MOVEMENT_SAMPLES = 3       # reads averaged for the movement abort (0.15 s: a 0.3 s step still shows)
+
+
+class TeatTrack:
+    """The watch's samples, relative to the clicked tips once the teats are known (module docstring).
+
+    watch() -> (4, 3) | None (robot frame, mm; `watch.latency_s` old). `start()` runs the reader
+    thread (from the job's start: samples around the click instant pin down the offset there)
+    until `stop()`; `set_reference(known_s, expected)` when the teats are known: `known_s` is the
+    clock time of the images the clicks came from, `expected(t) -> (4, 3)` where the plan puts the
+    tips at clock time t (the clicks; on a rotary platform their prediction).
+    """
+
+    def __init__(self, watch: Callable[[], Any], clock: Any, *, waits: Waits | None = None) -> None:
+        self.watch, self.clock = watch, clock
+        self.waits = waits if waits is not None else Waits(clock)
+        self.latency_s = float(getattr(watch, "latency_s", 0.0))
+        self.known_s: float | None = None
+        self.expected: Callable[[float], NDArray | None] | None = None
+        self._lock = threading.Lock()
+        self._samples: list[tuple[float, NDArray[np.float64]]] = []    # (sample time, watch (4, 3))
+        self._bias: NDArray[np.float64] | None = None                  # (4, 3) watch − expected at known_s
+        self._model: tuple[NDArray[np.float64], NDArray[np.float64], float] | None = None  # (mean, velocity, t_mean)
+        self._stop = self.waits.event()
+        self._thread: threading.Thread | None = None
+        self.failed: BaseException | None = None
+        self.reads = 0
+
+    # -- the reader ----------------------------------------------------------------------
+
+    def start(self) -> None:
+        self._thread = self.waits.start_thread(self._read_loop, name="teat-track")
+
+    def stop(self) -> None:
+        self._stop.set()
+        self.join(1.0)
+
+    def join(self, timeout_s: float) -> None:
+        """Wait (wall seconds) for the reader to end: after `stop()`, or after the watch failed (`failed`)."""
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self.waits.join_wall(self._thread, timeout_s)
+
+    def set_reference(self, known_s: float, expected: Callable[[float], NDArray | None]) -> None:
+        with self._lock:
+            self.known_s, self.expected = float(known_s), expected
+            self._bias = self._model = None
+            self._update()
+
+    def clear_reference(self) -> None:
+        with self._lock:
+            self.known_s = self.expected = None
+            self._bias = self._model = None
+
+    def _read_loop(self) -> None:
+        while not self._stop.is_set():
+            tick = self.clock.now_s()
+            try:
+                self.read_once()
+            except Exception as error:  # noqa: BLE001 - the executor aborts on it (a blind tracker)
+                self.failed = error
+                return
+            self.waits.wait_event_clock(self._stop, WATCH_PERIOD_S - (self.clock.now_s() - tick), min_wall_s=0.0005)
+
+    def read_once(self) -> None:
+        seen = self.watch()
+        if seen is None:
+            return
+        t = self.clock.now_s() - self.latency_s
+        with self._lock:
+            self.reads += 1
+            self._samples.append((t, np.asarray(seen, float).reshape(4, 3)))
+            keep_from = t - HISTORY_S
+            if self.known_s is not None and t <= self.known_s + SHAPE_S + 0.5:
+                keep_from = min(keep_from, self.known_s - REFERENCE_S)  # the reference window stays
+            while len(self._samples) > 2 * MOVEMENT_SAMPLES and self._samples[0][0] < keep_from:
+                self._samples.pop(0)
+            self._update()
+
+    def _residual(self, t: float, seen: NDArray[np.float64]) -> NDArray[np.float64] | None:
+        expected = self.expected(t) if self.expected is not None else None
+        return None if expected is None else seen - np.asarray(expected, float).reshape(4, 3)
+
+    def _update(self) -> None:
+        """Under the lock: fix the offset once the window around the click is read, then the motion fit."""
+        if self.known_s is None or not self._samples:
+            return
+        t_last = self._samples[-1][0]
+        if t_last >= self.known_s + REFERENCE_S and (self._bias is None or t_last <= self.known_s + SHAPE_S + 0.1):
+            self._bias = self._fit_bias(self._bias)
+        if self._bias is not None:
+            self._model = self._fit_model()
+
+    def _fit_bias(self, previous: NDArray[np.float64] | None) -> NDArray[np.float64] | None:
+        """watch − clicks at the click instant, per teat: the udder's offset there (its mean over the
+        teats, a local constant-velocity fit within ±REFERENCE_S) plus each teat's offset from the
+        udder's mean (no motion in it for an udder that sways as one body, so averaged over SHAPE_S)."""
+        assert self.known_s is not None
+        known = self.known_s
+        rows = [(t, self._residual(t, w)) for t, w in self._samples if known - REFERENCE_S <= t <= known + SHAPE_S]
+        rows = [(t, r) for t, r in rows if r is not None]
+        if len(rows) < 3:
+            return previous
+        ts = np.array([t for t, _ in rows])
+        rs = np.stack([r for _, r in rows])                          # (K, 4, 3)
+        common = rs.mean(axis=1)                                      # (K, 3)
+        shape = (rs - common[:, None, :]).mean(axis=0)                # (4, 3)
+        near = np.abs(ts - known) <= REFERENCE_S
+        if np.count_nonzero(near) < 3:  # the reader started late (a loaded host): the first samples
+            near = np.arange(len(ts)) < 5
+        if previous is not None:
+            udder = previous.mean(axis=0)  # the offset at the click, fixed once (later samples do not see it)
+        else:
+            tn, cn = ts[near], common[near]
+            udder = cn.mean(axis=0) + _slope(tn, cn) * (known - tn.mean()) if len(tn) >= 3 else cn.mean(axis=0)
+        return shape + udder
+
+    def _fit_model(self) -> tuple[NDArray[np.float64], NDArray[np.float64], float]:
+        """The common displacement's constant-velocity fit over the last FIT_S."""
+        t_last = self._samples[-1][0]
+        bias = self._bias.mean(axis=0)  # type: ignore[union-attr]
+        window = []
+        for t, w in self._samples:
+            if t >= t_last - FIT_S:
+                r = self._residual(t, w)
+                if r is not None:
+                    window.append((t, r.mean(axis=0) - bias))
+        ts = np.array([t for t, _ in window])
+        common = np.stack([c for _, c in window])
+        if len(window) < 3:
+            return common[-1], np.zeros(3), float(ts[-1])
+        return common.mean(axis=0), _slope(ts, common), float(ts.mean())
+
+    # -- what the executor asks --------------------------------------------------------
+
+    @property
+    def ready(self) -> bool:
+        with self._lock:
+            return self._model is not None
+
+    @property
+    def bias_mm(self) -> NDArray[np.float64] | None:
+        """(4, 3) watch − clicked tips at the click instant (the click's error as the watch sees it)."""
+        with self._lock:
+            return None if self._bias is None else self._bias.copy()
+
+    def movement_mm(self) -> NDArray[np.float64] | None:
+        """(4, 3) each teat's displacement from where the plan put it, over the last few reads."""
+        with self._lock:
+            if self._bias is None or not self._samples:
+                return None
+            recent = [self._residual(t, w) for t, w in self._samples[-MOVEMENT_SAMPLES:]]
+            recent = [r for r in recent if r is not None]
+            if not recent:
+                return None
+            return np.mean(recent, axis=0) - self._bias
+
+    def predict_mm(self, t_s: float) -> NDArray[np.float64] | None:
+        """(3,) the udder's displacement predicted at clock time t_s (constant velocity over FIT_S)."""
+        with self._lock:
+            model = self._model
+        if model is None:
+            return None
+        mean, velocity, t_mean = model
+        return mean + velocity * (float(t_s) - t_mean)
+
+    def velocity_mm_s(self) -> NDArray[np.float64] | None:
+        with self._lock:
+            return None if self._model is None else self._model[1].copy()
+
+
+def _slope(ts: NDArray[np.float64], values: NDArray[np.float64]) -> NDArray[np.float64]:
+    dt = ts - ts.mean()
+    denominator = float(np.sum(dt * dt))
+    if denominator < 1e-12:
+        return np.zeros(values.shape[1:])
+    return np.tensordot(dt, values - values.mean(axis=0), axes=(0, 0)) / denominator
