@@ -1,11 +1,13 @@
 """The one E-stop latch: first source kept, cleared once, seen by the executor and its send gate alike."""
 
 import threading
+import time
+from dataclasses import replace
 
 import pytest
 
-from server.executor import EstopLatchedError
-from server.executor.latch import EstopLatch
+from core.tracking.platform import RotaryPlatform, StallPrediction
+from server.executor import EstopLatch, EstopLatchedError, JobExecutor
 
 
 def test_the_first_source_is_kept_until_cleared():
@@ -68,3 +70,56 @@ def test_the_executor_its_gate_and_a_shared_latch_are_one(rig):
     assert not latch.is_latched and executor.state()["state"] == "idle"
     with executor.gate.send():
         pass
+
+
+def _stops(lab) -> int:
+    return sum(1 for _, line in list(lab.twins["robot"].received) if line.startswith(b"STOP"))
+
+
+def test_an_estop_goes_out_while_a_planner_holds_the_executor(rig):
+    """start_job plans under the executor's lock; an E-stop meanwhile latches and writes its stops at
+    once (the lock is taken only after the stops, to record the report)."""
+    lab, executor, _ = rig
+    rotary = JobExecutor(lab, replace(executor.limits, rotary_follow_stall=True, rotary_conveyor_tracking=True))
+    tips = lab.world.true_tips_robot()
+    platform = RotaryPlatform.from_radius(100.0 / 8000.0, 8000.0, tips.mean(axis=0))
+    prediction = StallPrediction(platform, tips, lab.clock.now_s())
+    planning, release = threading.Event(), threading.Event()
+
+    class SlowPrediction:  # the planner is stuck in its first call of the prediction
+        def __init__(self) -> None:
+            self.platform = platform
+
+        def __call__(self, t_s: float):
+            planning.set()
+            release.wait(10.0)
+            return prediction(t_s)
+
+    outcome: dict = {}
+
+    def start() -> None:
+        try:
+            outcome["job_id"] = rotary.start_job(teats_robot_mm=tips, predict_tips_at=SlowPrediction())
+        except Exception as error:  # noqa: BLE001 - the plan itself does not matter here
+            outcome["error"] = error
+
+    starter = threading.Thread(target=start, daemon=True)
+    stopper = threading.Thread(target=rotary.estop, args=("api",), daemon=True)
+    try:
+        starter.start()
+        assert planning.wait(10.0), "the planner never asked the prediction"
+        before = _stops(lab)
+        stopper.start()
+        deadline = time.monotonic() + 2.0
+        while _stops(lab) == before and time.monotonic() < deadline:
+            time.sleep(0.001)
+        assert _stops(lab) > before, "the robot's STOP waited for the planner"
+        assert rotary.latch.source == "api"
+        assert starter.is_alive()  # the planner still holds the executor's lock
+    finally:
+        release.set()
+        starter.join(10.0)
+        stopper.join(10.0)
+        if "job_id" in outcome:
+            assert rotary.wait(outcome["job_id"], 20.0)["state"] == "aborted"
+        rotary.close()
