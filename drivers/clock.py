@@ -44,6 +44,8 @@ class ClockEvent(Protocol):
 class ClockThread(Protocol):
     name: str
 
+    def is_current(self) -> bool: ...
+
     def join(self, timeout_s: float | None = None) -> None: ...
 
     def is_alive(self) -> bool: ...
@@ -125,10 +127,11 @@ class Clock:
 class ClockBarrier:
     """threading.Barrier's wait/abort on a clock's condition (timeouts in clock seconds)."""
 
-    def __init__(self, clock: Clock, parties: int) -> None:
+    def __init__(self, clock: Clock, parties: int, *, action: Callable[[], Any] | None = None) -> None:
         if parties < 1:
             raise ValueError(f"parties: must be >= 1, got {parties}")
         self._clock = clock
+        self._action = action  # run once by the last to arrive, before anyone is let go
         self._cond = clock.condition(clock.rlock())
         self.parties = parties
         self._arrived = 0
@@ -140,6 +143,13 @@ class ClockBarrier:
                 raise threading.BrokenBarrierError
             self._arrived += 1
             if self._arrived >= self.parties:
+                try:
+                    if self._action is not None:
+                        self._action()
+                except BaseException:
+                    self._broken = True
+                    self._cond.notify_all()
+                    raise
                 self._cond.notify_all()
                 return
             deadline = None if timeout_s is None else self._clock.now_s() + timeout_s
@@ -256,6 +266,9 @@ class _PolledEvent:
 
 class _WallThread(threading.Thread):
     """threading.Thread whose join takes clock seconds."""
+
+    def is_current(self) -> bool:
+        return self is threading.current_thread()
 
     def __init__(self, *, clock: Clock, **kwargs: Any) -> None:
         super().__init__(**kwargs)

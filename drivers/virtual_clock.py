@@ -43,10 +43,11 @@ INF = math.inf
 class _Waiter:
     """One blocked wait: of a participant (which then needs the token back) or of another thread."""
 
-    __slots__ = ("name", "participant", "active", "woken", "generation", "what")
+    __slots__ = ("name", "participant", "active", "woken", "generation", "what", "cond")
 
-    def __init__(self, name: str, *, participant: bool) -> None:
+    def __init__(self, name: str, lock: Any, *, participant: bool) -> None:
         self.name = name
+        self.cond = threading.Condition(lock)  # its own, on the clock's lock: a hand-over wakes one thread
         self.participant = participant
         self.active = False
         self.woken = False
@@ -206,7 +207,7 @@ class VirtualThread:
         self._clock = clock
         self.name = name
         self._done = VirtualEvent(clock)
-        self._me = _Waiter(name, participant=True)
+        self._me = _Waiter(name, clock._lock, participant=True)
         self._thread = threading.Thread(target=self._body, args=(target, args), name=name, daemon=True)
 
     def start(self) -> None:
@@ -230,6 +231,9 @@ class VirtualThread:
     def is_alive(self) -> bool:
         return not self._done.is_set()
 
+    def is_current(self) -> bool:
+        return self._thread is threading.current_thread()
+
 
 class VirtualClock(Clock):
     """Discrete-event clock time for simulation: see the module docstring for the rules."""
@@ -237,7 +241,8 @@ class VirtualClock(Clock):
     is_virtual = True
 
     def __init__(self, start_s: float = 0.0) -> None:
-        self._cv = threading.Condition(threading.Lock())
+        self._lock = threading.Lock()
+        self._cv = threading.Condition(self._lock)  # `with self._cv` holds the clock's lock
         self._now = float(start_s)
         self._order = itertools.count()
         self._sleepers: list[tuple[float, int, int, _Waiter]] = []
@@ -292,7 +297,7 @@ class VirtualClock(Clock):
         if getattr(self._local, "me", None) is not None:
             yield
             return
-        me = _Waiter(name or threading.current_thread().name, participant=True)
+        me = _Waiter(name or threading.current_thread().name, self._lock, participant=True)
         self._enlist(me)
         self._local.me = me
         with self._cv:
@@ -326,7 +331,7 @@ class VirtualClock(Clock):
 
     def _await_token(self, me: _Waiter) -> None:
         while self._holder is not me:
-            self._cv.wait()
+            me.cond.wait()
         me.active, me.woken = False, False
 
     def _block(self, channel: _Channel | None, ready: Callable[[], bool], deadline: float, what: str) -> bool:
@@ -336,7 +341,7 @@ class VirtualClock(Clock):
         if self._now >= deadline:
             return False
         me: _Waiter | None = getattr(self._local, "me", None)
-        waiter = me if me is not None else _Waiter(threading.current_thread().name, participant=False)
+        waiter = me if me is not None else _Waiter(threading.current_thread().name, self._lock, participant=False)
         waiter.generation += 1
         waiter.active, waiter.woken, waiter.what = True, False, what
         if channel is not None:
@@ -355,7 +360,7 @@ class VirtualClock(Clock):
                         if self._holder is None:
                             self._dispatch()
                         if not waiter.woken:
-                            self._cv.wait()
+                            waiter.cond.wait()
                 if ready():
                     return True
                 if self._now >= deadline:
@@ -385,7 +390,8 @@ class VirtualClock(Clock):
             self._runnable.append(waiter)
             if self._holder is None:
                 self._dispatch()
-        self._cv.notify_all()
+        else:
+            waiter.cond.notify()
 
     def _dispatch(self) -> None:
         """With no holder: give the token to the first runnable participant, advancing time if none is."""
@@ -393,7 +399,7 @@ class VirtualClock(Clock):
             if self._runnable:
                 self._holder = self._runnable.popleft()
                 self.handoffs += 1
-                self._cv.notify_all()
+                self._holder.cond.notify()
                 return
             if not self._advance():
                 return
@@ -411,7 +417,6 @@ class VirtualClock(Clock):
             entry = heapq.heappop(sleepers)
             if self._due(entry):
                 self._wake(entry[3])
-        self._cv.notify_all()
         return True
 
     @staticmethod

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-CONTROL_PATH = ["drivers"]  # server/executor joins once it waits on the clock
+CONTROL_PATH = ["drivers", "server/executor"]
 HOST_CLOCK_ENTRY = {"drivers/clock.py", "drivers/virtual_clock.py"}
 HOST_TIME_FUNCTIONS = {"sleep", "monotonic", "monotonic_ns", "perf_counter", "perf_counter_ns", "time", "time_ns"}
 MARK = "# wall time:"

@@ -61,6 +61,7 @@ _SCALARS: tuple[tuple[str, str, str, float, bool], ...] = (
     ("rotary", "track_speed_mm_s", "track_speed_mm_s", 1.0, True),
     ("rotary", "track_speed_max_mm_s", "track_speed_max_mm_s", 1.0, True),
     ("rotary", "track_segment_s", "track_segment_s", 1.0, True),
+    ("latency", "planning_s", "planning_latency_s", 1.0, True),
 )
 # Coordinates, not sizes: any sign (a stall off the robot's axis, a cow upstream on a platform).
 _SIGNED_KEYS = frozenset({"zone_centre_y_mm"})
@@ -123,6 +124,10 @@ class MotionLimits:
     (each mm of extra half-width allows 2a / v_stall mm/s more: the rest-to-rest excursion is
     ≈ v_stall·v_robot / 2a). With `rotary_conveyor_tracking` (the default) the controller tracks
     the platform itself (TRACK ON, core/planning/conveyor.py) and the track_* settings are unused.
+    Latency: `planning_latency_s` is the clock time one planning call is allowed (the executor
+    starts a plan it makes now no earlier than that after the request): a modelled value, so a
+    plan's start never depends on how fast or busy the host is; a host slower than it makes the
+    plan start late, which the executor's timeline absorbs like any other lateness.
     """
 
     robot_fast_speed_mm_s: float = 250.0
@@ -166,6 +171,7 @@ class MotionLimits:
     track_speed_mm_s: float = 80.0
     track_speed_max_mm_s: float = 200.0
     track_segment_s: float = 0.6
+    planning_latency_s: float = 0.1
 
     def __post_init__(self) -> None:
         for section, key, name, _, positive in _SCALARS:

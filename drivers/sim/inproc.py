@@ -5,7 +5,9 @@
 driver's bytes go to the twin's `data_received` the moment they are written; the twin's answer
 becomes readable after the bytes' time on the wire at the port's baud rate (10 bits a byte), and
 what the twin says by itself (`poll()`, an `EVT DONE`) is collected every `poll_s` of clock time
-while the driver reads, as the pty endpoint's serving loop does in wall time. No thread of its own:
+while the driver reads, as the pty endpoint's serving loop does in wall time — or, for a twin that
+says when it next may speak (`next_event_s()`: the robot twin's move end), exactly then and at every
+write, and otherwise when the driver's read times out. No thread of its own:
 under a `VirtualClock` a read is a clock wait, so the whole link runs in clock time and the same
 seed gives the same bytes at the same instants on any host. Ptys stay for the byte-level driver
 tests and the real-time console (drivers/sim/transport.py).
@@ -29,6 +31,7 @@ from drivers.sim.transport import TwinProtocol
 SCHEME = "inproc"
 POLL_S = 0.005            # clock s between the twin's unsolicited-output polls while a driver reads
 BITS_PER_BYTE = 10        # start + 8 data + stop
+MIN_WAIT_S = 0.0005       # clock s: a read never waits less than this for a twin's event (no spinning)
 
 _ENDPOINTS: dict[str, InProcessEndpoint] = {}
 _ENDPOINTS_LOCK = threading.Lock()
@@ -163,7 +166,7 @@ class InProcessSerial(SerialBase):
             self._collect()
             if len(self._rx) >= size or clock.now_s() >= deadline or not self.is_open:
                 break
-            wake = min(deadline, clock.now_s() + self._endpoint.poll_s)
+            wake = min(deadline, self._next_poll_s(clock.now_s()))
             if self._deliveries:
                 wake = min(wake, self._deliveries[0][0])
             self._changed.clear()
@@ -171,6 +174,14 @@ class InProcessSerial(SerialBase):
         out = bytes(self._rx[:size])
         del self._rx[:size]
         return out
+
+    def _next_poll_s(self, now: float) -> float:
+        """When to ask the twin again: its own word if it gives one (never a spin), else every poll_s."""
+        hint = getattr(self._endpoint.protocol, "next_event_s", None)
+        if hint is None:
+            return now + self._endpoint.poll_s
+        at = hint()
+        return math.inf if at is None else max(at, now + MIN_WAIT_S)
 
     def reset_input_buffer(self) -> None:
         if not self.is_open:

@@ -39,6 +39,9 @@ from drivers.sim.robot_physics import RobotPhysics, TrackingRefused, WorkspaceVi
 GARBAGE = b"\x15\xfe#@\x00~\x7f%&\xff"
 
 
+EVENT_POLL_S = 0.005  # clock s: how often the controller program's own checks run while it tracks
+
+
 class RobotTwin:
     """TwinProtocol for the robot line protocol over a RobotPhysics and a SimClock."""
 
@@ -131,6 +134,19 @@ class RobotTwin:
                 return b""  # the event is lost on a dead line
             event = p.EvtDone(move_id) if code is None else p.EvtErr(move_id, code)
             return p.format_reply(event)
+
+    def next_event_s(self) -> float | None:
+        """When poll() may next have something to say (for an in-process link that waits instead of polling):
+        the active move's end when the arm moves in the robot frame; soon (the pty loop's period) while it
+        tracks the platform (a workspace fault can come at any instant); None when no move is active."""
+        with self._lock:
+            if self._active_id is None:
+                return None
+            now = self.clock.now_s()
+            if self.physics.tracking_state(now) != "OFF":
+                return now + EVENT_POLL_S
+            end = self.physics.move_end_s()
+            return now + EVENT_POLL_S if end is None else max(end, now)
 
     def connection_lost(self) -> None:
         with self._lock:

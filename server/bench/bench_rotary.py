@@ -1,9 +1,9 @@
 """Benchmark: cup application on a moving rotary platform, EXECUTED on the twins (issue 5, Rotary).
 
-Everything runs through the real drivers on ptys to their wire-level twins (`build_lab()`), on an
-real-time clock by default (RealTimeClock 1× — `MOTHERSHIP_BENCH_ROTARY_SPEED`: planning and the
-links' wall-clock time count × speed in simulated time, during which the stall moves on, so a
-faster clock is a harsher test than the hardware would see), with the default motion limits of config/motion.toml and
+Everything runs through the real drivers to their wire-level twins (`build_lab()`) on a virtual clock
+(drivers/virtual_clock.py: the drivers' bytes go in-process, with their wire time at the baud rate;
+planning takes the modelled `[latency] planning_s`), so the figures are the same on a quiet or a busy
+host and the bench runs as fast as the CPU allows, with the default motion limits of config/motion.toml and
 `rotary.follow_stall = true` (printed, and in each figure's `extra`). By default the robot
 controller tracks the platform from its encoder (`rotary.conveyor_tracking`, TRACK ON:
 core/planning/conveyor.py, server/executor/conveyor.py) — the only way the executor runs a rotary
@@ -49,7 +49,7 @@ from core.planning.limits import MotionLimits
 from core.planning.mothership import plan_retrieval
 from core.tracking.platform import RotaryPlatform, StallPrediction
 from drivers.lab import build_lab
-from drivers.sim.clock import RealTimeClock
+from drivers.virtual_clock import VirtualClock
 from drivers.sim.herd import Carousel, Herd
 from server.bench.registry import BenchContext, Benchmark, Figure
 from server.estimation import estimate_selection
@@ -74,8 +74,7 @@ def _log(text: str) -> None:
 
 
 def _wait_clock(clock: Any, t_s: float) -> None:
-    while clock.now_s() < t_s:
-        time.sleep(0.0005)
+    clock.sleep_until(t_s)
 
 
 def in_view(world: Any, t_s: float, margin_px: float = VIEW_MARGIN_PX) -> bool:
@@ -188,7 +187,7 @@ def run_rotary_cow(lab: Any, executor: JobExecutor, limits: MotionLimits, cow: i
         # The view was found with the sway of another instant: a tip at the image's edge may sway out
         # again. The operator clicks once all four are in both images (within CLICK_WAIT_S).
         while not in_view(lab.world, clock.now_s()) and clock.now_s() < visible_at + CLICK_WAIT_S:
-            time.sleep(0.005)
+            clock.sleep_s(0.005)
         t_click = clock.now_s()  # the images the operator clicks on are the ones of this instant
         record["clicked_upstream_mm"] = round(float(-carousel.angle_rad(t_click) * radius_mm), 1)
         tips, why = clicked_tips(lab, limits, rng, t_click, sigma_px)
@@ -303,26 +302,34 @@ def _figures(kind: str, all_rows: list[dict[str, Any]], extra: dict[str, Any], w
 def run(context: BenchContext) -> list[Figure]:
     cows = int(_env("COWS", 6 if context.quick else 20))
     worst_cows = int(_env("WORST_COWS", 3 if context.quick else 6))
-    clock_speed = _env("SPEED", 1.0)
     stall_speed = _env("STALL_SPEED_MM_S", ROTARY_SPEED_MM_S)
     worst_speed = _env("WORST_STALL_SPEED_MM_S", 60.0)
     slow_speed = _env("SLOW_STALL_SPEED_MM_S", 50.0)
     slow_cows = int(_env("SLOW_COWS", 2 if context.quick else 6))
     rng = np.random.default_rng([context.seed, 91])
-    lab = build_lab(clock=RealTimeClock(clock_speed), seed=context.seed)
-    lab.connect()
+    clock = VirtualClock()
+    lab = build_lab(clock=clock, seed=context.seed)
+    figures: list[Figure] = []
+    with clock.participate("bench"):
+        lab.connect()
+        figures = _run_cows(context, lab, rng, cows, worst_cows, stall_speed, worst_speed, slow_speed, slow_cows)
+    return figures
+
+
+def _run_cows(context: BenchContext, lab: Any, rng: np.random.Generator, cows: int, worst_cows: int,
+              stall_speed: float, worst_speed: float, slow_speed: float, slow_cows: int) -> list[Figure]:
     figures: list[Figure] = []
     try:
         limits = replace(MotionLimits.from_mapping(lab.motion_table), rotary_follow_stall=True)
         ws = lab.robot.workspace
-        extra = {"limits": limits.to_mapping(), "clock_speed": clock_speed, "stall_speed_mm_s": stall_speed,
+        extra = {"limits": limits.to_mapping(), "clock": "virtual", "stall_speed_mm_s": stall_speed,
                  "platform_radius_mm": ROTARY_RADIUS_MM, "click_sigma_px": CLICK_SIGMA_PX, "seed": context.seed,
                  "workspace_y_mm": [ws.y_min_mm, ws.y_max_mm],
                  "lead_s": f"the retrieval's planned time from where the robot is + {LEAD_MARGIN_S:g} s",
                  "host_load_average_at_start": list(os.getloadavg())}
         _log(f"rotary bench: {cows} cows (own hock width) at {stall_speed:g} mm/s + {worst_cows} worst-case-band "
              f"cows at {stall_speed:g} and {worst_speed:g} mm/s; platform radius {ROTARY_RADIUS_MM:g} mm; clock "
-             f"{clock_speed:g}×; clicks σ {CLICK_SIGMA_PX:g} px when the stall enters the floor cameras' view; "
+             f"virtual; clicks σ {CLICK_SIGMA_PX:g} px when the stall enters the floor cameras' view; "
              f"workspace y {ws.y_min_mm:g}..{ws.y_max_mm:g} mm\nmotion limits (config/motion.toml, "
              f"rotary.follow_stall = true):\n{limits.describe()}")
         prepare_lab(lab, limits)
@@ -336,7 +343,7 @@ def run(context: BenchContext) -> list[Figure]:
             for kind, own, speed, n, what in runs:
                 if n <= 0:
                     continue
-                started = time.perf_counter()
+                started = time.perf_counter()  # wall time: reported beside the figures
                 rows = []
                 for i in range(n):
                     cow = context.seed * 100000 + 50000 + i
@@ -348,7 +355,7 @@ def run(context: BenchContext) -> list[Figure]:
                          f"{row.get('cups_on_s') or float('nan'):.2f} s, cycle {row.get('cycle_s') or float('nan'):.1f} s"
                          + (f" — {(row.get('reasons') or [row.get('reason')])[0]}" if row["state"] != "done" else ""))
                 figures += _figures(kind, rows, {**extra, "stall_speed_mm_s": speed,
-                                                 "wall_s": round(time.perf_counter() - started, 1)}, what)
+                                                 "wall_s": round(time.perf_counter() - started, 1)}, what)  # wall time: report
         finally:
             executor.close()
         extra["host_load_average_at_end"] = list(os.getloadavg())

@@ -23,7 +23,6 @@ own waits would sit out their timeouts.
 
 from __future__ import annotations
 
-import threading
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from typing import Any
@@ -34,13 +33,14 @@ from core.actuator_correction import ActuatorCorrection, corrected_drive_targets
 from core.effector import actuator_targets_from_joints
 from drivers.errors import DeviceFaultError, DeviceTimeoutError
 from drivers.servo import ServoState
+from drivers.clock import Clock, ClockBarrier, ClockEvent
 from server.executor.errors import EstopLatchedError
 from server.executor.guard import TargetGuard
 from server.executor.latch import EstopLatch
 from server.executor.waits import Waits
 
-TICK_S = 0.002       # wall seconds between polls near a move's planned end (and of the robot's event flag)
-SLOW_TICK_S = 0.01   # wall seconds between polls of a serial device earlier in the move (faults are still seen)
+TICK_S = 0.002       # clock seconds between polls near a move's planned end (and of the robot's event flag)
+SLOW_TICK_S = 0.01   # clock seconds between polls of a serial device earlier in the move (faults are still seen)
 
 
 class Cancelled(Exception):
@@ -62,10 +62,11 @@ class SendGate:
     (server/executor/latch.py), not a copy: latching it closes the gate at once.
     """
 
-    def __init__(self, latch: EstopLatch) -> None:
+    def __init__(self, latch: EstopLatch, clock: Clock) -> None:
         self.latch = latch
-        self._lock = threading.Lock()
-        self._idle = threading.Condition(self._lock)
+        # the clock's lock and condition: a send holds it across a device exchange (a clock wait)
+        self._lock = clock.lock()
+        self._idle = clock.condition(self._lock)
         self._in_flight = 0
         self.epoch = 0
 
@@ -112,7 +113,7 @@ class DeviceActions:
         # held around each output switch and by every cup observation: the simulated world reads the
         # pads' current state for all the path samples of one update, so a pad must not switch while
         # an update is sampling (a sample computed before the switch would be applied after it)
-        self.io_lock = io_lock if io_lock is not None else threading.RLock()
+        self.io_lock = io_lock if io_lock is not None else self.waits.rlock()
         self.observe = observe or (lambda: None)
         self.tick_s = float(tick_s)
         self.slow_tick_s = float(slow_tick_s)
@@ -121,30 +122,30 @@ class DeviceActions:
     def _poll_pause(self, expected_end_s: float | None) -> None:
         """Sleep one poll interval: slow until 0.1 s (clock) before the planned end, then fast."""
         if expected_end_s is not None and self.clock.now_s() < expected_end_s - 0.1:
-            self.waits.sleep_wall(self.slow_tick_s)
+            self.waits.sleep_s(self.slow_tick_s)
         else:
-            self.waits.sleep_wall(self.tick_s)
+            self.waits.sleep_s(self.tick_s)
 
     # -- deadlines -----------------------------------------------------------------------
 
-    def deadline(self, duration_s: float, *, margin_wall_s: float = 3.0) -> float:
+    def deadline(self, duration_s: float, *, margin_s: float = 3.0) -> float:
         """Wall-clock deadline for a step planned to take `duration_s` clock seconds: twice that plus 2 s
         of clock time, plus `margin_wall_s` of wall time for the links (and a loaded simulation host)."""
-        return self.waits.step_deadline(duration_s, margin_wall_s=margin_wall_s)
+        return self.waits.step_deadline(duration_s, margin_s=margin_s)
 
-    def _check(self, cancel: threading.Event, deadline: float, what: str) -> None:
+    def _check(self, cancel: ClockEvent, deadline: float, what: str) -> None:
         if cancel.is_set():
             raise Cancelled(what)
-        if self.waits.wall_past(deadline):
+        if self.waits.past(deadline):
             raise StepTimeout("executor", f"{what} did not finish in time (step timeout)")
 
-    def sleep(self, duration_s: float, cancel: threading.Event) -> None:
+    def sleep(self, duration_s: float, cancel: ClockEvent) -> None:
         """Sleep `duration_s` of clock time, waking for a cancel."""
-        self.waits.sleep_clock(duration_s, cancel.is_set, lambda: Cancelled("wait"), tick_wall_s=self.tick_s)
+        self.waits.sleep_cancellable(duration_s, cancel.is_set, lambda: Cancelled("wait"), tick_s=self.tick_s)
 
     # -- the robot ----------------------------------------------------------------------
 
-    def robot_move(self, T_robot_flange: np.ndarray, speed_mm_s: float, guard: TargetGuard, cancel: threading.Event,
+    def robot_move(self, T_robot_flange: np.ndarray, speed_mm_s: float, guard: TargetGuard, cancel: ClockEvent,
                    deadline: float, *, on_start: Callable[[], None] | None = None) -> None:
         robot = self.lab.robot
         guard.check_robot(T_robot_flange)
@@ -157,13 +158,13 @@ class DeviceActions:
         what = f"robot move {move_id} to {np.round(T_robot_flange[:3, 3], 1).tolist()}"
         while robot.is_moving:  # a flag the driver's reader thread clears on EVT DONE/ERR: cheap to poll
             self._check(cancel, deadline, what)
-            self.waits.sleep_wall(0.001)
+            self.waits.sleep_s(0.001)
         robot.wait_done(move_id, 1.0)  # returns, or RobotMoveError with the controller's code
         self.observe()
 
     # -- the linear axes ----------------------------------------------------------------
 
-    def linear_move(self, x_L_mm: Sequence[float], guard: TargetGuard, cancel: threading.Event, deadline: float,
+    def linear_move(self, x_L_mm: Sequence[float], guard: TargetGuard, cancel: ClockEvent, deadline: float,
                     *, duration_s: float | None = None, on_start: Callable[[], None] | None = None) -> None:
         linear = self.lab.linear
         theta_any = np.array([arm.theta_home_rad for arm in self.lab.effector.arms])
@@ -186,7 +187,7 @@ class DeviceActions:
         self.wait_linear_idle(cancel, deadline, "linear move", expected_end_s=end)
         self.observe()
 
-    def wait_linear_idle(self, cancel: threading.Event, deadline: float, what: str, *,
+    def wait_linear_idle(self, cancel: ClockEvent, deadline: float, what: str, *,
                          expected_end_s: float | None = None) -> None:
         linear = self.lab.linear
         while True:
@@ -201,7 +202,7 @@ class DeviceActions:
 
     # -- the servos ---------------------------------------------------------------------
 
-    def servo_move(self, theta_rad: Sequence[float], axes: Sequence[int], guard: TargetGuard, cancel: threading.Event,
+    def servo_move(self, theta_rad: Sequence[float], axes: Sequence[int], guard: TargetGuard, cancel: ClockEvent,
                    deadline: float, *, duration_s: float | None = None,
                    on_start: Callable[[], None] | None = None, approach_servo: bool = True) -> None:
         """Move the servos in `axes` to the joint angles `theta_rad` (corrected; with the approach
@@ -224,7 +225,7 @@ class DeviceActions:
                 guard.check_servo(i, value, servos[i])
                 servos[i].check_angle_rad(value)
         end = None if duration_s is None else self.clock.now_s() + duration_s
-        started = threading.Barrier(len(axes), action=on_start) if on_start is not None else None
+        started = self.waits.barrier(len(axes), action=on_start) if on_start is not None else None
         if len(axes) == 1:
             self._servo_axis(axes[0], float(drive_rad[axes[0]]), cancel, deadline, end, started,
                              approach.get(axes[0]))
@@ -240,7 +241,7 @@ class DeviceActions:
 
             threads = [self.waits.start_thread(run, name=f"servo{i + 1}-move", args=(i,)) for i in axes]
             for thread in threads:
-                self.waits.join_wall(thread, None)
+                self.waits.join(thread, None)
             if errors and started is not None:
                 started.abort()
             if errors:
@@ -248,8 +249,8 @@ class DeviceActions:
                 raise (real or errors)[0]
         self.observe()
 
-    def _servo_axis(self, i: int, drive_rad: float, cancel: threading.Event, deadline: float,
-                    expected_end_s: float | None, started: threading.Barrier | None = None,
+    def _servo_axis(self, i: int, drive_rad: float, cancel: ClockEvent, deadline: float,
+                    expected_end_s: float | None, started: ClockBarrier | None = None,
                     approach_rad: float | None = None) -> None:
         servo = self.lab.servos[i]
         try:
@@ -272,7 +273,7 @@ class DeviceActions:
             self.waits.wait_barrier_until(started, deadline)
         self._wait_servo(i, cancel, deadline, expected_end_s)
 
-    def _wait_servo(self, i: int, cancel: threading.Event, deadline: float, expected_end_s: float | None) -> None:
+    def _wait_servo(self, i: int, cancel: ClockEvent, deadline: float, expected_end_s: float | None) -> None:
         servo = self.lab.servos[i]
         while True:
             reached, state = _servo_status(servo)

@@ -92,7 +92,7 @@ class ConveyorTracking:
         ctx, waits = self.ctx, self.ctx.waits
         frame: ConveyorFrame = plan.info["conveyor"]
         # the stall is not in reach before (wait_for_reach)
-        waits.sleep_until_clock(frame.t_on_s, lambda: check_safety(run))
+        waits.sleep_until(frame.t_on_s, lambda: check_safety(run))
         check_safety(run)
         robot = ctx.lab.robot
         platform = conveyor_platform(run.predict, ctx.limits)
@@ -112,7 +112,7 @@ class ConveyorTracking:
         t_on = 0.5 * (before + after) - (float(angle_rad) / omega if omega != 0.0 else 0.0)
         run.job.planned["conveyor_t_on_s"] = round(t_on, 4)
         run.job.planned["conveyor_t_on_late_s"] = round(t_on - frame.t_on_s, 4)
-        cost = float(run.job.planned.get("planning_wall_s") or 0.05) * waits.speed()
+        cost = ctx.limits.planning_latency_s  # modelled (config [latency]): the host's speed never moves t0
         started = waits.perf_s()
         try:
             fresh = plan_conveyor_application(run.predict, platform.centre_mm[:2], platform.omega_rad_s,  # type: ignore[arg-type, union-attr]

@@ -54,36 +54,53 @@ class StopReport:
 
 
 class StopAll:
-    """Holds a warm pool of one thread per device; `__call__` stops them all and reports."""
+    """Holds a warm pool of one thread per device; `__call__` stops them all and reports.
 
-    def __init__(self, lab: Any) -> None:
+    On a virtual clock (simulation in tests and benches) the stops run in the clock's own threads
+    instead: the drivers' exchanges wait on that clock, so a pool thread outside it would wait for
+    time that only moves when every participant waits. The latency figure is a real-time one, on
+    a real-time clock's drivers over ptys (the executor bench's E-stop part)."""
+
+    def __init__(self, lab: Any, waits: Any = None) -> None:
         self.lab = lab
+        self.waits = waits
         self._targets: list[tuple[str, Any]] = [("robot", self._stop_robot), ("linear", lab.linear.feed_hold)]
         self._targets += [(getattr(s, "name", f"servo{i + 1}"), s.quick_stop) for i, s in enumerate(lab.servos)]
-        self._pool = ThreadPoolExecutor(max_workers=len(self._targets), thread_name_prefix="estop")
-        # warm the pool: every worker thread exists before the first emergency
-        barrier = threading.Barrier(len(self._targets) + 1)
-        for _ in self._targets:
-            self._pool.submit(barrier.wait, 5.0)
-        barrier.wait(5.0)
+        self._virtual = bool(getattr(lab.clock, "is_virtual", False)) and waits is not None
+        self._pool = None
+        if not self._virtual:
+            self._pool = ThreadPoolExecutor(max_workers=len(self._targets), thread_name_prefix="estop")
+            # warm the pool: every worker thread exists before the first emergency
+            barrier = threading.Barrier(len(self._targets) + 1)
+            for _ in self._targets:
+                self._pool.submit(barrier.wait, 5.0)
+            barrier.wait(5.0)
 
     def _stop_robot(self) -> float:
         robot = self.lab.robot
         before = getattr(robot, "last_stop_written_perf_s", None)
         robot.stop()
         stamp = getattr(robot, "last_stop_written_perf_s", None)
-        return stamp if stamp is not None and stamp != before else time.perf_counter()
+        return stamp if stamp is not None and stamp != before else time.perf_counter()  # wall time: latency
 
     def __call__(self, source: str, *, requested_perf_s: float | None = None) -> StopReport:
-        report = StopReport(source, requested_perf_s if requested_perf_s is not None else time.perf_counter())
+        report = StopReport(source, requested_perf_s if requested_perf_s is not None else time.perf_counter())  # wall time: latency
 
         def run(name: str, fn: Any) -> None:
             try:
                 stamp = fn()
-                report.written_perf_s[name] = stamp if isinstance(stamp, float) else time.perf_counter()
+                report.written_perf_s[name] = stamp if isinstance(stamp, float) else time.perf_counter()  # wall time: latency
             except Exception as error:  # noqa: BLE001 - a failing device must not keep the others moving
                 report.errors[name] = f"{type(error).__name__}: {error}"
 
+        if self._virtual:
+            threads = [self.waits.start_thread(run, name=f"estop-{name}", args=(name, fn)) for name, fn in self._targets]
+            deadline = self.waits.deadline(STOP_WAIT_S)
+            for thread, (name, _) in zip(threads, self._targets):
+                self.waits.join(thread, self.waits.left(deadline))
+                if thread.is_alive():
+                    report.errors.setdefault(name, f"no answer to the stop within {STOP_WAIT_S:g} s")
+            return report
         futures = [self._pool.submit(run, name, fn) for name, fn in self._targets]
         done, pending = wait(futures, timeout=STOP_WAIT_S)
         for future, (name, _) in zip(futures, self._targets):
@@ -92,7 +109,8 @@ class StopAll:
         return report
 
     def close(self) -> None:
-        self._pool.shutdown(wait=False, cancel_futures=True)
+        if self._pool is not None:
+            self._pool.shutdown(wait=False, cancel_futures=True)
 
 
 __all__ = ["StopAll", "StopReport"]

@@ -74,8 +74,8 @@ from server.executor.waits import Waits
 __all__ = ["JobExecutor", "SCHEDULES"]
 
 SCHEDULES = ("sequential", "overlapped")
-RESET_RETRY_WALL_S = 0.1        # wall seconds before the reset's second try at bringing the devices back
-STATE_POLL_WALL_S = 0.001       # wall seconds between looks at a job's state in wait_for_state
+RESET_RETRY_S = 0.1             # clock seconds before the reset's second try at bringing the devices back
+STATE_POLL_S = 0.001            # clock seconds between looks at a job's state in wait_for_state
 
 
 class JobExecutor:
@@ -94,14 +94,14 @@ class JobExecutor:
         self.limits = limits if limits is not None else MotionLimits.from_mapping(lab.motion_table)
         self.clock = lab.clock
         waits = Waits(lab.clock)
-        self.latch = latch if latch is not None else EstopLatch()
-        self.gate = SendGate(self.latch)  # reads the same latch: latching it closes the gate
+        self.latch = latch if latch is not None else EstopLatch(event=waits.event())
+        self.gate = SendGate(self.latch, lab.clock)  # reads the same latch: latching it closes the gate
         self._events = EventEmitter(waits, lambda: self.state()["state"], on_event=on_event, on_plan=on_plan)
         self.cups = cup_source_for(lab, cup_sensor=cup_sensor)
         self._observer = CupObserver(self.cups, waits, self._events, lambda: self._run)
         self.actions = DeviceActions(lab, self.limits, self.gate, observe=self._observer.observe_quietly,
                                      io_lock=self._observer.lock, waits=waits)
-        self._stop_all = StopAll(lab)
+        self._stop_all = StopAll(lab, waits)
         self.context = ExecutorContext(lab, self.limits, waits, self.latch, self.gate, self.actions, self.cups,
                                        self._observer, self._events, self._stop_all)
         ctx = self.context
@@ -161,7 +161,8 @@ class JobExecutor:
         teats = None if teats_robot_mm is None else as_array("teats_robot_mm", teats_robot_mm, (4, 3))
         with self._lock:
             self._refuse_if_busy_or_latched()
-            job = Job(uuid.uuid4().hex[:12], schedule, created_s=waits.now_s(), cow_tag=cow_tag)
+            job = Job(uuid.uuid4().hex[:12], schedule, created_s=waits.now_s(), cow_tag=cow_tag,
+                      done_event=waits.event())
             run = JobRun(job, schedule, teat_watch, predict_tips_at, cancel=waits.event(), teats_event=waits.event())
             if teat_watch is not None:  # the tracker's view from the start (teat_track.py)
                 run.track = TeatTrack(teat_watch, self.clock, waits=waits)
@@ -256,7 +257,7 @@ class JobExecutor:
         if run is not None and run.thread is not None and not run.job.finished:
             if not self.latch.is_latched:
                 raise JobBusyError(run.job.job_id, run.job.state)
-            waits.join_wall(run.thread, timeout_s)
+            waits.join(run.thread, timeout_s)
             if run.thread.is_alive():
                 raise ResetRefusedError(f"job {run.job.job_id} is still ending; try again")
         try:
@@ -272,7 +273,7 @@ class JobExecutor:
             except (DeviceError, TimeoutError) as error:
                 if attempt == 2:
                     raise ResetRefusedError(f"a device did not come back: {error}") from error
-                waits.sleep_wall(RESET_RETRY_WALL_S)
+                waits.sleep_s(RESET_RETRY_S)
         if run is not None and run.tracking:
             # E-stopped while the controller tracked the platform: the arm held still relative to the
             # cow since (a STOP keeps tracking). The parlour's E-stop stops the platform too, so ending
@@ -318,28 +319,28 @@ class JobExecutor:
             }
 
     def wait(self, job_id: str, timeout_s: float | None = None) -> dict[str, Any]:
-        """Block until the job has ended (or timeout_s wall seconds); returns the job."""
+        """Block until the job has ended (or timeout_s clock seconds); returns the job."""
         with self._lock:
             if job_id not in self._jobs:
                 raise JobNotFoundError(job_id)
             job = self._jobs[job_id]
-        self.context.waits.wait_event_wall(job.done_event, timeout_s)
+        self.context.waits.wait_event(job.done_event, timeout_s)
         return job.as_dict()
 
     def wait_for_state(self, job_id: str, states: tuple[str, ...] | str, timeout_s: float = 10.0) -> str:
-        """Block until the job reaches one of `states` (or ends; timeout_s wall seconds); returns its state
+        """Block until the job reaches one of `states` (or ends; timeout_s clock seconds); returns its state
         (for tests and scripts)."""
         waits = self.context.waits
         wanted = (states,) if isinstance(states, str) else tuple(states)
-        deadline = waits.wall_deadline(timeout_s)
+        deadline = waits.deadline(timeout_s)
         with self._lock:
             if job_id not in self._jobs:
                 raise JobNotFoundError(job_id)
             job = self._jobs[job_id]
-        while waits.wall_before(deadline):
+        while waits.before(deadline):
             if job.state in wanted or job.finished:
                 return job.state
-            waits.sleep_wall(STATE_POLL_WALL_S)
+            waits.sleep_s(STATE_POLL_S)
         return job.state
 
     def close(self) -> None:
@@ -348,7 +349,7 @@ class JobExecutor:
         if run is not None and not run.job.finished:
             self.estop("shutdown")
             if run.thread is not None:
-                self.context.waits.join_wall(run.thread, 5.0)
+                self.context.waits.join(run.thread, 5.0)
         self._stop_all.close()
 
     def device_state(self) -> DeviceState:

@@ -44,6 +44,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from core.effector import actuator_targets_from_joints, arm_inverse
+from drivers.clock import ClockEvent, ClockThread
 from core.motion_profile import TrapezoidalProfile
 from core.planning.durations import linear_move_duration_s
 from core.planning.plan import LinearMove, Plan, ServoMove
@@ -61,6 +62,7 @@ FOLLOW_PERIOD_S = 0.1      # clock seconds between re-aims of one drive (10 Hz; 
 FOLLOW_MIN_MM = 0.2        # smaller corrections are not sent
 LINEAR_POLL_S = 0.005      # clock seconds between status reads while a linear correction ends
 DEFAULT_LINK_S = 0.01      # clock seconds assumed for a send before one was measured
+MIN_SLEEP_S = 0.0005      # clock seconds a drive loop sleeps at the least (a loop never spins on the clock)
 # Simulation only: before a send during the rise the world is brought up to within this much clock
 # time (the simulated drive replaces its profile; the path before the send must be sampled with the
 # old one). 20 ms of a following servo is ≤ 0.2 mm of path; one update serves all five threads.
@@ -78,7 +80,7 @@ class ArmFollower:
     """
 
     def __init__(self, ctx: ExecutorContext, track: Any, tips_mm: NDArray, T_place: NDArray, x_plan: NDArray,
-                 th_plan: NDArray, guard: Any, ready: Callable[[Any], bool], cancel: threading.Event) -> None:
+                 th_plan: NDArray, guard: Any, ready: Callable[[Any], bool], cancel: ClockEvent) -> None:
         self.track, self.guard, self.ready, self.cancel = track, guard, ready, cancel
         self.lab, self.actions, self.limits, self.clock = ctx.lab, ctx.actions, ctx.limits, ctx.clock
         self.waits, self.latch, self.observer = ctx.waits, ctx.latch, ctx.observer
@@ -93,7 +95,7 @@ class ArmFollower:
         self.th_sent = self.th_plan.copy()
         self._state_lock = threading.Lock()
         self._stop = self.waits.event()
-        self._threads: list[threading.Thread] = []
+        self._threads: list[ClockThread] = []
         self.link_s: dict[Any, float] = {}
         self.updates: dict[Any, int] = {"linear": 0, 0: 0, 1: 0, 2: 0, 3: 0}
         self.refused = 0
@@ -108,7 +110,7 @@ class ArmFollower:
 
     # -- control -------------------------------------------------------------------------
 
-    def start(self) -> list[threading.Thread]:
+    def start(self) -> list[ClockThread]:
         self.started_s = self.clock.now_s()
         self._cpu0 = (self.waits.cpu_s(), self.waits.perf_s())
         targets: list[tuple[str, Callable[..., None], tuple]] = [("follow-linear", self._linear_loop, ())]
@@ -120,8 +122,8 @@ class ArmFollower:
     def stop(self) -> None:
         self._stop.set()
         for thread in self._threads:
-            if thread is not threading.current_thread():
-                self.waits.join_wall(thread, 2.0)
+            if not thread.is_current():
+                self.waits.join(thread, 2.0)
 
     def halt(self) -> None:
         """Tell the drive threads to end (each within one send) without waiting for them."""
@@ -183,7 +185,7 @@ class ArmFollower:
                         type(error).__name__, error)
 
     def _sleep_clock(self, duration_s: float) -> None:
-        self.waits.wait_event_clock(self._stop, duration_s, min_wall_s=0.0005)
+        self.waits.wait_event(self._stop, max(duration_s, MIN_SLEEP_S))
 
     # -- aiming --------------------------------------------------------------------------
 
@@ -215,8 +217,8 @@ class ArmFollower:
             self.refused += 1
             return False
 
-    def _note_link(self, device: Any, wall_s: float) -> None:
-        clock_s = wall_s * self.waits.speed()
+    def _note_link(self, device: Any, clock_s: float) -> None:
+        """A command's time from its send to the drive's answer (clock s), smoothed: the aim's lead."""
         previous = self.link_s.get(device)
         self.link_s[device] = clock_s if previous is None else 0.7 * previous + 0.3 * clock_s
 
@@ -268,7 +270,7 @@ class ArmFollower:
         target = backlash_compensated(actions.correction.servos[i], float(d.servo_rad[i]), i, self._base, self._flank)
         self.guard.check_servo(i, target, servo)
         servo.check_angle_rad(target)
-        started = self.waits.perf_s()
+        started = self.waits.now_s()
         # the world's path up to now: the simulated drive replaces its profile. Outside the gate: a
         # pad switch holds the observe lock while it waits for the gate, and this must not wait the
         # other way round
@@ -276,7 +278,7 @@ class ArmFollower:
             self.observer.observe_if_older(WORLD_MAX_AGE_S)
         with actions.gate.send():
             servo.move_to_angle_rad(target)
-        self._note_link(i, self.waits.perf_s() - started)
+        self._note_link(i, self.waits.now_s() - started)
         actions.servo_command_rad[i] = target
 
     # -- the linear axes -----------------------------------------------------------------
@@ -319,12 +321,12 @@ class ArmFollower:
             d = self.actions.corrected(linear_true, servo_true)
             self.guard.check_linear(d.linear_mm, linear)
             checked = linear.check_targets(d.linear_mm)
-            started = self.waits.perf_s()
+            started = self.waits.now_s()
             if self.precise.is_set():
                 self.observer.observe_if_older(WORLD_MAX_AGE_S)  # outside the gate (see _send_servo)
             with self.actions.gate.send():
                 linear.move_to_mm(checked, feed_mm_min=feed)
-            self._note_link("linear", self.waits.perf_s() - started)
+            self._note_link("linear", self.waits.now_s() - started)
             busy_until = self.clock.now_s() + linear_move_duration_s(current, x_L, speed, accel)
             with self._state_lock:
                 self.x_sent = x_L.copy()

@@ -43,7 +43,8 @@ class Job:
     stop: dict[str, Any] | None = None
     planned: dict[str, Any] = field(default_factory=dict)
     cow_tag: str | None = None  # the cow in the stall when the job was asked for (her RFID tag)
-    done_event: threading.Event = field(default_factory=threading.Event, repr=False)
+    # set when the job ends; the executor gives its clock's event (a wait on it is a clock wait)
+    done_event: Any = field(default_factory=threading.Event, repr=False)
 
     @property
     def finished(self) -> bool:

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import threading
 import time
+from typing import Any
 
 __all__ = ["EstopLatch"]
 
@@ -29,15 +30,16 @@ class _Latched:
 
     def __init__(self, source: str) -> None:
         self.source = source
-        self.at_wall_s = time.time()
+        self.at_wall_s = time.time()  # wall time: for the operator's record
 
 
 class EstopLatch:
     """latch(source) -> True if this call latched it; source / is_latched / at_wall_s; clear(); wait()."""
 
-    def __init__(self) -> None:
+    def __init__(self, *, event: Any = None) -> None:
+        """`event`: the clock's event to signal waiters with (a threading.Event when None)."""
         self._slot: dict[int, _Latched] = {}
-        self._event = threading.Event()
+        self._event = event if event is not None else threading.Event()
 
     def latch(self, source: str) -> bool:
         """Latch with `source` unless already latched (the first source is kept). Never blocks."""
@@ -77,7 +79,7 @@ class EstopLatch:
         return None if held is None else held.source
 
     def wait(self, timeout_s: float | None = None) -> bool:
-        """Block until latched (True) or `timeout_s` wall seconds passed (False)."""
+        """Block until latched (True) or `timeout_s` passed (False; the event's clock seconds)."""
         return self._event.wait(timeout_s)
 
     def __repr__(self) -> str:

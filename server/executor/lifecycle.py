@@ -39,7 +39,7 @@ __all__ = ["JobWorker"]
 
 log = logging.getLogger(__name__)
 
-TEATS_POLL_WALL_S = 0.005   # wall seconds between safety checks while waiting for the teats
+TEATS_POLL_S = 0.005   # clock seconds between safety checks while waiting for the teats
 
 
 class JobWorker:
@@ -118,7 +118,7 @@ class JobWorker:
         self.ctx.events.set_state(run, "waiting_for_teats")
         while not (run.teats_event.is_set() and run.application is not None):
             self.check_safety(run)
-            self.ctx.waits.wait_event_wall(run.teats_event, TEATS_POLL_WALL_S)
+            self.ctx.waits.wait_event(run.teats_event, TEATS_POLL_S)
             if run.teats_event.is_set() and run.application is None:
                 self.check_safety(run)  # woken by an abort or an E-stop
         self.check_safety(run)

@@ -8,7 +8,7 @@ to the robot than the planner proved safe; and a robot move waits until the arm 
 start with it have been accepted by their drives (so a slow link delays the robot, not the fold,
 on the way out between the legs). No step starts before every step the plan ends before it has
 ended. Each step runs in its own thread (step_actions.py) with a timeout of 2 × planned + 2 s of
-clock time, + 3 s wall for the links; the loop checks safety every tick (safety.py), starts and
+clock time, + 3 s for the links; the loop checks safety every tick (safety.py), starts and
 stops the arm following (following.py), and observes the cups while nothing is sent.
 """
 
@@ -36,8 +36,10 @@ from server.executor.step_actions import StepActions
 __all__ = ["PlanRunner", "APPLICATION_PHASES", "OBSERVE_S"]
 
 APPLICATION_PHASES = ("approaching", "positioning", "applying", "releasing", "retracting")
-OBSERVE_S = 0.02          # wall seconds between cup observations while nothing is sent
-TICK_WALL_S = 0.001       # wall seconds between rounds of the plan loop
+OBSERVE_S = 0.05          # clock seconds between cup observations while nothing is sent (every send observes)
+SAFETY_TICK_S = 0.005     # clock seconds at most between rounds of the plan loop (the safety checks;
+                          # the inputs are read every 10 ms): a step ending, a drive accepting its
+                          # command or a step falling due wakes it sooner, at that instant
 
 
 class PlanRunner:
@@ -61,13 +63,20 @@ class PlanRunner:
             run.job.planned["retrieval_expected_end_s"] = origin + plan.duration_s
             events.set_state(run, "retrieving")
         lag = [0.0]
-        lag_lock = threading.Lock()
+        lag_lock = threading.Lock()  # never held across a wait
         steps = sorted(plan.steps, key=lambda s: (s.start_s, plan.steps.index(s)))
         offsets = self.segment_offsets(plan)
         pending = list(steps)
-        active: dict[str, tuple[Step, threading.Thread, dict[str, Any]]] = {}
+        active: dict[str, tuple[Step, Any, dict[str, Any]]] = {}
         ended: dict[str, float] = {}
-        last_observe = waits.wall_now()
+        last_observe = waits.now_s()
+        wake = waits.event()  # set by a step thread that ends or whose drives accepted their commands
+
+        def run_step(*args: Any) -> None:
+            try:
+                self.steps.run(*args)
+            finally:
+                wake.set()
 
         def planned(t_plan: float) -> float:
             return origin + (t_plan - plan.t0_s)
@@ -77,6 +86,7 @@ class PlanRunner:
                 lag[0] = max(lag[0], actual - planned_time)
 
         while pending or active:
+            wake.clear()
             self.check_safety(run)
             for name, (step, thread, box) in list(active.items()):
                 if thread.is_alive():
@@ -94,6 +104,7 @@ class PlanRunner:
             if kind == "application":
                 self.following.start_if_due(run, plan, guard, ended)
             now = waits.now_s()
+            next_due = math.inf
             held_robot: list[Step] = []  # robot steps due but waiting for their arms' drives
             for step in list(pending):
                 if any(a not in ended for a in step.after):
@@ -106,6 +117,7 @@ class PlanRunner:
                 # out must not lag the robot leaving between the legs)
                 due = max([planned(step.start_s) + lag[0]] + [ended[a] + step.delay_s for a in step.after])
                 if now < due:
+                    next_due = min(next_due, due)
                     continue
                 if isinstance(step.action, ROBOT_ACTIONS) and any(
                         isinstance(other.action, (LinearMove, ServoMove)) and other.name not in ended
@@ -126,8 +138,9 @@ class PlanRunner:
                 def on_commanded(step: Step = step, box: dict[str, Any] = box) -> None:
                     box["commanded_s"] = waits.now_s()
                     note_late(box["commanded_s"], planned(step.start_s))
+                    wake.set()  # a robot step held for this drive may go now
 
-                thread = waits.thread(self.steps.run, name=f"step-{step.name}",
+                thread = waits.thread(run_step, name=f"step-{step.name}",
                                       args=(run, step, guard, box, on_segment, on_commanded))
                 active[step.name] = (step, thread, box)
                 run.threads.append(thread)
@@ -136,10 +149,11 @@ class PlanRunner:
                     step.start_s - plan.t0_s, 4), started_s=round(box["start_s"] - origin, 4))
                 thread.start()
             self._update_phase(run, plan, active, held_robot)
-            if waits.wall_now() - last_observe > OBSERVE_S:
+            if waits.now_s() - last_observe > OBSERVE_S:
                 ctx.observer.observe()
-                last_observe = waits.wall_now()
-            waits.sleep_wall(TICK_WALL_S)
+                last_observe = waits.now_s()
+            if pending or active:
+                waits.wait_event(wake, min(SAFETY_TICK_S, max(next_due - waits.now_s(), 0.0)))
 
     def segment_offsets(self, plan: Plan) -> dict[str, tuple[float, ...]]:
         """Per robot step: planned start of each straight segment after the first, from the step start."""
@@ -174,7 +188,7 @@ class PlanRunner:
                               "planned_duration_s": round(step.duration_s, 4),
                               "started_s": round(box["start_s"], 4), "ended_s": round(box.get("end_s", math.nan), 4)})
 
-    def _update_phase(self, run: JobRun, plan: Plan, active: dict[str, tuple[Step, threading.Thread, dict]],
+    def _update_phase(self, run: JobRun, plan: Plan, active: dict[str, tuple[Step, Any, dict]],
                       held_robot: list[Step] | None = None) -> None:
         """The job's state: the robot's step phase if it moves (or is about to), else the furthest
         active phase; never backwards."""

@@ -118,8 +118,7 @@ class JobPlanning:
             # The plan that runs starts later than TRACK ON by the synchronisation and its own planning
             # (`ConveyorTracking.start`), during which the platform carries the arm on: plan for that start
             # now, so that the accepted plan's workspace check holds for the one that runs.
-            delay = (CONVEYOR_SYNC_ALLOWANCE_S
-                     + 2.0 * float(run.job.planned.get("planning_wall_s") or 0.1) * ctx.waits.speed())
+            delay = CONVEYOR_SYNC_ALLOWANCE_S + 2.0 * limits.planning_latency_s
             plan = plan_conveyor_application(predict, platform.centre_mm[:2], platform.omega_rad_s,  # type: ignore[arg-type]
                                              lab.effector, limits, t_on_s=t0_s, t0_s=t0_s + delay,
                                              schedule=run.schedule,  # type: ignore[arg-type]
@@ -154,10 +153,9 @@ class JobPlanning:
             run.track.set_reference(known if observed_at_s is None else float(observed_at_s), expected)
         try:
             t0 = self.application_t0(run) if predict is not None else 0.0
-            if predict is not None:  # leave room for the planning itself (it takes clock time too)
+            if predict is not None:  # leave room for the planning itself: two calls, modelled (config [latency])
                 probe = self.application_at(run, tips, predict, t0)
-                cost = (waits.perf_s() - started) * waits.speed()
-                t0 = max(t0, known + 2.0 * cost + 0.05)
+                t0 = max(t0, known + 2.0 * self.ctx.limits.planning_latency_s + 0.05)
                 plan = self.application_at(run, tips, predict, t0)
                 del probe
             else:

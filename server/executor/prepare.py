@@ -14,7 +14,6 @@ after milking, so the next job finds them there.
 
 from __future__ import annotations
 
-import time
 from typing import Any
 
 from core.planning.limits import MotionLimits
@@ -58,7 +57,7 @@ def prepare_lab(lab: Any, limits: MotionLimits | None = None, *, home_timeout_s:
         lab.io.set_output(name, False)
     if to_neutral:
         lab.robot.move_linear(neutral_pose(limits), speed=limits.robot_fast_speed_mm_s, wait=True,
-                              timeout_s=lab.clock.real_seconds(60.0) + 5.0)
+                              timeout_s=60.0)
     done["robot_pose_mm"] = lab.robot.pose()[:3, 3].round(3).tolist()
     return done
 
@@ -75,9 +74,7 @@ def return_cups_to_stand(lab: Any) -> None:
 
 def wait_clock(lab: Any, duration_s: float) -> None:
     """Let `duration_s` of clock time pass (e.g. for a rig to settle)."""
-    end = lab.clock.now_s() + duration_s
-    while lab.clock.now_s() < end:
-        time.sleep(0.001)
+    lab.clock.sleep_s(duration_s)
 
 
 __all__ = ["prepare_lab", "return_cups_to_stand", "wait_clock"]

@@ -54,9 +54,9 @@ class Recovery:
         """Cancel the job's step and follower threads and wait (wall seconds, in all) for them to end."""
         waits = self.ctx.waits
         run.cancel.set()
-        deadline = waits.wall_deadline(timeout_s)
+        deadline = waits.deadline(timeout_s)
         for thread in list(run.threads):
-            waits.join_wall(thread, waits.wall_left(deadline))
+            waits.join(thread, waits.left(deadline))
 
     def stop_and_retract(self, run: JobRun, reason: str, *, fault: bool = False) -> bool:
         """Stop everything at once, make the devices commandable, retract; False if it could not."""
@@ -89,9 +89,9 @@ class Recovery:
     def recover_devices(self, timeout_s: float = 5.0) -> None:
         """After stops/faults: robot idle and reset, linear axes Idle, servos enabled. Nothing moves."""
         lab, waits = self.ctx.lab, self.ctx.waits
-        deadline = waits.wall_deadline(timeout_s)
-        while lab.robot.is_moving and waits.wall_before(deadline):
-            waits.sleep_wall(0.002)
+        deadline = waits.deadline(timeout_s)
+        while lab.robot.is_moving and waits.before(deadline):
+            waits.sleep_s(0.002)
         refresh = getattr(lab.robot, "refresh_status", None)
         robot_state = refresh() if refresh is not None else None
         if robot_state in (None, "FAULT", "ESTOP"):
@@ -99,11 +99,11 @@ class Recovery:
         if refresh is not None and refresh() not in ("IDLE",):
             raise TimeoutError(f"the robot controller stays {refresh()} after reset")
         # linear: wait for a feed hold to come to rest, then reset (grbl keeps the position) and unlock
-        while waits.wall_before(deadline):
+        while waits.before(deadline):
             status = lab.linear.status()
             if status.state in ("Idle", "Alarm") or (status.state == "Hold" and status.substate == 0):
                 break
-            waits.sleep_wall(0.003)
+            waits.sleep_s(0.003)
         status = lab.linear.status()
         if status.state != "Idle":
             status = lab.linear.soft_reset()
@@ -228,7 +228,7 @@ class Recovery:
                 while_linear()
                 ran = True
         finally:
-            waits.join_wall(thread, 5.0)
+            waits.join(thread, 5.0)
         if errors:
             raise errors[0]
         return ran

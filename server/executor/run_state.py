@@ -7,10 +7,11 @@ exceptions below, raised inside the worker's threads and handled by the lifecycl
 
 from __future__ import annotations
 
-import threading
+import math
 from collections.abc import Callable
+from typing import Any
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING  # noqa: F401
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -54,21 +55,21 @@ class JobRun:
     schedule: str
     teat_watch: TeatWatch | None
     predict: TipsPredictor | None
-    cancel: threading.Event
-    teats_event: threading.Event
+    cancel: Any        # the clock's events (waits.event())
+    teats_event: Any
     retrieval: Plan | None = None
     application: Plan | None = None
     teats: NDArray[np.float64] | None = None     # (4, 3) the clicked tips, robot frame
     abort_reason: str | None = None             # set by abort(); the plan loop raises Aborted with it
     phase: str = "idle"                         # the job's state as the plan loop last set it
     under_cow: bool = False                     # the application plan is running (the retract goes out by the entry)
-    threads: list[threading.Thread] = field(default_factory=list)  # step and follower threads, joined at the end
-    thread: threading.Thread | None = None      # the worker
+    threads: list[Any] = field(default_factory=list)  # step and follower threads, joined at the end
+    thread: Any = None      # the worker
     track: TeatTrack | None = None              # the watch relative to the clicks (teat_track.py)
     follower: ArmFollower | None = None         # the arms following the tracked teats (following.py)
     conveyor: ConveyorFrame | None = None       # the controller tracks the platform: the plan's poses are in C
     tracking: bool = False                      # TRACK ON was accepted and not yet ended
-    last_input_poll_wall_s: float = 0.0         # when the safety monitor last read the inputs (wall)
+    last_input_poll_s: float = -math.inf       # when the safety monitor last read the inputs (clock)
 
     def expected_tips(self, t_s: float) -> NDArray[np.float64] | None:
         """Where the plan puts the tips at clock time t_s: the prediction on a platform, else the clicks."""

@@ -10,7 +10,7 @@
   frame's noise counts as movement — before the track has fitted the click's offset, the raw
   watch against the plan's tips; a watch that fails aborts too (a blind tracker must not hide a
   moving cow). `Aborted` with the reason.
-- The inputs are read at most every INPUT_POLL_S wall seconds (each read is a serial exchange).
+- The inputs are read at most every INPUT_POLL_S clock seconds (each read is a serial exchange).
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ __all__ = ["SafetyMonitor", "COW_PHASES", "WATCH_PHASES", "INPUT_POLL_S"]
 
 COW_PHASES = ("approaching", "positioning", "applying", "releasing")  # cow-movement input aborts here
 WATCH_PHASES = ("approaching", "positioning", "applying")             # tracked teats abort here (§2.2.1)
-INPUT_POLL_S = 0.01       # wall seconds between reads of the estop / cow_movement inputs
+INPUT_POLL_S = 0.01       # clock seconds between reads of the estop / cow_movement inputs
 
 
 class SafetyMonitor:
@@ -44,9 +44,9 @@ class SafetyMonitor:
             raise Estopped()
         if run.abort_reason is not None:
             raise Aborted(run.abort_reason)
-        now_wall = ctx.waits.wall_now()
-        if now_wall - run.last_input_poll_wall_s >= INPUT_POLL_S:
-            run.last_input_poll_wall_s = now_wall
+        now = ctx.waits.now_s()
+        if now - run.last_input_poll_s >= INPUT_POLL_S:
+            run.last_input_poll_s = now
             try:
                 inputs = ctx.lab.io.inputs()
             except DeviceError as error:

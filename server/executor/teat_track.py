@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from drivers.clock import ClockThread
 from server.executor.waits import Waits
 
 __all__ = ["TeatTrack", "WATCH_PERIOD_S", "REFERENCE_S", "MOVEMENT_SAMPLES"]
@@ -59,7 +60,7 @@ class TeatTrack:
         self._bias: NDArray[np.float64] | None = None                  # (4, 3) watch − expected at known_s
         self._model: tuple[NDArray[np.float64], NDArray[np.float64], float] | None = None  # (mean, velocity, t_mean)
         self._stop = self.waits.event()
-        self._thread: threading.Thread | None = None
+        self._thread: ClockThread | None = None
         self.failed: BaseException | None = None
         self.reads = 0
 
@@ -74,8 +75,8 @@ class TeatTrack:
 
     def join(self, timeout_s: float) -> None:
         """Wait (wall seconds) for the reader to end: after `stop()`, or after the watch failed (`failed`)."""
-        if self._thread is not None and self._thread is not threading.current_thread():
-            self.waits.join_wall(self._thread, timeout_s)
+        if self._thread is not None and not self._thread.is_current():
+            self.waits.join(self._thread, timeout_s)
 
     def set_reference(self, known_s: float, expected: Callable[[float], NDArray | None]) -> None:
         with self._lock:
@@ -96,7 +97,7 @@ class TeatTrack:
             except Exception as error:  # noqa: BLE001 - the executor aborts on it (a blind tracker)
                 self.failed = error
                 return
-            self.waits.wait_event_clock(self._stop, WATCH_PERIOD_S - (self.clock.now_s() - tick), min_wall_s=0.0005)
+            self.waits.wait_event(self._stop, max(WATCH_PERIOD_S - (self.clock.now_s() - tick), 0.0005))
 
     def read_once(self) -> None:
         seen = self.watch()

@@ -1,27 +1,24 @@
-"""Every wait, deadline and time reading of the executor, in one place.
+"""Every wait, deadline and time reading of the executor, in one place — all on the lab's clock.
 
-Each method says which time it is in:
-- clock: the lab's clock (`lab.clock`, simulated time in simulation) — what the plans are made in;
-- wall: the host's time (`time.monotonic`, `time.sleep`, `threading` timeouts) — poll periods,
-  step deadlines' link margins, thread joins;
-- measured: `time.perf_counter` / `time.process_time` — costs measured on the host (planning, a
-  send's round trip, the E-stop's latency) for reports, and today also for a few decisions (the
-  planning cost × clock speed that moves a rotary plan's start, a link's wall time × speed that
-  sets the arm follower's lead).
+The executor decides in clock time only (`lab.clock`: host time on hardware and in `make run`,
+a VirtualClock in the tests and benches, drivers/virtual_clock.py): its sleeps, step deadlines,
+joins and events are the clock's, so on a virtual clock a job runs the same on a quiet or a busy
+host. Wall time is read here for reports only (`perf_s`, `cpu_s`, `wall_time`): the cost of a
+planning call, the follower's CPU share, an event's epoch stamp — never for a decision.
 
-The executor's modules do not call `time.*` or `threading.Event().wait` themselves: they ask
-`Waits`, so that moving the executor to another clock is a change to this file. (The E-stop's
-own stamps in estop.py and the send gate's condition wait stay where they are: they measure and
-guard the stop path.)
+The executor's modules do not call `time.*` or `threading`'s blocking primitives themselves: they
+ask `Waits`, whose primitives (`event`, `rlock`, `condition`, `thread`, `barrier`) are the clock's,
+so that every participant blocks through the clock.
 """
 
 from __future__ import annotations
 
-import math
 import threading
 import time
 from collections.abc import Callable
 from typing import Any
+
+from drivers.clock import ClockBarrier
 
 __all__ = ["Waits"]
 
@@ -36,25 +33,22 @@ class Waits:
         """Clock seconds now."""
         return self.clock.now_s()
 
-    def real_seconds(self, clock_s: float) -> float:
-        """Wall seconds that `clock_s` clock seconds take."""
-        return self.clock.real_seconds(clock_s)
+    def sleep_s(self, duration_s: float) -> None:
+        """Let `duration_s` clock seconds pass (0 or less: let the others due now run first)."""
+        self.clock.sleep_s(duration_s)
 
-    def speed(self) -> float:
-        """Clock seconds per wall second (inf for a clock that does not run on its own)."""
-        real = self.clock.real_seconds(1.0)
-        return 1.0 / real if real > 0 else math.inf
-
-    def sleep_until_clock(self, t_s: float, check: Callable[[], None], *, poll_wall_s: float = 0.001) -> None:
-        """Until clock time `t_s`: `check()` (it raises to stop waiting), then sleep `poll_wall_s` wall seconds."""
-        while self.clock.now_s() < t_s:
+    def sleep_until(self, t_s: float, check: Callable[[], None], *, poll_s: float = 0.001) -> None:
+        """Until clock time `t_s`: `check()` (it raises to stop waiting) every `poll_s` clock seconds."""
+        while True:
             check()
-            time.sleep(poll_wall_s)
+            remaining = t_s - self.clock.now_s()
+            if remaining <= 0:
+                return
+            self.clock.sleep_s(min(poll_s, remaining))
 
-    def sleep_clock(self, duration_s: float, cancelled: Callable[[], bool], on_cancel: Callable[[], BaseException],
-                    *, tick_wall_s: float) -> None:
-        """Let `duration_s` clock seconds pass, in wall sleeps of at most `tick_wall_s` (at least 0.5 ms);
-        raises `on_cancel()` once `cancelled()`."""
+    def sleep_cancellable(self, duration_s: float, cancelled: Callable[[], bool],
+                          on_cancel: Callable[[], BaseException], *, tick_s: float) -> None:
+        """Let `duration_s` clock seconds pass, looking at `cancelled()` every `tick_s`; raises `on_cancel()`."""
         end = self.clock.now_s() + float(duration_s)
         while True:
             remaining = end - self.clock.now_s()
@@ -62,83 +56,99 @@ class Waits:
                 return
             if cancelled():
                 raise on_cancel()
-            time.sleep(min(tick_wall_s, max(self.clock.real_seconds(remaining), 0.0005)))
+            self.clock.sleep_s(min(tick_s, remaining))
 
-    def wait_event_clock(self, event: threading.Event, duration_s: float, *, min_wall_s: float = 0.0005) -> bool:
-        """Wait on `event` for `duration_s` clock seconds (at least `min_wall_s` wall seconds); True if set."""
-        return event.wait(max(self.clock.real_seconds(duration_s), min_wall_s))
+    def wait_event(self, event: Any, timeout_s: float | None) -> bool:
+        """Wait on one of this clock's events for `timeout_s` clock seconds (None: for ever); True if set."""
+        return event.wait(None if timeout_s is None else max(0.0, timeout_s))
 
-    def step_deadline(self, duration_s: float, *, margin_wall_s: float = 3.0) -> float:
-        """Wall deadline (monotonic) for a step planned to take `duration_s` clock seconds: twice that
-        plus 2 s of clock time, plus `margin_wall_s` of wall time for the links (and a loaded host)."""
-        return time.monotonic() + self.clock.real_seconds(2.0 * float(duration_s) + 2.0) + margin_wall_s
+    def deadline(self, timeout_s: float) -> float:
+        """The clock time `timeout_s` from now."""
+        return self.clock.now_s() + timeout_s
 
-    # -- wall time -----------------------------------------------------------------------
+    def step_deadline(self, duration_s: float, *, margin_s: float = 3.0) -> float:
+        """Deadline (clock time) for a step planned to take `duration_s`: twice that plus 2 s, plus
+        `margin_s` for the links (a device that answers slower than its timeout is a fault anyway)."""
+        return self.clock.now_s() + 2.0 * float(duration_s) + 2.0 + margin_s
 
-    def wall_now(self) -> float:
-        """Wall seconds (monotonic): for poll periods."""
-        return time.monotonic()
+    def before(self, deadline: float) -> bool:
+        return self.clock.now_s() < deadline
 
-    def wall_deadline(self, timeout_s: float) -> float:
-        """A wall deadline `timeout_s` wall seconds from now (monotonic)."""
-        return time.monotonic() + timeout_s
+    def past(self, deadline: float) -> bool:
+        return self.clock.now_s() > deadline
 
-    def wall_before(self, deadline: float) -> bool:
-        """Still before the wall deadline."""
-        return time.monotonic() < deadline
+    def left(self, deadline: float) -> float:
+        """Clock seconds to the deadline, never negative."""
+        return max(0.0, deadline - self.clock.now_s())
 
-    def wall_past(self, deadline: float) -> bool:
-        """The wall deadline has passed."""
-        return time.monotonic() > deadline
-
-    def wall_left(self, deadline: float) -> float:
-        """Wall seconds to the deadline, never negative."""
-        return max(0.0, deadline - time.monotonic())
-
-    def sleep_wall(self, duration_s: float) -> None:
-        time.sleep(duration_s)
-
-    def wait_event_wall(self, event: threading.Event, timeout_s: float | None) -> bool:
-        return event.wait(timeout_s)
-
-    def join_wall(self, thread: threading.Thread, timeout_s: float | None) -> None:
+    def join(self, thread: Any, timeout_s: float | None) -> None:
         thread.join(timeout_s)
 
-    def wait_barrier_until(self, barrier: threading.Barrier, deadline: float) -> None:
-        """Wait at `barrier` until the wall deadline (a broken barrier is not an error here)."""
+    def wait_barrier_until(self, barrier: ClockBarrier, deadline: float) -> None:
+        """Wait at `barrier` until the clock deadline (a broken barrier is not an error here)."""
         try:
-            barrier.wait(max(0.0, deadline - time.monotonic()))
+            barrier.wait(self.left(deadline))
         except threading.BrokenBarrierError:
             pass
 
-    # -- measured (host) time --------------------------------------------------------------
+    # -- measured (host) time, for reports only --------------------------------------------
 
     def perf_s(self) -> float:
-        """time.perf_counter(): to measure a host cost (planning, a send)."""
-        return time.perf_counter()
+        """Host seconds, to measure a cost for a report (planning, the follower's CPU share)."""
+        return time.perf_counter()  # wall time: a measured cost, reported, never decides
 
     def cpu_s(self) -> float:
-        """time.process_time(): this process's CPU seconds."""
+        """This process's CPU seconds (for the follower's CPU share)."""
         return time.process_time()
 
     def wall_time(self) -> float:
-        """time.time(): the epoch timestamp put in events."""
-        return time.time()
+        """The epoch timestamp put in events (when it happened, for a person)."""
+        return time.time()  # wall time: an event's timestamp for the record
 
-    # -- primitives ------------------------------------------------------------------------
+    # -- primitives (the clock's, so a wait in them is a clock wait) -------------------------
 
-    def event(self) -> threading.Event:
-        return threading.Event()
+    def event(self) -> Any:
+        return self.clock.event()
+
+    def lock(self) -> Any:
+        return self.clock.lock()
 
     def rlock(self) -> Any:
-        return threading.RLock()
+        return self.clock.rlock()
 
-    def thread(self, target: Callable[..., Any], *, name: str, args: tuple = ()) -> threading.Thread:
-        """A daemon thread, not started."""
-        return threading.Thread(target=target, args=args, name=name, daemon=True)
+    def condition(self, lock: Any = None) -> Any:
+        return self.clock.condition(lock)
 
-    def start_thread(self, target: Callable[..., Any], *, name: str, args: tuple = ()) -> threading.Thread:
-        """A daemon thread, started."""
-        thread = self.thread(target, name=name, args=args)
-        thread.start()
-        return thread
+    def barrier(self, parties: int, *, action: Callable[[], Any] | None = None) -> ClockBarrier:
+        return ClockBarrier(self.clock, parties, action=action)
+
+    def thread(self, target: Callable[..., Any], *, name: str, args: tuple = ()) -> _LazyThread:
+        """A thread of the clock, not started (`start()` starts it)."""
+        return _LazyThread(self.clock, target, name, args)
+
+    def start_thread(self, target: Callable[..., Any], *, name: str, args: tuple = ()) -> Any:
+        """A thread of the clock, started."""
+        return self.clock.start_thread(target, name=name, args=args)
+
+
+class _LazyThread:
+    """A clock thread made now and started later (the plan runner registers a step before it starts it)."""
+
+    def __init__(self, clock: Any, target: Callable[..., Any], name: str, args: tuple) -> None:
+        self._clock, self._target, self.name, self._args = clock, target, name, args
+        self._thread: Any = None
+
+    def start(self) -> None:
+        if self._thread is not None:
+            raise RuntimeError(f"thread {self.name!r} started twice")
+        self._thread = self._clock.start_thread(self._target, name=self.name, args=self._args)
+
+    def join(self, timeout_s: float | None = None) -> None:
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+
+    def is_alive(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def is_current(self) -> bool:
+        return self._thread is not None and self._thread.is_current()

@@ -1,29 +1,22 @@
-"""With the udder swaying, the arms follow the teats during the rise and the cups go on.
-
-A 5× clock (not the 20× of the other tests): the following loop runs every 50 ms of clock time,
-and at 20× its serial exchanges take longer than that in wall time."""
+"""With the udder swaying, the arms follow the teats during the rise and the cups go on (virtual clock:
+the following loop's serial exchanges take their wire time, whatever the host)."""
 
 import pytest
 
-from drivers.lab import build_lab
-from drivers.sim.clock import RealTimeClock
-from server.executor import JobExecutor, prepare_lab, return_cups_to_stand
+from server.executor import JobExecutor, return_cups_to_stand
 from server.executor.teat_watch import sim_teat_watch
+
+from .conftest import virtual_lab
 
 COW = 5  # at 10x without following, every cup of this cow dropped (the outcome depends on the sway phase)
 
 
 @pytest.fixture
 def slow_rig():
-    lab = build_lab(clock=RealTimeClock(5.0), seed=0)
-    lab.connect()
-    try:
-        prepare_lab(lab)
+    with virtual_lab() as lab:
         executor = JobExecutor(lab)
         yield lab, executor
         executor.close()
-    finally:
-        lab.close()
 
 
 def _job(lab, executor):

@@ -2,25 +2,19 @@
 fault and timeout mid-move: stop, retract if the devices come back, latch as a fault."""
 
 import threading
-import time
 
 import numpy as np
 import pytest
 
 from core.planning.mothership import neutral_pose
 from server.executor import EstopLatchedError, JobBusyError, ResetRefusedError
-from tests.server.executor.conftest import frozen, movel_count
+from tests.server.executor.conftest import frozen, movel_count, wait_until
 
 DEVICES = {"robot", "linear", "servo1", "servo2", "servo3", "servo4"}
 
 
 def wait_until_moving(lab, timeout_s=5.0):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if lab.twins["robot"].physics.is_moving(lab.clock.now_s()):
-            return
-        time.sleep(0.001)
-    raise AssertionError("the robot never moved")
+    wait_until(lab, lambda: lab.twins["robot"].physics.is_moving(lab.clock.now_s()), timeout_s, "the robot moving")
 
 
 def test_api_estop_mid_move_stops_everything_and_latches_until_reset(rig):
@@ -35,7 +29,7 @@ def test_api_estop_mid_move_stops_everything_and_latches_until_reset(rig):
     job = executor.wait(job_id, 10.0)
     assert job["state"] == "aborted" and job["reason"] == "E-stop (api)"
     assert job["retracted"] is False
-    time.sleep(0.1)  # the stop ramps (≤ 0.2 s of clock time) have ended
+    lab.clock.sleep_s(0.5)  # the stop ramps (≤ 0.2 s of clock time) have ended
     robot_mm, linear_mm, servo_rad = frozen(lab)
     assert robot_mm < 1e-6 and linear_mm < 1e-6 and servo_rad < 1e-9
     assert movel_count(lab) == sent  # nothing was commanded after the E-stop
@@ -61,7 +55,7 @@ def test_estop_input_trips_the_latch_and_reset_waits_for_its_release(rig):
     lab.twins["robot"].physics.set_input("estop", True)
     job = executor.wait(job_id, 10.0)
     assert job["state"] == "aborted" and "estop input" in job["reason"]
-    time.sleep(0.1)
+    lab.clock.sleep_s(0.5)  # the stop ramps have ended
     assert max(frozen(lab)) < 1e-6
     with pytest.raises(ResetRefusedError, match="still active"):
         executor.reset()
@@ -96,7 +90,8 @@ def test_servo_drive_fault_mid_positioning_is_a_fault(rig):
         recorder(event)
         if event["type"] == "step_started" and event["step"] == "position_servos" and not fired.is_set():
             fired.set()
-            threading.Timer(0.005, lab.twins["servo_2"].drive_fault).start()
+            lab.clock.start_thread(lambda: (lab.clock.sleep_s(0.1), lab.twins["servo_2"].drive_fault()),
+                                   name="fault-servo2")
 
     executor.on_event = on_event
     job_id = executor.start_job(teats_robot_mm=lab.world.true_tips_robot(), schedule="sequential")
@@ -118,7 +113,7 @@ def test_linear_axes_going_silent_mid_move_time_out_and_nothing_moves_after(rig)
     assert job["state"] == "fault" and "linear" in job["reason"] and "timeout" in job["reason"].lower(), job["reason"]
     assert job["retracted"] is False  # the linear axes do not answer: retracting could unfold into the legs
     assert executor.state()["state"] == "fault"
-    time.sleep(0.1)
+    lab.clock.sleep_s(0.5)  # the stop ramps have ended
     assert max(frozen(lab)) < 1e-6
     with pytest.raises(ResetRefusedError):
         executor.reset()  # still silent

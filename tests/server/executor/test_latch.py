@@ -76,10 +76,11 @@ def _stops(lab) -> int:
     return sum(1 for _, line in list(lab.twins["robot"].received) if line.startswith(b"STOP"))
 
 
-def test_an_estop_goes_out_while_a_planner_holds_the_executor(rig):
+def test_an_estop_goes_out_while_a_planner_holds_the_executor(realtime_rig):
     """start_job plans under the executor's lock; an E-stop meanwhile latches and writes its stops at
-    once (the lock is taken only after the stops, to record the report)."""
-    lab, executor, _ = rig
+    once (the lock is taken only after the stops, to record the report). Real threads on a real-time
+    clock: the property is about real concurrency."""
+    lab, executor, _ = realtime_rig
     rotary = JobExecutor(lab, replace(executor.limits, rotary_follow_stall=True, rotary_conveyor_tracking=True))
     tips = lab.world.true_tips_robot()
     platform = RotaryPlatform.from_radius(100.0 / 8000.0, 8000.0, tips.mean(axis=0))

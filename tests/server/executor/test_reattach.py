@@ -2,10 +2,9 @@
 
 The teats given to the job are the true tips with teat 2's moved along the cameras' line of
 sight, as a click's depth error would put it, beyond the 5 mm capture radius: the first rise
-misses that cup. A 3× clock (the arm-following tests use 5×): the outcome of each rise depends on the
-arms keeping up with the sway, and under two CI workers 5× let an unrelated cup miss now and then."""
+misses that cup. On a virtual clock: the outcome of each rise depends on the arms keeping up with the
+sway, which is then the same on every host."""
 
-import time
 from dataclasses import replace
 
 import numpy as np
@@ -14,12 +13,10 @@ import pytest
 from core.planning.limits import MotionLimits
 from core.planning.mothership import neutral_pose
 from core.planning.reattach import line_of_sight_xy, stereo_centre_robot_mm
-from drivers.lab import build_lab
-from drivers.sim.clock import RealTimeClock
-from server.executor import JobExecutor, prepare_lab, return_cups_to_stand
+from server.executor import JobExecutor, return_cups_to_stand
 from server.executor.teat_watch import sim_teat_watch
 
-from .conftest import Recorder, frozen, movel_count
+from .conftest import Recorder, frozen, movel_count, virtual_lab, wait_until
 
 COW = 5
 TEAT = 1  # index of teat 2 (front left, furthest from the cameras)
@@ -31,13 +28,8 @@ ERROR_MM = 6.0
 
 @pytest.fixture
 def lab():
-    lab = build_lab(clock=RealTimeClock(3.0), seed=0)
-    lab.connect()
-    try:
-        prepare_lab(lab)
+    with virtual_lab() as lab:
         yield lab
-    finally:
-        lab.close()
 
 
 def _job(lab, error_along_mm: float, limits: MotionLimits | None = None):
@@ -115,24 +107,21 @@ def _start(lab, error_along_mm: float):
     return executor, recorder, job_id
 
 
-def _wait_for_reattach(recorder, timeout_s: float = 60.0) -> None:
-    end = time.monotonic() + timeout_s
-    while not recorder.of("reattach"):
-        assert time.monotonic() < end, "no reattach event"
-        time.sleep(0.002)
+def _wait_for_reattach(lab, recorder, timeout_s: float = 60.0) -> None:
+    wait_until(lab, lambda: bool(recorder.of("reattach")), timeout_s, "a reattach event")
 
 
 def test_an_estop_during_a_retry_stops_everything_and_latches(lab):
     executor, recorder, job_id = _start(lab, +ERROR_MM)
     try:
-        _wait_for_reattach(recorder)
-        time.sleep(0.05)  # the robot is on its way down
+        _wait_for_reattach(lab, recorder)
+        lab.clock.sleep_s(0.15)  # the robot is on its way down
         report = executor.estop("api")
         assert not report["errors"], report
         sent = movel_count(lab)
         job = executor.wait(job_id, 20.0)
         assert job["state"] == "aborted" and job["reason"] == "E-stop (api)", job["reason"]
-        time.sleep(0.1)
+        lab.clock.sleep_s(0.5)  # the stop ramps have ended
         assert max(frozen(lab)) < 1e-6
         assert movel_count(lab) == sent
         assert executor.state()["state"] == "estopped"
@@ -146,7 +135,7 @@ def test_an_estop_during_a_retry_stops_everything_and_latches(lab):
 def test_the_cow_movement_input_during_a_retry_aborts_and_retracts(lab):
     executor, recorder, job_id = _start(lab, +ERROR_MM)
     try:
-        _wait_for_reattach(recorder)
+        _wait_for_reattach(lab, recorder)
         lab.twins["robot"].physics.set_input("cow_movement", True)
         job = executor.wait(job_id, 30.0)
         assert job["state"] == "aborted" and "cow" in job["reason"], job["reason"]

@@ -3,8 +3,7 @@ floor cameras see it, met where it will be, inside the workspace —
 with the controller tracking the platform (TRACK ON): the static routine in the platform's frame, at
 the issue's typical 0.1 m/s."""
 
-import threading
-import time
+from contextlib import contextmanager
 
 import numpy as np
 import pytest
@@ -13,20 +12,17 @@ from server.bench.bench_rotary import run_rotary_cow
 from server.executor import JobExecutor
 from tests.server.executor.conftest import rotary_lab
 
-# The abort and E-stop tests: the abort's retract (stop, recover, fold, out) costs links' wall time × the
-# clock's speed while the platform carries the arm on; at 4× under load it can outrun the planner's
-# 4.5 s reserve (a controller WORKSPACE fault — the reserve is for real time). 2× keeps them honest.
-RETRACT_CLOCK = 2.0
-# The served cow: at 4× one cup in four missed on about one run in ten on a quiet host (2 of 23 here;
-# the links' wall time × 4 lags the arms in C) and a CI run under two workers needed two reruns; at 2×
-# the arms' lag stays twice what 1× (the rotary bench's clock) gives, and all four go on.
-SERVE_CLOCK = 2.0
 CONVEYOR_STALL_MM_S = 100.0
 
 
-def _rotary_lab(clock_speed: float):
-    lab, limits = rotary_lab(clock_speed)
-    return lab, JobExecutor(lab, limits), limits
+@contextmanager
+def _rotary_lab():
+    with rotary_lab() as (lab, limits):
+        executor = JobExecutor(lab, limits)
+        try:
+            yield lab, executor, limits
+        finally:
+            executor.close()
 
 
 def _when_the_rise_starts(executor, act) -> dict:
@@ -45,8 +41,7 @@ def _when_the_rise_starts(executor, act) -> dict:
 
 
 def test_a_stall_at_0_1_m_s_is_served_with_the_controller_tracking_the_platform():
-    lab, executor, limits = _rotary_lab(SERVE_CLOCK)
-    try:
+    with _rotary_lab() as (lab, executor, limits):
         record = run_rotary_cow(lab, executor, limits, 50003, np.random.default_rng(1),
                                 speed_mm_s=CONVEYOR_STALL_MM_S, timeout_s=120.0)
         assert record["state"] == "done", record.get("reason") or record.get("reasons")
@@ -63,17 +58,13 @@ def test_a_stall_at_0_1_m_s_is_served_with_the_controller_tracking_the_platform(
         assert lab.robot.workspace.y_min_mm <= y <= lab.robot.workspace.y_max_mm
         lo, hi = record["conveyor"]["y_range_mm"]
         assert hi - lo > 500.0                                      # the platform did carry the arm along y
-    finally:
-        executor.close()
-        lab.close()
 
 
 @pytest.mark.parametrize("stall_mm_s", [CONVEYOR_STALL_MM_S])
 def test_an_abort_under_a_tracked_cow_retracts_in_her_frame(stall_mm_s):
     """The cow-movement input while the cups rise: STOP keeps the arm following the platform, the retract
     runs in C (down, fold, out behind her), then TRACK OFF — the job ends aborted and retracted."""
-    lab, executor, limits = _rotary_lab(RETRACT_CLOCK)
-    try:
+    with _rotary_lab() as (lab, executor, limits):
         fired = _when_the_rise_starts(executor, lambda: lab.world.robot_io.set_input("cow_movement", True))
         # lead 12 s: the first job's retrieval starts from home (≈ 10 s), so the stall is met near her origin
         record = run_rotary_cow(lab, executor, limits, 50004, np.random.default_rng(2), speed_mm_s=stall_mm_s,
@@ -85,19 +76,15 @@ def test_an_abort_under_a_tracked_cow_retracts_in_her_frame(stall_mm_s):
         assert job["retracted"] and "cow moved" in (job["reason"] or ""), job["reason"]
         assert lab.robot.tracking_state()[0] == "OFF"
         assert executor.state()["latched_by"] is None              # an abort is not a fault: no latch
-    finally:
-        executor.close()
-        lab.close()
 
 
 def test_an_estop_under_a_tracked_cow_holds_the_arm_with_her_until_reset():
     """The API E-stop while the cups rise: every device stops; the robot's STOP keeps it following the
     platform (still relative to the cow), the job ends aborted without a retract, the latch holds, and
     the reset ends the tracking (the parlour's E-stop has stopped the platform)."""
-    lab, executor, limits = _rotary_lab(RETRACT_CLOCK)
-    try:
+    with _rotary_lab() as (lab, executor, limits):
         fired = _when_the_rise_starts(
-            executor, lambda: threading.Thread(target=executor.estop, args=("test",), daemon=True).start())
+            executor, lambda: lab.clock.start_thread(executor.estop, name="test-estop", args=("test",)))
         physics = lab.world.robot_io
         record = run_rotary_cow(lab, executor, limits, 50005, np.random.default_rng(3),
                                 speed_mm_s=CONVEYOR_STALL_MM_S, lead_s=12.0, timeout_s=120.0, recover=False)
@@ -108,11 +95,8 @@ def test_an_estop_under_a_tracked_cow_holds_the_arm_with_her_until_reset():
         t = lab.clock.now_s()
         assert physics.tracking_state(t) == "ON"           # held in C: moving with the platform, not with the legs
         C_before = lab.robot.pose()[:3, 3]
-        time.sleep(0.3)
+        lab.clock.sleep_s(0.3)
         np.testing.assert_allclose(lab.robot.pose()[:3, 3], C_before, atol=1e-6)
         executor.reset()
         assert lab.robot.tracking_state()[0] == "OFF"
-    finally:
-        executor.close()
-        lab.close()
 

@@ -14,7 +14,6 @@ from server.executor import JobExecutor
 from server.executor.cups import CUP_STATES
 from tests.server.executor.conftest import rotary_lab
 
-CLOCK = 2.0            # the retract runs tracking the platform: 2× keeps the links' wall time in budget
 SPARE_S = 3.0          # how much later than planned the application may start and still be valid
 PLANNED_AFTER_S = 2.5  # the executor plans its application for about this long after the retrieval's end
 
@@ -46,32 +45,31 @@ def _lead_s(lab, limits, executor, tips, platform, t0):
 
 
 def test_a_late_start_without_a_valid_plan_aborts_with_the_planners_reasons():
-    lab, limits = rotary_lab(CLOCK)
-    executor = JobExecutor(lab, limits)
-    try:
-        world, clock = lab.world, lab.clock
-        tips = world.true_tips_robot(clock.now_s())
-        retrieval_s = plan_retrieval(lab.effector, limits, start=executor.device_state(),
-                                     workspace=lab.robot.workspace).duration_s
-        platform = RotaryPlatform.from_radius(100.0 / 8000.0, 8000.0, tips.mean(axis=0))
-        lead = _lead_s(lab, limits, executor, tips, platform, clock.now_s() + retrieval_s + PLANNED_AFTER_S)
-        # the lead counts from now, not from before the search above (its planning took clock time too)
-        predict = StallPrediction(platform, tips, clock.now_s() + retrieval_s + PLANNED_AFTER_S + lead)
-        # the robot runs slower than planned (its speed override well down): the retrieval ends seconds
-        # late, the stall has gone on downstream and the plan for the actual start cannot follow her
-        robot = lab.twins["robot"].physics
-        robot.params = replace(robot.params, max_speed_mm_s=0.4 * limits.robot_fast_speed_mm_s)
-        job_id = executor.start_job(schedule="overlapped", teats_robot_mm=tips, predict_tips_at=predict)
-        job = executor.wait(job_id, 60.0)
-        assert job["state"] == "aborted", (job["state"], job["reason"])
-        assert "found no valid plan" in job["reason"] and "must start" in job["reason"], job["reason"]
-        refused = job["planned"]["replan_refused"]
-        assert refused and all(r in job["reason"] for r in refused)
-        assert job["retracted"], job["reason"]
-        assert lab.robot.tracking_state()[0] == "OFF"
-        assert executor.state()["latched_by"] is None
-        _cups_accounted(job["cups"])
-        assert all(c["state"] in ("held", "stand") for c in job["cups"]), job["cups"]
-    finally:
-        executor.close()
-        lab.close()
+    with rotary_lab() as (lab, limits):
+        executor = JobExecutor(lab, limits)
+        try:
+            world, clock = lab.world, lab.clock
+            tips = world.true_tips_robot(clock.now_s())
+            retrieval_s = plan_retrieval(lab.effector, limits, start=executor.device_state(),
+                                         workspace=lab.robot.workspace).duration_s
+            platform = RotaryPlatform.from_radius(100.0 / 8000.0, 8000.0, tips.mean(axis=0))
+            lead = _lead_s(lab, limits, executor, tips, platform, clock.now_s() + retrieval_s + PLANNED_AFTER_S)
+            # the lead counts from now, not from before the search above (its planning took clock time too)
+            predict = StallPrediction(platform, tips, clock.now_s() + retrieval_s + PLANNED_AFTER_S + lead)
+            # the robot runs slower than planned (its speed override well down): the retrieval ends seconds
+            # late, the stall has gone on downstream and the plan for the actual start cannot follow her
+            robot = lab.twins["robot"].physics
+            robot.params = replace(robot.params, max_speed_mm_s=0.4 * limits.robot_fast_speed_mm_s)
+            job_id = executor.start_job(schedule="overlapped", teats_robot_mm=tips, predict_tips_at=predict)
+            job = executor.wait(job_id, 60.0)
+            assert job["state"] == "aborted", (job["state"], job["reason"])
+            assert "found no valid plan" in job["reason"] and "must start" in job["reason"], job["reason"]
+            refused = job["planned"]["replan_refused"]
+            assert refused and all(r in job["reason"] for r in refused)
+            assert job["retracted"], job["reason"]
+            assert lab.robot.tracking_state()[0] == "OFF"
+            assert executor.state()["latched_by"] is None
+            _cups_accounted(job["cups"])
+            assert all(c["state"] in ("held", "stand") for c in job["cups"]), job["cups"]
+        finally:
+            executor.close()
