@@ -1,10 +1,12 @@
 """Benchmark: the mothership routine EXECUTED on the twins (issue 5) — cups-on time, attach success,
 placement error per teat and E-stop latency (the rotary platform: server/bench/bench_rotary.py).
 
-Everything runs through the real drivers on ptys to their wire-level twins (`build_lab()`), on an
-accelerated clock (RealTimeClock, default 4× — `MOTHERSHIP_BENCH_EXECUTOR_SPEED`; see DEFAULT_SPEED for
-why not 10×), with the
-default motion limits of config/motion.toml (printed to stderr and kept in each figure's `extra`).
+Everything runs through the real drivers to their wire-level twins (`build_lab()`) on a virtual clock
+(drivers/virtual_clock.py: the drivers' bytes go in-process with their wire time at the baud rate,
+planning takes the modelled `[latency] planning_s`, time jumps to the next event when every thread
+waits), so the same seed gives the same per-cow outcomes on a quiet or a busy host, as fast as the
+CPU allows; with the default motion limits of config/motion.toml (printed to stderr and kept in each
+figure's `extra`). `MOTHERSHIP_BENCH_EXECUTOR_DUMP=FILE` writes every cow's record (JSON) there.
 
 Per simulated cow (world.new_cow(seed), cow mode: the herd's udders, sway, stall on the deck):
 - the job starts when the stall arrives (retrieval begins); the teats become known
@@ -40,23 +42,26 @@ Per simulated cow (world.new_cow(seed), cow mode: the herd's udders, sway, stall
   fast sway, sudden movement, following / device residual; lost at the crossing or in the
   insertion), one line each on stderr and counted in `cups_not_attached_*` figures.
 
-E-stop latency: jobs E-stopped during the approach (robot, linear axes and servos busy), from the
-request to the last of the six stop commands written (executor.estop's StopReport).
+E-stop latency: a real-time measurement, so on its own lab on a real-time clock (its drivers on ptys
+to the twins, `MOTHERSHIP_BENCH_EXECUTOR_SPEED`, default 4×): jobs E-stopped during the approach
+(robot, linear axes and servos busy), from the request to the last of the six stop commands written
+(executor.estop's StopReport) in wall time.
 
 Rotary: moved to server/bench/bench_rotary.py (`mothership bench --only rotary`).
 
-NOTE on the accelerated clock: every wall-clock millisecond the drivers and the executor spend
-between steps (serial round trips, thread wake-ups, planning) counts `speed` times in simulated
-time, and the host's load adds to it, so the executed times are an upper bound of what the same
-code would do at 1×; the planned figures are the devices' own time.
+NOTE on the virtual clock: the executed times are the devices' motion, the links' wire time and the
+modelled planning latency; what the host's CPU costs is not in them (the wall time of the run is
+reported beside the figures). The planned figures are the devices' profiles alone.
 """
 
 from __future__ import annotations
 
 import json
+import multiprocessing
 import os
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -65,8 +70,10 @@ from core.frames import transform_points
 from core.planning.limits import MotionLimits
 from core.teat_pattern import TeatPattern
 from core.triangulation import triangulate
-from drivers.lab import build_lab
-from drivers.sim.clock import RealTimeClock
+from drivers.config_files import load_toml
+from drivers.lab import build_lab, load_lab_config
+from drivers.clock import RealTimeClock
+from drivers.virtual_clock import VirtualClock
 from drivers.sim.herd import Herd
 from server.bench.registry import BenchContext, Benchmark, Figure
 from server.estimation import estimate_selection
@@ -74,14 +81,13 @@ from server.storage.cows import DEFAULT_ALPHA
 from server.executor import JobExecutor, NoValidPlanError, prepare_lab, return_cups_to_stand, sim_teat_watch
 
 BENCH = "executor"
-# 4× (it was 10×): at 10× on the shared 2-core host a servo command (three EPOS object writes, a dozen
-# pty handshakes with its twin) took 20–90 ms of wall time, i.e. 0.2–0.9 s of clock time, so the arm
-# following re-aimed each drive only 1–2 times per clock second and the cups were dragged off the
-# swaying teats during the insertion (77 % attached in a 6-cow run); at 4× the same command is
-# ~0.1 s of clock time (still several times a real RS-232 link's ~10 ms). Every millisecond of wall
-# time counts `speed` times in the executed figures, so a slower clock also shrinks the executor's
-# overhead towards what 1× would show — the planned figures, printed beside, do not change.
+# The E-stop part's real-time clock (the cows run on a virtual one): the latency is wall time from the
+# request to the last stop written, which the clock's speed does not change; 4× only shortens the
+# approach each E-stop waits for.
 DEFAULT_SPEED = 4.0
+# Cows run on this many processes, each its own lab and virtual clock (a fixed split: cow i on worker
+# i % workers), so the figures depend on the seed and this number, never on the host's load.
+DEFAULT_WORKERS = 2
 CLICK_SIGMA_PX = 1.0
 
 
@@ -95,8 +101,7 @@ def _log(text: str) -> None:
 
 
 def _wait_clock(lab: Any, t_s: float) -> None:
-    while lab.clock.now_s() < t_s:
-        time.sleep(0.001)
+    lab.clock.sleep_until(t_s)
 
 
 def _clicked_tips(lab: Any, limits: MotionLimits, rng: np.random.Generator,
@@ -266,7 +271,7 @@ def _recover(lab: Any, executor: JobExecutor, limits: MotionLimits) -> None:
                         device.connect()
                 except Exception:  # noqa: BLE001
                     pass
-            time.sleep(0.5)
+            lab.clock.sleep_s(0.5)
     executor.reset()
 
 
@@ -285,64 +290,105 @@ def run(context: BenchContext) -> list[Figure]:
     speed = _env("SPEED", DEFAULT_SPEED)
     teats_known_s = _env("TEATS_KNOWN_S", 5.0)
     still_cows = int(_env("STILL_COWS", 5 if context.quick else 50))
+    workers = max(1, int(_env("WORKERS", DEFAULT_WORKERS)))
     dump = os.environ.get("MOTHERSHIP_BENCH_EXECUTOR_DUMP")
-    rng = np.random.default_rng(context.seed)
+    limits = MotionLimits.from_mapping(load_toml(load_lab_config().get("motion", {}).get("file", "motion.toml")))
+    settings = {"limits": limits.to_mapping(), "clock": "virtual", "workers": workers, "cows": cows,
+                "teats_known_s": teats_known_s, "click_sigma_px": CLICK_SIGMA_PX, "seed": context.seed,
+                "host_load_average_at_start": list(os.getloadavg())}
+    _log(f"executor bench: {cows} cows × 2 schedules + {still_cows} still cows on {workers} worker(s), each its own "
+         f"lab on a virtual clock; {estops} E-stops on a {speed:g}× real-time clock over ptys; teats known "
+         f"{teats_known_s:g} s after the stall arrives; clicks σ {CLICK_SIGMA_PX:g} px\n"
+         f"motion limits (config/motion.toml):\n{limits.describe()}")
+    started = time.perf_counter()  # wall time: reported, never decides
+    parts = [(context.seed, k, workers, cows, still_cows, teats_known_s) for k in range(workers)]
+    if workers == 1:
+        results = [_run_worker(*parts[0])]
+    else:
+        with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+            results = list(pool.map(_run_worker, *zip(*parts)))
+    records: dict[str, list[dict[str, Any]]] = {"sequential": [], "overlapped": []}
+    for schedule in records:
+        records[schedule] = sorted((r for part in results for r in part[schedule]), key=lambda r: r["index"])
+    still = sorted((r for part in results for r in part["still"]), key=lambda r: r["index"])
+    settings["wall_s_cows"] = round(time.perf_counter() - started, 1)  # wall time: reported
+    settings["host_load_average_after_cows"] = list(os.getloadavg())
+    _log(f"{cows} cows × 2 schedules + {still_cows} still cows in {settings['wall_s_cows']:.0f} s wall; host load "
+         f"average: {settings['host_load_average_at_start']} at the start, "
+         f"{settings['host_load_average_after_cows']} after")
+    if dump:
+        with open(dump, "w") as handle:
+            json.dump({"settings": settings, "records": records, "still": still}, handle)
+    figures = _cycle_figures(records, settings)
+    figures += _attach_figures(records, settings)
+    figures += _miss_figures(records)
+    attached, total = _attached(still)
+    figures.append(Figure(BENCH, "attach_success_no_sway", 100.0 * attached / max(total, 1), "%", total,
+                          "cups attached on the first cows of the same herd with their sway switched off "
+                          "(device errors + clicks only)", extra=settings))
+    for n in range(4):
+        errors = [r["errors"][n]["horizontal_mm"] for r in still if r.get("errors")]
+        figures.append(Figure(BENCH, f"placement_error_no_sway_teat{n + 1}_mean",
+                              float(np.mean(errors)) if errors else float("nan"), "mm", len(errors),
+                              f"teat {n + 1}, no sway: horizontal error (mean)",
+                              extra={"sigma_mm": float(np.std(errors)) if errors else None}))
+    figures += _estop_bench(context, speed, estops, settings)
+    return figures
 
+
+def _run_worker(seed: int, worker: int, workers: int, cows: int, still_cows: int,
+                teats_known_s: float) -> dict[str, list[dict[str, Any]]]:
+    """One worker's share — cows i with i % workers == worker, both schedules, then its still cows — on
+    its own lab and virtual clock. Its outcomes depend only on the seed, the worker count and its index."""
+    clock = VirtualClock()
+    lab = build_lab(clock=clock, seed=seed + 1000 * worker)
+    rng = np.random.default_rng([seed, worker])
+    out: dict[str, list[dict[str, Any]]] = {"sequential": [], "overlapped": [], "still": []}
+    with clock.participate(f"bench-worker-{worker}"):
+        lab.connect()
+        try:
+            limits = MotionLimits.from_mapping(lab.motion_table)
+            prepare_lab(lab, limits)
+            executor = JobExecutor(lab, limits)
+            started = time.perf_counter()  # wall time: progress only
+            mine = [i for i in range(cows) if i % workers == worker]
+            for n, i in enumerate(mine):
+                cow = seed * 100000 + i
+                for schedule in ("overlapped", "sequential"):
+                    out[schedule].append({"index": i, **_safe_run_cow(lab, executor, limits, schedule, cow,
+                                                                      teats_known_s, rng)})
+                if (n + 1) % 10 == 0:
+                    _log(f"  worker {worker}: {n + 1}/{len(mine)} cows, "
+                         f"{time.perf_counter() - started:.0f} s wall")  # wall time: progress
+            # the same routine on cows that stand perfectly still (no sway): what the devices and clicks allow
+            herd = lab.world.herd
+            lab.world.herd = Herd(herd.seed, stall_origin_robot_mm=herd.stall_origin_robot_mm, sway_scale=0.0)
+            for i in (i for i in range(still_cows) if i % workers == worker):
+                out["still"].append({"index": i, **_safe_run_cow(lab, executor, limits, "overlapped",
+                                                                 seed * 100000 + i, teats_known_s, rng)})
+            lab.world.herd = herd
+            executor.close()
+        finally:
+            lab.close()
+    return out
+
+
+def _estop_bench(context: BenchContext, speed: float, estops: int, settings: dict[str, Any]) -> list[Figure]:
+    """The E-stop latency on a real-time lab (drivers on ptys): a wall-time figure by nature."""
+    if estops <= 0:
+        return []
     lab = build_lab(clock=RealTimeClock(speed), seed=context.seed)
     lab.connect()
-    figures: list[Figure] = []
     try:
         limits = MotionLimits.from_mapping(lab.motion_table)
-        settings = {"limits": limits.to_mapping(), "clock_speed": speed, "cows": cows, "teats_known_s": teats_known_s,
-                    "click_sigma_px": CLICK_SIGMA_PX, "seed": context.seed,
-                    "host_load_average_at_start": list(os.getloadavg())}
-        _log(f"executor bench: {cows} cows × 2 schedules, {estops} E-stops; clock {speed:g}×; "
-             f"teats known {teats_known_s:g} s after the stall arrives; clicks σ {CLICK_SIGMA_PX:g} px\n"
-             f"motion limits (config/motion.toml):\n{limits.describe()}")
         prepare_lab(lab, limits)
         executor = JobExecutor(lab, limits)
-        records: dict[str, list[dict[str, Any]]] = {"sequential": [], "overlapped": []}
-        started = time.perf_counter()
-        for i in range(cows):
-            cow = context.seed * 100000 + i
-            for schedule in ("overlapped", "sequential"):
-                records[schedule].append(_safe_run_cow(lab, executor, limits, schedule, cow, teats_known_s, rng))
-            if dump:
-                with open(dump, "w") as handle:
-                    json.dump({"settings": settings, "records": records}, handle)
-            if (i + 1) % 10 == 0:
-                done = [r["cups_on_s"] for r in records["overlapped"] if r.get("cups_on_s") is not None]
-                _log(f"  {i + 1}/{cows} cows, {time.perf_counter() - started:.0f} s wall; overlapped median so far "
-                     f"{np.median(done) if done else float('nan'):.2f} s")
-        settings["host_load_average_after_cows"] = list(os.getloadavg())
-        _log(f"host load average: {settings['host_load_average_at_start']} at the start, "
-             f"{settings['host_load_average_after_cows']} after the cows")
-        figures += _cycle_figures(records, settings)
-        figures += _attach_figures(records, settings)
-        figures += _miss_figures(records)
-        figures += _estop_figures(lab, executor, limits, estops, settings)
-
-        # the same routine on cows that stand perfectly still (no sway): what the devices and the clicks allow
-        herd = lab.world.herd
-        lab.world.herd = Herd(herd.seed, stall_origin_robot_mm=herd.stall_origin_robot_mm, sway_scale=0.0)
-        still = [_safe_run_cow(lab, executor, limits, "overlapped", context.seed * 100000 + i, teats_known_s, rng)
-                 for i in range(still_cows)]
-        lab.world.herd = herd
-        attached, total = _attached(still)
-        figures.append(Figure(BENCH, "attach_success_no_sway", 100.0 * attached / max(total, 1), "%", total,
-                              "cups attached on the first cows of the same herd with their sway switched off "
-                              "(device errors + clicks only)", extra=settings))
-        for n in range(4):
-            errors = [r["errors"][n]["horizontal_mm"] for r in still if r.get("errors")]
-            figures.append(Figure(BENCH, f"placement_error_no_sway_teat{n + 1}_mean",
-                                  float(np.mean(errors)) if errors else float("nan"), "mm", len(errors),
-                                  f"teat {n + 1}, no sway: horizontal error (mean)",
-                                  extra={"sigma_mm": float(np.std(errors)) if errors else None}))
-        executor.close()
-
+        try:
+            return _estop_figures(lab, executor, limits, estops, {**settings, "estop_clock_speed": speed})
+        finally:
+            executor.close()
     finally:
         lab.close()
-    return figures
 
 
 def _cycle_figures(records: dict[str, list[dict[str, Any]]], settings: dict[str, Any]) -> list[Figure]:
@@ -628,7 +674,7 @@ def _estop_figures(lab: Any, executor: JobExecutor, limits: MotionLimits, count:
         return_cups_to_stand(lab)
         job_id = executor.start_job(teats_robot_mm=lab.world.true_tips_robot(), schedule="overlapped")
         executor.wait_for_state(job_id, "approaching", 60.0)
-        time.sleep(0.002 * (i % 10))  # spread the request over the move
+        lab.clock.sleep_s(0.002 * (i % 10) * lab.clock.speed)  # spread the request over the move
         report = executor.estop("bench")
         executor.wait(job_id, 30.0)
         if report["latency_ms"] is not None and not report["errors"]:
