@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 from core.validation import as_finite_scalar
 
@@ -26,20 +27,20 @@ class TrapezoidalProfile:
         as_finite_scalar("max_speed", self.max_speed, positive=True)
         as_finite_scalar("acceleration", self.acceleration, positive=True)
 
-    @property
+    @cached_property  # the profile is frozen: computed once (it is asked at every sample)
     def peak_speed(self) -> float:
         return min(self.max_speed, math.sqrt(self.acceleration * self.distance))
 
-    @property
+    @cached_property
     def accel_time_s(self) -> float:
         return self.peak_speed / self.acceleration
 
-    @property
+    @cached_property
     def cruise_time_s(self) -> float:
         accel_distance = self.peak_speed**2 / self.acceleration  # both ramps together
         return max(0.0, (self.distance - accel_distance) / self.max_speed) if self.peak_speed > 0 else 0.0
 
-    @property
+    @cached_property
     def duration_s(self) -> float:
         return 2.0 * self.accel_time_s + self.cruise_time_s
 

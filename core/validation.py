@@ -36,7 +36,9 @@ def as_points(name: str, value: ArrayLike, count: int | None = None, dim: int = 
 def as_transform(name: str, value: ArrayLike) -> NDArray[np.float64]:
     """A finite 4×4 homogeneous transform with bottom row [0, 0, 0, 1]."""
     T = as_array(name, value, (4, 4))
-    if not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0], atol=1e-12):
+    # np.allclose(T[3], [0, 0, 0, 1], atol=1e-12) written out: this runs at every simulated pose sample
+    r0, r1, r2, r3 = T[3].tolist()
+    if not (abs(r0) <= 1e-12 and abs(r1) <= 1e-12 and abs(r2) <= 1e-12 and abs(r3 - 1.0) <= 1e-12 + 1e-5):
         raise ValueError(f"{name}: the bottom row of a homogeneous transform must be [0, 0, 0, 1], got {T[3]}")
     return T
 

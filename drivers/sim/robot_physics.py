@@ -217,6 +217,8 @@ class _Motion:
         self.p_from, self.p_to = T_from[:3, 3].copy(), T_to[:3, 3].copy()
         rotations = Rotation.from_matrix(np.stack([T_from[:3, :3], T_to[:3, :3]]))
         self.slerp = Slerp([0.0, 1.0], rotations)
+        # the ends of the path, as the slerp gives them: most samples are of an arm at rest (u = 0 or 1)
+        self._R_ends = self.slerp([0.0, 1.0]).as_matrix()
         angle_rad = (rotations[0].inv() * rotations[1]).magnitude()
         self.length = max(float(np.linalg.norm(self.p_to - self.p_from)), angle_rad * params.rotation_radius_mm)
         self.profile = TrapezoidalProfile(self.length, speed_mm_s, params.acceleration_mm_s2)
@@ -259,7 +261,7 @@ class _Motion:
     def nominal(self, t: float) -> NDArray:
         u = self.u(t)
         T = np.eye(4)
-        T[:3, :3] = self.slerp([u]).as_matrix()[0]
+        T[:3, :3] = self._R_ends[0] if u <= 0.0 else self._R_ends[1] if u >= 1.0 else self.slerp([u]).as_matrix()[0]
         T[:3, 3] = self.p_from + u * (self.p_to - self.p_from)
         return T
 

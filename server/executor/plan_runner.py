@@ -36,9 +36,10 @@ from server.executor.step_actions import StepActions
 __all__ = ["PlanRunner", "APPLICATION_PHASES", "OBSERVE_S"]
 
 APPLICATION_PHASES = ("approaching", "positioning", "applying", "releasing", "retracting")
-OBSERVE_S = 0.05          # clock seconds between cup observations while nothing is sent (every send observes)
-SAFETY_TICK_S = 0.005     # clock seconds at most between rounds of the plan loop (the safety checks;
-                          # the inputs are read every 10 ms): a step ending, a drive accepting its
+OBSERVE_S = 0.1           # clock seconds between cup observations while nothing is sent (every send observes
+                          # first, so the simulated world is brought up to date before a command changes a path)
+SAFETY_TICK_S = 0.01      # clock seconds at most between rounds of the plan loop (the safety checks
+                          # read the inputs every INPUT_POLL_S): a step ending, a drive accepting its
                           # command or a step falling due wakes it sooner, at that instant
 
 

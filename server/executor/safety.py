@@ -28,7 +28,8 @@ __all__ = ["SafetyMonitor", "COW_PHASES", "WATCH_PHASES", "INPUT_POLL_S"]
 
 COW_PHASES = ("approaching", "positioning", "applying", "releasing")  # cow-movement input aborts here
 WATCH_PHASES = ("approaching", "positioning", "applying")             # tracked teats abort here (§2.2.1)
-INPUT_POLL_S = 0.01       # clock seconds between reads of the estop / cow_movement inputs
+INPUT_POLL_S = 0.02       # clock seconds between reads of the estop / cow_movement inputs (50 Hz: each read is
+                          # a GETIO round trip; the controller itself stops the arm on its E-stop input)
 
 
 class SafetyMonitor:
