@@ -50,7 +50,7 @@ __all__ = ["ConveyorFrame", "conveyor_plan_reasons", "conveyor_workspace_excess"
 
 WORKSPACE_SAMPLE_S = 0.05   # the drift is ≤ 5 mm between samples at 0.1 m/s; the check pads by that
 _MAX_WAIT_ROUNDS = 6
-# An abort's retract in C (server/executor/executor.py `_retract` while tracking): down by the
+# An abort's retract in C (server/executor/recovery.py `Recovery.retract` while tracking): down by the
 # stroke at the fast speed (≈ 0.5 s), servos home with the linear axes folding meanwhile (≈ 1.3 s),
 # out to the entry behind the legs (≈ 2 s for ~400 mm at 250 mm/s), plus the stop and recovery.
 ABORT_RETRACT_RESERVE_S = 4.5

@@ -158,7 +158,7 @@ class DeviceActions:
         what = f"robot move {move_id} to {np.round(T_robot_flange[:3, 3], 1).tolist()}"
         while robot.is_moving:  # a flag the driver's reader thread clears on EVT DONE/ERR: cheap to poll
             self._check(cancel, deadline, what)
-            self.waits.sleep_s(0.001)
+            self.waits.sleep_s(self.tick_s)
         robot.wait_done(move_id, 1.0)  # returns, or RobotMoveError with the controller's code
         self.observe()
 
