@@ -3,32 +3,55 @@
 from __future__ import annotations
 
 import threading
-import time
 from types import SimpleNamespace
 
 from server.per_console import one_per_console
+from tests.waiting import wait_for
+
+THREADS = 8
+
+
+class Watched(SimpleNamespace):
+    """Services that count how often `slow` is looked up (one_per_console's first check reads it)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        object.__setattr__(self, "_reads", [])
+
+    def __getattribute__(self, name: str):
+        if name == "slow":
+            object.__getattribute__(self, "_reads").append(threading.get_ident())
+        return super().__getattribute__(name)
+
+    def reads(self) -> int:
+        return len(object.__getattribute__(self, "_reads"))
 
 
 class Slow:
     made = 0
 
     def __init__(self, services) -> None:
-        time.sleep(0.05)  # long enough for the other threads to arrive while this one is being made
+        if isinstance(services, Watched):
+            # while this one is being made, every other thread has arrived and found no helper: the maker
+            # read `slow` twice (first check, then under the lock), each of the others once
+            wait_for(lambda: services.reads() >= 2 + (THREADS - 1), 30.0,
+                     f"the other {THREADS - 1} threads to find no helper while it is being made")
         Slow.made += 1
         self.services = services
 
 
 def test_one_helper_per_console_under_concurrent_first_use():
     Slow.made = 0
-    services = SimpleNamespace()
+    services = Watched()
     found: list[object] = []
-    threads = [threading.Thread(target=lambda: found.append(one_per_console(services, "slow", Slow))) for _ in range(8)]
+    threads = [threading.Thread(target=lambda: found.append(one_per_console(services, "slow", Slow)))
+               for _ in range(THREADS)]
     for thread in threads:
         thread.start()
     for thread in threads:
-        thread.join(5)
+        thread.join(60)
     assert Slow.made == 1
-    assert len(found) == 8 and all(f is services.slow for f in found)
+    assert len(found) == THREADS and all(f is services.slow for f in found)
     assert services.slow.services is services
 
 

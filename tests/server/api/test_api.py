@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from tests.server.api.conftest import Console
+from tests.waiting import wait_for
 
 ROLES = (None, "viewer", "operator", "admin")
 RANK = {None: -1, "viewer": 0, "operator": 1, "admin": 2}
@@ -153,9 +154,8 @@ def test_freeze_pins_one_pair_for_both_feeds(console):
     try:
         fid = frozen["frame_id"]
         assert frozen["frozen"] is True and isinstance(fid, int)
-        deadline = time.monotonic() + 60
-        while hub.buffered_ids()[-1] == fid and time.monotonic() < deadline:
-            time.sleep(0.1)  # let the grabber move on: the feeds must not
+        # the grabber demonstrably moves on (a later pair is buffered); the feeds must not
+        wait_for(lambda: hub.buffered_ids()[-1] != fid, 60.0, f"the grabber to buffer a pair after frozen {fid}")
         for cam in ("left", "right"):
             assert request(console, "GET", f"/api/v1/cameras/{cam}/frame.jpg", "viewer").headers["x-frame-id"] == str(fid)
         with console.client.stream("GET", "/api/v1/cameras/right/stream?max_frames=1",

@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import asyncio
-import time
 
 import numpy as np
 import pytest
 
 from drivers.camera import Frame
 from server.camera_hub import CameraHub, FrameNotBufferedError
+from tests.waiting import wait_for
 
 
 def pair(i: int) -> tuple[Frame, Frame]:
@@ -79,9 +79,7 @@ def test_a_failing_camera_is_one_fault_per_streak_and_the_grabber_survives():
     hub.start()
     try:
         assert hub.wait_for_frame(10) is not None
-        deadline = time.monotonic() + 10
-        while hub.stereo.calls < 7 and time.monotonic() < deadline:
-            time.sleep(0.05)
+        wait_for(lambda: hub.stereo.calls >= 7, 10.0, "the grabber to call the camera 7 times")
     finally:
         hub.stop()
     assert faults == [("camera", "OSError: unplugged"), ("camera", "OSError: unplugged")]

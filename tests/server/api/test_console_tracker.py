@@ -1,21 +1,22 @@
 """Selections of the cow in the stall feed the console's Kalman tracker; the state carries it."""
 
-import time
-
 import numpy as np
 import pytest
 
 from server.teat_tracking import ConsoleTracker
 from tests.server.api.test_api import request, true_selection, truth_tips
+from tests.waiting import wait_for
 
 
 def test_selections_feed_the_tracker_and_a_new_cow_restarts_it(console):
     assert request(console, "POST", "/api/v1/cows/TRACK-1/arrive", "operator").status_code == 200
     tracked = []
     for _ in range(3):
-        body = request(console, "POST", "/api/v1/selection", "operator", true_selection(console)).json()
+        selection = true_selection(console)
+        body = request(console, "POST", "/api/v1/selection", "operator", selection).json()
         tracked.append(body["tracked"])
-        time.sleep(0.15)  # next frames
+        wait_for(lambda: console.frame_id() > selection["frame_id"], 30.0,
+                 f"a frame after {selection['frame_id']}")  # each selection on its own frame
     assert [t["updates"] for t in tracked] == [1, 2, 3] and tracked[-1]["cow"] == "TRACK-1"
     np.testing.assert_allclose(np.array(tracked[-1]["tips_mm"]), np.array(truth_tips(console)), atol=2.0)
     assert all(s > 0 for row in tracked[-1]["sigma_mm"] for s in row)

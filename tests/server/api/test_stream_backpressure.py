@@ -21,6 +21,7 @@ from server.app import create_app
 from server.bench.console_server import RecordedPair, free_port
 from server.settings import Settings
 from drivers.camera import Frame
+from tests.waiting import wait_for
 
 
 @pytest.fixture(scope="module")
@@ -36,10 +37,7 @@ def live_server(tmp_path_factory):
     server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
     thread = threading.Thread(target=server.run, daemon=True)
     thread.start()
-    deadline = time.monotonic() + 60
-    while not server.started and time.monotonic() < deadline:
-        time.sleep(0.05)
-    assert server.started
+    wait_for(lambda: server.started, 60.0, "uvicorn to start")
     yield port, (data_dir / "admin-token").read_text().strip(), app
     server.should_exit = True
     thread.join(30)
@@ -70,13 +68,14 @@ def test_a_stalled_client_skips_to_the_newest_frames(live_server):
     sock.sendall(f"GET /api/v1/cameras/left/stream HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {token}\r\n\r\n".encode())
     buffer = bytearray()
     first = _read_part_id(sock, buffer)
-    time.sleep(3.0)  # a slow browser: ~90 frames are grabbed meanwhile
+    hub = app.state.services.hub
+    # a slow browser: it reads nothing until the grabber has demonstrably made 60 more frames
+    wait_for(lambda: hub.grabbed - first >= 60, 60.0, f"60 frames grabbed after frame {first}")
     ids = [first] + [_read_part_id(sock, buffer) for _ in range(12)]
     sock.close()
     gaps = np.diff(ids)
     assert np.all(gaps >= 1)
     assert gaps.max() >= 20, ids  # it skipped: nothing was queued for it
-    assert app.state.services.hub.grabbed - first >= 60
 
 
 def test_a_fast_client_gets_every_frame_at_the_source_rate(live_server):
