@@ -13,6 +13,7 @@ from drivers.sim.clock import RealTimeClock
 from drivers.sim.epos_twin import EposTwin
 from drivers.sim.servo_physics import ServoAxisPhysics
 from drivers.sim.transport import TwinEndpoint
+from tests.waiting import wait_for
 
 # Short timeouts keep the fault tests fast; motion runs 50× faster than the wall clock.
 READ_TIMEOUT_S = 0.05
@@ -26,9 +27,11 @@ class Recorder:
         self.inner = inner
         self.from_driver = bytearray()
         self.from_twin = bytearray()
+        self.received = 0  # every byte from the driver so far, never cleared
 
     def data_received(self, data: bytes) -> bytes:
         self.from_driver += data
+        self.received += len(data)
         reply = self.inner.data_received(data)
         self.from_twin += reply
         return reply
@@ -51,6 +54,12 @@ class Rig:
     endpoint: TwinEndpoint
     clock: RealTimeClock
     servo: EposServo
+    written: list[int]  # [bytes the driver has written to its port]
+
+    def settle(self, timeout_s: float = 10.0) -> None:
+        """Wait until the twin has received every byte the driver wrote (its last acknowledgement too)."""
+        wait_for(lambda: self.recorder.received >= self.written[0], timeout_s,
+                 f"the twin to receive all {self.written[0]} bytes the driver wrote")
 
     @property
     def physics(self) -> ServoAxisPhysics:
@@ -72,8 +81,16 @@ def make_rig(*, listen="pty", axis_index=0, seed=7, initial_angle_rad=-0.3, retr
     options = dict(name="servo1", node_id=1, min_angle_rad=-math.pi, max_angle_rad=math.pi, retries=retries,
                    resync_s=0.04, poll_interval_s=0.005)
     options.update(driver_options)
+    written = [0]
+    write = port.write
+
+    def counted_write(data):
+        written[0] += len(data)
+        return write(data)
+
+    port.write = counted_write  # the driver's side of the count `Rig.settle` waits for
     servo = EposServo(port, **options)
-    return Rig(twin, recorder, endpoint, clock, servo)
+    return Rig(twin, recorder, endpoint, clock, servo, written)
 
 
 @pytest.fixture

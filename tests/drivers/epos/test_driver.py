@@ -13,6 +13,8 @@ from drivers.errors import ConfigError, DeviceNotConnectedError, DeviceTimeoutEr
 from drivers.registry import config_from_table
 from drivers.servo import ServoLimitError, ServoNotReadyError, ServoState
 
+from tests.waiting import wait_for
+
 from .conftest import make_rig
 
 
@@ -31,11 +33,11 @@ def test_enable_walks_the_cia402_state_machine_and_disable_switches_off(rig):
 
 def test_drive_refuses_a_move_when_not_enabled(rig):
     # through the driver: refused after one statusword read, no target or controlword sent
-    time.sleep(0.02)
+    rig.settle()
     rig.recorder.clear()
     with pytest.raises(ServoNotReadyError, match="servo1.*call enable"):
         rig.servo.move_to_angle_rad(0.5)
-    time.sleep(0.02)
+    rig.settle()
     assert bytes(rig.recorder.from_driver[:1]) == b"\x10" and b"\x11" not in bytes(rig.recorder.from_driver)
     # raw frames: the twin itself refuses the rising edge of bit 4 outside OPERATION_ENABLED
     rig.servo.write_object(*od.TARGET_POSITION, 20000)
@@ -100,8 +102,9 @@ def test_move_reaches_target_and_reports_the_drives_position(homed_rig):
 def test_move_is_not_instant_finite_speed(slow_homed_rig):
     servo = slow_homed_rig.servo
     servo.move_to_angle_rad(3.0)
-    time.sleep(0.02)  # 1 s simulated: at 0.3 rad/s the arm cannot be there yet
-    assert 0.0 < servo.angle_rad() < 3.0
+    # the first angle off 0 the driver reads: at 0.3 rad/s the arm cannot be at 3 rad yet
+    first = wait_for(lambda: (angle := servo.angle_rad()) > 0.0 and angle, 10.0, "the arm to leave 0 rad")
+    assert 0.0 < first < 3.0
     servo.wait_target_reached(timeout_s=3)
 
 
@@ -117,16 +120,16 @@ def test_quick_stop_decelerates_holds_and_enable_resumes(slow_homed_rig):
     homed_rig = slow_homed_rig
     servo, physics = homed_rig.servo, homed_rig.physics
     servo.move_to_angle_rad(3.0)
-    time.sleep(0.02)
+    wait_for(lambda: servo.angle_rad() > 0.0, 10.0, "the arm to be moving (off 0 rad)")
     servo.quick_stop()
     assert servo.state is ServoState.QUICK_STOP_ACTIVE
     with pytest.raises(ServoNotReadyError, match="interrupted.*quick stop active"):
         servo.wait_target_reached(timeout_s=1)
-    time.sleep(0.02)
-    assert not physics.is_moving(homed_rig.now_s())
+    wait_for(lambda: not physics.is_moving(homed_rig.now_s()), 10.0, "the axis to come to rest after quick stop")
     stopped_at = servo.angle_rad()
     assert 0.0 < stopped_at < 3.0
-    time.sleep(0.01)
+    rested_s = homed_rig.now_s()
+    wait_for(lambda: homed_rig.now_s() >= rested_s + 0.5, 10.0, "0.5 s of drive time at rest")
     assert servo.angle_rad() == stopped_at  # holds
     servo.enable()
     servo.move_to_angle_rad(0.0, wait=True, timeout_s=3)
@@ -151,12 +154,12 @@ def test_out_of_limit_or_nan_targets_never_reach_the_wire(angle):
 
 
 def test_limit_refusal_sends_nothing_on_the_pty(homed_rig):
-    time.sleep(0.02)
+    homed_rig.settle()
     homed_rig.recorder.clear()
     for bad in (float("nan"), float("inf"), math.pi + 1e-6, -4.0):
         with pytest.raises(ServoLimitError, match="servo1"):
             homed_rig.servo.move_to_angle_rad(bad)
-    time.sleep(0.02)
+    homed_rig.settle()
     assert homed_rig.recorder.from_driver == b""
 
 

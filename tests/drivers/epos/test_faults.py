@@ -12,6 +12,8 @@ from drivers.errors import DeviceFaultError, DeviceProtocolError, DeviceTimeoutE
 from drivers.servo import ServoConnectionLostError, ServoState
 from drivers.sim.epos_twin import TRANSIENT_FAULTS, EposFault
 
+from tests.waiting import wait_for
+
 from .conftest import READ_TIMEOUT_S, make_rig
 
 
@@ -67,10 +69,11 @@ def test_random_faults_during_moves_leave_driver_and_drive_agreeing():
         rig.endpoint.stop()
 
 
-def test_drive_fault_mid_move_is_reported_and_cleared(homed_rig):
+def test_drive_fault_mid_move_is_reported_and_cleared(slow_homed_rig):
+    homed_rig = slow_homed_rig  # a move long enough (~0.2 s wall) to be seen moving on a loaded host
     servo, twin = homed_rig.servo, homed_rig.twin
     servo.move_to_angle_rad(3.0)
-    time.sleep(0.005)
+    wait_for(lambda: homed_rig.physics.is_moving(homed_rig.now_s()), 10.0, "the axis to be moving")
     twin.drive_fault(od.FAULT_FOLLOWING_ERROR)
     with pytest.raises(DeviceFaultError, match=r"servo1: the move to 171.89°: the drive is in fault: 0x8611 "
                        "following error"):
@@ -107,7 +110,7 @@ def test_dropped_socket_mid_move_raises_then_a_new_connection_sees_the_truth():
         assert servo.last_known_state is ServoState.UNKNOWN
         servo.disconnect()
         # the drive kept going; a fresh connection finds it enabled, at the target
-        time.sleep(0.1)
+        wait_for(lambda: not rig.physics.is_moving(rig.now_s()), 10.0, "the drive to end its move on its own")
         port = serial.serial_for_url(rig.endpoint.url, timeout=READ_TIMEOUT_S)
         again = EposServo(port, name="servo1")
         with again:

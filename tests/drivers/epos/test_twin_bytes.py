@@ -1,7 +1,5 @@
 """The twin's side of the exchange, fed bytes directly (no port): handshakes, 'F', resync."""
 
-import time
-
 from drivers.epos import objects as od
 from drivers.epos.frames import answer_frame, decode_frame, parse_answer, read_object_request, write_object_request
 from drivers.sim.clock import ManualClock
@@ -9,8 +7,16 @@ from drivers.sim.epos_twin import EposFault, EposTwin, make_axis_twin
 from drivers.sim.servo_physics import ServoAxisPhysics
 
 
+class SteppedLinkClock(ManualClock):
+    """A ManualClock that is also the link's clock: the twin's frame and mute timeouts run on it, so a
+    test steps the host's pauses (`advance_s`) instead of sleeping through them."""
+
+    def link_clock(self):
+        return self
+
+
 def make_twin():
-    return EposTwin(ServoAxisPhysics(0, 0, initial_angle_rad=0.0), ManualClock(), node_id=1, rng=0)
+    return EposTwin(ServoAxisPhysics(0, 0, initial_angle_rad=0.0), SteppedLinkClock(), node_id=1, rng=0)
 
 
 def exchange(twin, frame_bytes):
@@ -53,7 +59,7 @@ def test_a_half_frame_is_dropped_after_the_frame_timeout():
     frame = read_object_request(1, 0x6041).encode()
     assert twin.data_received(frame[:1]) == b"O"
     twin.data_received(frame[1:4])  # the host gives up half way
-    time.sleep(EposTwin.FRAME_TIMEOUT_S * 2)
+    twin.clock.advance_s(EposTwin.FRAME_TIMEOUT_S * 2)
     assert parse_answer(decode_frame(exchange(twin, frame))).error_code == 0
 
 
@@ -97,11 +103,11 @@ def test_a_frame_body_late_by_a_loaded_host_is_still_served():
     twin = make_twin()
     frame = read_object_request(1, 0x6041).encode()
     assert twin.data_received(frame[:1]) == b"O"
-    time.sleep(0.1)
+    twin.clock.advance_s(0.1)
     twin.data_received(frame[1:3])
-    time.sleep(0.1)
+    twin.clock.advance_s(0.1)
     assert twin.data_received(frame[3:]) == b"O\x00"  # the whole frame arrived and was accepted
-    time.sleep(0.1)
+    twin.clock.advance_s(0.1)
     rest = twin.data_received(b"O")
     assert parse_answer(decode_frame(b"\x00" + rest)).error_code == 0
     assert EposTwin.MUTE_TIMEOUT_S < 0.09 < EposTwin.FRAME_TIMEOUT_S

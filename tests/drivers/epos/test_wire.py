@@ -1,7 +1,5 @@
 """What the driver writes on a real pty, byte for byte, including the handshakes."""
 
-import time
-
 import serial
 
 from drivers.epos import objects as od
@@ -13,8 +11,8 @@ O = bytes([READY])
 
 
 def settle(rig):
-    """Let the driver's last acknowledgement reach the twin before looking at the record."""
-    time.sleep(0.03)
+    """Wait for the driver's last acknowledgement to reach the twin before looking at the record."""
+    rig.settle()
 
 
 def wire_of_request(frame_hex: str) -> bytes:
