@@ -24,3 +24,16 @@ def wait_for(predicate: Callable[[], T], timeout_s: float, what: str, *, poll_s:
         if time.monotonic() >= deadline:
             raise AssertionError(f"waited {timeout_s} s for {what}: it did not happen")
         time.sleep(poll_s)
+
+
+def inside(thread, function_name: str) -> bool:
+    """Whether `thread` is now running (or blocked) inside a function of that name: for a test that must
+    act only once another thread has demonstrably entered a blocking call."""
+    import sys
+
+    frame = sys._current_frames().get(thread.ident)
+    while frame is not None:
+        if frame.f_code.co_name == function_name:
+            return True
+        frame = frame.f_back
+    return False

@@ -15,6 +15,7 @@ from drivers.sim.robot_physics import DEFAULT_T_ROBOT_FLANGE_HOME, RobotPhysics
 from drivers.sim.robot_twin import RobotTwin, make_standalone_twin
 from drivers.sim.transport import TwinEndpoint
 from tests.drivers.robot_rig import robot_rig
+from tests.waiting import inside, wait_for
 
 HOME = DEFAULT_T_ROBOT_FLANGE_HOME
 
@@ -62,7 +63,8 @@ def test_move_linear_accepts_xyz_and_rpy():
 def test_stop_mid_move_aborts_it_and_the_pose_stops_changing():
     with robot_rig() as rig:
         move_id = rig.driver.move_linear(offset(dx=800.0), speed="slow")  # 8 s simulated, 0.8 s here
-        time.sleep(0.15)
+        wait_for(lambda: rig.physics.flange_pose(rig.now_s())[0, 3] - HOME[0, 3] > 10.0, 10.0,
+                 "the arm 10 mm into its move")
         assert rig.driver.is_moving and rig.physics.is_moving(rig.now_s())
         rig.driver.stop()
         with pytest.raises(RobotMoveError) as caught:
@@ -70,7 +72,8 @@ def test_stop_mid_move_aborts_it_and_the_pose_stops_changing():
         assert caught.value.code == "STOPPED" and caught.value.move_id == move_id
         assert not rig.driver.is_moving
         first = rig.driver.pose()
-        time.sleep(0.1)
+        stopped_s = rig.now_s()
+        wait_for(lambda: rig.now_s() >= stopped_s + 1.0, 10.0, "1 s of robot time after the stop")
         np.testing.assert_allclose(rig.driver.pose(), first, atol=1e-9)
         assert 0 < first[0, 3] - HOME[0, 3] < 800.0
 
@@ -90,7 +93,7 @@ def test_stop_from_another_thread_releases_a_blocked_wait_done_promptly():
 
         thread = threading.Thread(target=waiter)
         thread.start()
-        time.sleep(0.1)
+        wait_for(lambda: inside(thread, "wait_done"), 10.0, "the waiter blocked in wait_done")
         called = time.monotonic()
         rig.driver.stop()
         stop_returned = time.monotonic()
@@ -106,9 +109,12 @@ def test_stop_is_not_blocked_behind_a_request_the_controller_never_answers():
     with robot_rig(timeout_s=0.5, retries=0) as rig:
         move_id = rig.driver.move_linear(offset(dx=1000.0), speed="slow")
         rig.twin.inject_no_answer(1)
+        heard = len(rig.twin.received)
         pending = threading.Thread(target=lambda: pytest.raises(Exception, rig.driver.pose))
         pending.start()
-        time.sleep(0.05)  # GETPOSE is now outstanding for up to 0.5 s
+        # GETPOSE is now outstanding for up to 0.5 s: the twin swallowed a request and pose() waits for it
+        wait_for(lambda: len(rig.twin.received) > heard and inside(pending, "pose"), 10.0,
+                 "a swallowed request with pose() waiting for its answer")
         called = time.monotonic()
         rig.driver.stop()
         assert time.monotonic() - called < 0.1
@@ -193,7 +199,7 @@ def test_input_changes_are_read():
 def test_estop_input_aborts_the_move_and_latches_until_released_and_reset():
     with robot_rig() as rig:
         move_id = rig.driver.move_linear(offset(dx=800.0), speed="slow")
-        time.sleep(0.1)
+        wait_for(lambda: rig.physics.is_moving(rig.now_s()), 10.0, "the arm moving")
         rig.physics.set_input("estop", True)
         with pytest.raises(RobotMoveError) as caught:
             rig.driver.wait_done(move_id, timeout_s=2.0)
