@@ -11,6 +11,7 @@ from drivers.errors import DeviceError, DeviceNotConnectedError, DeviceProtocolE
 from drivers.robot import RobotFaultError, RobotMoveError, RobotWorkspaceError
 from drivers.sim.robot_physics import DEFAULT_T_ROBOT_FLANGE_HOME
 from tests.drivers.robot_rig import robot_rig
+from tests.waiting import wait_for
 
 HOME = DEFAULT_T_ROBOT_FLANGE_HOME
 
@@ -86,7 +87,7 @@ def test_a_movel_never_answered_asks_status_and_raises_if_the_link_is_dead():
 def test_a_dropped_line_mid_move_times_out_wait_done_instead_of_hanging():
     with robot_rig(timeout_s=0.1, retries=1, heartbeat_s=0.1) as rig:
         move_id = rig.driver.move_linear(offset(dx=1000.0), speed="slow")
-        time.sleep(0.05)
+        wait_for(lambda: rig.physics.is_moving(rig.now_s()), 10.0, "the arm moving")
         rig.twin.inject_drop()
         started = time.monotonic()
         with pytest.raises(DeviceTimeoutError, match="stopped answering while move .* may still be moving"):
@@ -94,9 +95,7 @@ def test_a_dropped_line_mid_move_times_out_wait_done_instead_of_hanging():
         assert time.monotonic() - started < 1.0
         assert rig.driver.is_moving  # the driver does not pretend to know it stopped
         # The arm finished its move while nobody could hear; the line comes back; STATUS settles it.
-        while rig.physics.is_moving(rig.now_s()):
-            time.sleep(0.05)
-        time.sleep(0.05)
+        wait_for(lambda: not rig.physics.is_moving(rig.now_s()), 30.0, "the arm to finish its move unheard")
         rig.twin.restore_link()
         assert rig.driver.refresh_status() == "IDLE"
         assert not rig.driver.is_moving
@@ -120,7 +119,7 @@ def test_a_closed_socket_mid_move_is_a_lost_connection():
 def test_a_controller_fault_aborts_the_move_and_refuses_moves_until_reset():
     with robot_rig() as rig:
         move_id = rig.driver.move_linear(offset(dx=800.0), speed="slow")
-        time.sleep(0.05)
+        wait_for(lambda: rig.physics.is_moving(rig.now_s()), 10.0, "the arm moving")
         rig.twin.inject_fault("SERVO")
         with pytest.raises(RobotMoveError, match=r"robot: move \d+ aborted \(SERVO\)") as caught:
             rig.driver.wait_done(move_id, timeout_s=2.0)
