@@ -263,6 +263,7 @@ class Services:
         self.estop_latch.latch(source)  # the executor's estop latched this same object already, if it ran
         entry = {"latched": True, "source": source, "at": _now_iso(), "latched_by": self.estop_latch.source,
                  "stopped": stopped, "errors": errors}
+        self.last_estop_press = (source, entry["at"])  # the latest press (the latch keeps who latched it first)
         try:
             self.recorder.record("estop", entry, actor=source)
         finally:
@@ -288,11 +289,15 @@ class Services:
         return entry
 
     def estop_state(self, executor_state: dict[str, Any] | None = None) -> dict[str, Any]:
-        """{latched, source (who latched it first), latched_by (the same), at, last_stop (the executor's report)}."""
+        """{latched, source and at (the latest E-stop press while latched), latched_by (who latched it first),
+        last_stop (the executor's report)}."""
         latch = self.estop_latch
-        source, at = latch.source, latch.at_wall_s
-        state = {"latched": source is not None, "source": source, "latched_by": source,
+        first, at = latch.source, latch.at_wall_s
+        state = {"latched": first is not None, "source": first, "latched_by": first,
                  "at": None if at is None else datetime.fromtimestamp(at, UTC).isoformat(timespec="milliseconds")}
+        pressed = getattr(self, "last_estop_press", None)
+        if first is not None and pressed is not None and (state["at"] is None or pressed[1] >= state["at"]):
+            state["source"], state["at"] = pressed  # pressed again while latched: that press is the one shown
         if self.executor is not None:
             try:
                 executor = executor_state if isinstance(executor_state, dict) else self.executor.state()
