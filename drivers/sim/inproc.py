@@ -93,6 +93,7 @@ class InProcessSerial(SerialBase):
         self._rx = bytearray()
         self._deliveries: list[tuple[float, bytes]] = []  # (clock time readable, bytes), in time order
         self._changed = None
+        self._polled_at: float | None = None  # the clock time the twin was last asked what it says by itself
         super().__init__(*args, **kwargs)
 
     # -- pyserial's lifecycle --------------------------------------------------------------------
@@ -134,6 +135,7 @@ class InProcessSerial(SerialBase):
         if endpoint.drop_requested.is_set():
             return len(data)
         reply = endpoint.protocol.data_received(data)
+        self._polled_at = None  # what the twin says by itself may have changed
         if reply:
             at = endpoint.clock.now_s() + self._wire_s(len(data) + len(reply))
             self._deliveries.append((at, reply))
@@ -146,7 +148,10 @@ class InProcessSerial(SerialBase):
         now = endpoint.clock.now_s()
         while self._deliveries and self._deliveries[0][0] <= now:
             self._rx += self._deliveries.pop(0)[1]
-        if not endpoint.drop_requested.is_set():
+        # once per instant (and after each write): a twin's unsolicited output depends on time and on what it
+        # was told, so asking again at the same instant with nothing written between cannot say more
+        if not endpoint.drop_requested.is_set() and self._polled_at != now:
+            self._polled_at = now
             self._rx += endpoint.protocol.poll()
 
     @property
