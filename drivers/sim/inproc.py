@@ -94,6 +94,7 @@ class InProcessSerial(SerialBase):
         self._deliveries: list[tuple[float, bytes]] = []  # (clock time readable, bytes), in time order
         self._changed = None
         self._polled_at: float | None = None  # the clock time the twin was last asked what it says by itself
+        self._reader_wakes_at = -math.inf     # while a read waits: when it will look again by itself
         super().__init__(*args, **kwargs)
 
     # -- pyserial's lifecycle --------------------------------------------------------------------
@@ -139,7 +140,8 @@ class InProcessSerial(SerialBase):
         if reply:
             at = endpoint.clock.now_s() + self._wire_s(len(data) + len(reply))
             self._deliveries.append((at, reply))
-            self._changed.set()
+            if at < self._reader_wakes_at:  # a reader waiting past it must wake then (not now: nothing is in yet)
+                self._changed.set()
         return len(data)
 
     def _collect(self) -> None:
@@ -175,7 +177,11 @@ class InProcessSerial(SerialBase):
             if self._deliveries:
                 wake = min(wake, self._deliveries[0][0])
             self._changed.clear()
-            self._changed.wait(max(0.0, wake - clock.now_s()))
+            self._reader_wakes_at = wake
+            try:
+                self._changed.wait(max(0.0, wake - clock.now_s()))
+            finally:
+                self._reader_wakes_at = -math.inf
         out = bytes(self._rx[:size])
         del self._rx[:size]
         return out

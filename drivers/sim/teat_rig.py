@@ -61,7 +61,15 @@ class TeatGeometry:
             c = np.zeros(3) if centre_mm is None else as_array("centre_mm", centre_mm, (3,))
             tips = (tips - c) @ R.T + c
             axes = axes @ R.T
-        return TeatGeometry(tips + offset, axes, self.lengths_mm, self.diameters_mm, self.hole_diameter_mm)
+        if R is not None and abs(float(R[2, 2]) - 1.0) > 1e-12:  # not about z: an axis could tip over, check it
+            return TeatGeometry(tips + offset, axes, self.lengths_mm, self.diameters_mm, self.hole_diameter_mm)
+        # a shift, or a turn about z (the world's carousel), of valid teats keeps them valid, so the checks
+        # of __post_init__ are not run again: this is called at every sample of the simulated world
+        moved = object.__new__(TeatGeometry)
+        for name, value in (("tips_mm", tips + offset), ("axes", axes), ("lengths_mm", self.lengths_mm),
+                            ("diameters_mm", self.diameters_mm), ("hole_diameter_mm", self.hole_diameter_mm)):
+            object.__setattr__(moved, name, value)
+        return moved
 
 
 def vertical_axes(tilts_deg: ArrayLike | None = None) -> NDArray[np.float64]:
