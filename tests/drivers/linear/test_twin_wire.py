@@ -1,7 +1,5 @@
 """The grbl twin byte for byte over a real pty: line endings, realtime bytes, codes, banner, alarms."""
 
-import time
-
 import pytest
 import serial
 from hypothesis import given
@@ -11,6 +9,8 @@ from drivers.grbl.protocol import BANNER
 from drivers.sim.clock import ManualClock
 from drivers.sim.linear_twin import GrblTwin, make_standalone_twin
 from drivers.sim.transport import TwinEndpoint
+from tests.drivers.linear.rig import Traffic
+from tests.waiting import wait_for
 
 BANNER_BYTES = b"\r\n" + BANNER.encode() + b"\r\n"
 UNLOCK_MSG = b"[MSG:'$H'|'$X' to unlock]\r\n"
@@ -20,11 +20,13 @@ UNLOCK_MSG = b"[MSG:'$H'|'$X' to unlock]\r\n"
 def wire():
     clock = ManualClock()
     twin = make_standalone_twin(0, clock)
+    traffic = Traffic(twin)
     with TwinEndpoint(twin) as endpoint:
         port = serial.serial_for_url(endpoint.url, baudrate=115200, timeout=0.3)
-        port.twin, port.clock = twin, clock
+        port.twin, port.clock, port.traffic = twin, clock, traffic
         # Opening a pty flushes what the twin printed before: power it up again, now that we listen.
-        time.sleep(0.02)
+        # Two polls since the start: the first power-up banner has been written, so the flush takes it.
+        wait_for(lambda: traffic.polls >= 2, 10.0, "the twin's first two polls (the power-up banner written)")
         port.reset_input_buffer()
         twin.power_cycle()
         port.power_up = port.read(len(BANNER_BYTES + UNLOCK_MSG))
@@ -42,6 +44,12 @@ def collect(port, *, first_byte_s: float = 1.0, quiet_s: float = 0.05) -> bytes:
             out += chunk
     port.timeout = 0.3
     return bytes(out)
+
+
+def advance(port, seconds: float) -> None:
+    """Advance the twin's ManualClock and wait until its poll loop has acted on the new time."""
+    port.clock.advance_s(seconds)
+    port.traffic.wait_polls(2)
 
 
 def ask(port, data: bytes, *, first_byte_s: float = 1.0) -> bytes:
@@ -91,8 +99,7 @@ def test_realtime_status_inside_a_line_does_not_break_it(wire):
     ask(wire, b"$X\r")
     out = ask(wire, b"G1 X1?0 F600\r")
     assert out.startswith(b"<Idle|") and out.endswith(b">\r\nok\r\n")
-    wire.clock.advance_s(5.0)
-    time.sleep(0.02)
+    advance(wire, 5.0)
     assert ask(wire, b"?").startswith(b"<Idle|MPos:10.000,0.000,0.000,0.000")
 
 
@@ -100,11 +107,9 @@ def test_g91_moves_relative_and_g0_at_the_max_rate(wire):
     ask(wire, b"$X\r")
     assert ask(wire, b"G91 G0 Y10\r") == b"ok\r\n"
     assert ask(wire, b"G0 Y10\r") == b"ok\r\n"            # queued behind the first
-    wire.clock.advance_s(0.25)
-    time.sleep(0.02)
+    advance(wire, 0.25)
     assert ask(wire, b"?").startswith(b"<Run|")
-    wire.clock.advance_s(5.0)
-    time.sleep(0.02)
+    advance(wire, 5.0)
     assert ask(wire, b"?").startswith(b"<Idle|MPos:0.000,20.000,0.000,0.000")
 
 
@@ -122,8 +127,7 @@ def test_feed_hold_resume_and_states(wire):
     ask(wire, b"G1 Z100 F600\r")
     wire.clock.advance_s(1.0)
     assert ask(wire, b"!?").startswith(b"<Hold:1|")
-    wire.clock.advance_s(1.0)
-    time.sleep(0.02)
+    advance(wire, 1.0)
     assert ask(wire, b"?").startswith(b"<Hold:0|")
     assert ask(wire, b"~?").startswith(b"<Run|")
 
@@ -171,15 +175,16 @@ def test_settings_and_build_info(wire):
 def test_socket_listen_and_connection_lost_keeps_the_machine():
     clock = ManualClock()
     twin = GrblTwin(make_standalone_twin(1, clock).physics, clock, homing_lock=False)
+    traffic = Traffic(twin)
     with TwinEndpoint(twin, listen="socket://127.0.0.1:0") as endpoint:
         port = serial.serial_for_url(endpoint.url, timeout=0.3)
         assert port.read(len(BANNER_BYTES)) == BANNER_BYTES      # no homing lock: Idle at power-up
-        time.sleep(0.02)
-        assert not port.in_waiting
+        traffic.wait_polls(2)                                    # a whole poll after the banner...
+        assert not port.in_waiting                               # ...sent nothing more
         port.write(b"G1 X")                                      # half a line, then the link goes
-        time.sleep(0.02)
+        wait_for(lambda: traffic.received >= 4, 10.0, "the twin to receive the half line")
         port.close()
-        time.sleep(0.15)
+        wait_for(lambda: traffic.lost >= 1, 10.0, "the twin to notice the lost connection")
         port = serial.serial_for_url(endpoint.url, timeout=0.3)
         port.write(b"G1 X2 F100\r")
         assert port.read(4) == b"ok\r\n"                         # the half line was forgotten
@@ -189,8 +194,7 @@ def test_socket_listen_and_connection_lost_keeps_the_machine():
 def test_power_cycle_forgets_the_position_but_not_the_arm(wire):
     ask(wire, b"$X\r")
     ask(wire, b"G0 X50\r")
-    wire.clock.advance_s(5.0)
-    time.sleep(0.02)
+    advance(wire, 5.0)
     true_before = wire.twin.physics.positions_mm(wire.clock.now_s())
     wire.reset_input_buffer()
     wire.twin.power_cycle()
