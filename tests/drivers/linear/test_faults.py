@@ -8,7 +8,8 @@ import pytest
 
 from drivers.errors import DeviceError, DeviceProtocolError, DeviceTimeoutError
 from drivers.linear import LinearAlarmError, LinkLostError
-from tests.drivers.linear.rig import open_rig
+from tests.drivers.linear.rig import DEADLINE_S, open_rig
+from tests.waiting import inside, wait_for
 
 
 @pytest.fixture
@@ -81,14 +82,15 @@ def test_connection_dropped_mid_move_on_a_socket_is_a_domain_error():
         rig.driver.home(5.0)
         rig.driver.move_to_mm({2: 150.0}, feed_mm_min=600)
         rig.twin.inject_fault("drop")
-        time.sleep(0.05)
+        wait_for(lambda: rig.traffic.lost >= 1, DEADLINE_S, "the twin's endpoint to close the dropped connection")
         with pytest.raises(DeviceError, match="linear-test") as caught:
             rig.driver.wait_idle(2.0)
         assert isinstance(caught.value, (LinkLostError, DeviceTimeoutError))
         assert rig.driver.state == "Unknown"
         # Reconnecting finds the controller as it is: it went on moving without us.
         rig.driver.disconnect()
-        time.sleep(0.15)
+        wait_for(lambda: not inside(rig.endpoint._thread, "_serve_client"), DEADLINE_S,
+                 "the twin's endpoint to wait for a new connection")
         rig.driver.connect()
         assert rig.driver.state in ("Run", "Idle")
         assert rig.driver.wait_idle(5.0).positions_mm[2] == pytest.approx(150.0)
@@ -98,7 +100,8 @@ def test_connection_dropped_mid_move_on_a_socket_is_a_domain_error():
 
 def test_limit_switch_hit_mid_move_is_alarm_1(rig):
     rig.driver.move_to_mm({0: 150.0}, feed_mm_min=600)
-    time.sleep(0.02)
+    wait_for(lambda: rig.twin.physics.machine_positions_mm(rig.clock.now_s())[0] > 1.0, DEADLINE_S,
+             "axis X moving")
     rig.twin.inject_fault("limit_hit", axis=0)
     with pytest.raises(LinearAlarmError, match=r"linear-test: .*ALARM:1, hard limit.*limit switch wiring") as caught:
         rig.driver.wait_idle(5.0)
@@ -107,7 +110,8 @@ def test_limit_switch_hit_mid_move_is_alarm_1(rig):
     assert status.limit_pins[0] and status.needs_reset
     x = status.positions_mm[0]
     assert 0.0 < x < 150.0
-    time.sleep(0.05)
+    since = rig.clock.now_s()
+    wait_for(lambda: rig.clock.now_s() > since + 1.0, DEADLINE_S, "1 s of device time (10 mm at the feed)")
     assert rig.driver.positions_mm()[0] == pytest.approx(x)      # steps stopped at once
     rig.driver.soft_reset()
     assert rig.driver.status().limit_pins == (False,) * 4
@@ -143,7 +147,7 @@ def test_dead_home_sensor_with_home_all_runs_onto_the_min_limit(rig):
 def test_driver_state_follows_an_external_reset(rig):
     rig.driver.move_to_mm({0: 150.0}, feed_mm_min=600)
     rig.twin.external_reset()     # someone presses the controller's reset button mid-move
-    time.sleep(0.02)
+    wait_for(lambda: rig.port.in_waiting, DEADLINE_S, "the reset's ALARM:3 and banner to reach the driver's port")
     status = rig.driver.status()
     assert status.state == "Alarm" and status.alarm_code == 3
     np.testing.assert_array_less(status.positions_mm[0], 150.0)
