@@ -13,7 +13,8 @@ from drivers.errors import DeviceNotConnectedError
 from drivers.linear import LinearAlarmError, LinearCommandError, TravelLimitError
 from drivers.registry import config_from_table
 from drivers.sim.clock import ManualClock, RealTimeClock
-from tests.drivers.linear.rig import open_rig
+from tests.drivers.linear.rig import DEADLINE_S, open_rig
+from tests.waiting import wait_for
 
 
 @pytest.fixture
@@ -157,7 +158,7 @@ def test_feed_hold_and_resume_mid_move(manual_rig):
     rig.driver.move_to_mm({0: 100.0}, feed_mm_min=1200)      # 20 mm/s
     rig.advance(1.0)
     rig.driver.feed_hold()
-    time.sleep(0.02)
+    rig.settle()                                            # the twin has the hold byte
     held = rig.driver.status()
     assert held.state == "Hold" and held.substate == 1      # decelerating
     rig.advance(1.0)
@@ -167,7 +168,7 @@ def test_feed_hold_and_resume_mid_move(manual_rig):
     rig.advance(1.0)
     np.testing.assert_allclose(rig.driver.positions_mm(), stopped.positions_mm)   # holds still
     rig.driver.resume()
-    time.sleep(0.02)
+    rig.settle()                                            # the twin has the cycle-start byte
     assert rig.driver.status().state == "Run"
     rig.advance(10.0)
     final = rig.driver.status()
@@ -208,7 +209,7 @@ def test_reset_during_homing_is_alarm_6(manual_rig):
 def test_alarm_pushed_while_nobody_asks_is_noticed(rig):
     rig.driver.home(5.0)
     rig.twin.inject_fault("limit_hit", axis=3)
-    time.sleep(0.05)
+    wait_for(lambda: rig.port.in_waiting, DEADLINE_S, "the pushed ALARM:1 to reach the driver's port")
     assert rig.driver.status().state == "Alarm"
     assert rig.driver.alarm_code == 1 and rig.driver.needs_reset
 
