@@ -36,6 +36,7 @@ from drivers.sim.robot_physics import ENCODER_RATE_WINDOW_S
 from drivers.sim.robot_twin import RobotTwin
 from drivers.sim.transport import TwinEndpoint
 from tests.drivers.robot_rig import robot_rig
+from tests.waiting import wait_for
 
 HOME = DEFAULT_T_ROBOT_FLANGE_HOME
 CENTRE = (3000.0, 0.0)                 # the platform's axis, 2200 mm ahead of the home pose
@@ -64,22 +65,30 @@ def T_robot_C(theta_rel: float, centre=CENTRE) -> np.ndarray:
 class Rig:
     def __init__(self, twin: RobotTwin, driver: RobotLineDriver, clock: ManualClock) -> None:
         self.twin, self.driver, self.clock = twin, driver, clock
+        self.polls = 0   # the endpoint's poll() calls of the twin so far, counted by a wrapper on the instance
+        inner_poll = twin.poll
+
+        def poll() -> bytes:
+            self.polls += 1
+            return inner_poll()
+
+        twin.poll = poll
 
     @property
     def physics(self) -> RobotPhysics:
         return self.twin.physics
 
-    def advance(self, dt_s: float, *, settle_s: float = 0.03) -> None:
-        """Advance simulated time, then give the endpoint's poll loop wall time to run (no request sent)."""
+    def advance(self, dt_s: float, *, settle: bool = True) -> None:
+        """Advance simulated time, then (settle) wait until the endpoint's poll loop has acted on it (no
+        request sent): two more polls begun means one whole poll began after the advance and wrote its output."""
         self.clock.advance_s(dt_s)
-        time.sleep(settle_s)
+        if settle:
+            target = self.polls + 2
+            wait_for(lambda: self.polls >= target, 10.0, "two more polls of the twin after a clock advance")
 
-    def wait_for_fault(self, timeout_s: float = 2.0) -> str | None:
+    def wait_for_fault(self, timeout_s: float = 10.0) -> str:
         """The twin's fault once its poll loop (not a request) has found it."""
-        deadline = time.monotonic() + timeout_s
-        while self.twin._fault is None and time.monotonic() < deadline:
-            time.sleep(0.005)
-        return self.twin._fault
+        return wait_for(lambda: self.twin._fault, timeout_s, "the twin's poll loop to find a fault")
 
     def true_xyz(self) -> np.ndarray:
         return self.physics.flange_pose(self.clock.now_s())[:3, 3]
@@ -247,7 +256,7 @@ def test_after_sync_the_true_pose_is_the_rotated_frame_applied_to_P_C_and_getpos
         rig.advance(SYNC_S + 0.001)
         P_C = HOME
         for _ in range(20):
-            rig.advance(0.137, settle_s=0.0)
+            rig.advance(0.137, settle=False)
             t = rig.clock.now_s()
             expected = T_robot_C(encoder(t) - theta0) @ P_C
             np.testing.assert_allclose(rig.physics.flange_pose(t), expected, atol=1e-6)
@@ -267,7 +276,7 @@ def test_a_movel_in_C_ends_at_the_C_target_carried_by_the_platform():
         rig.driver.wait_done(move_id, timeout_s=1.0)
         np.testing.assert_allclose(rig.driver.pose(), goal_C, atol=1e-3)
         for _ in range(3):
-            rig.advance(0.25, settle_s=0.0)
+            rig.advance(0.25, settle=False)
             t = rig.clock.now_s()
             np.testing.assert_allclose(rig.physics.flange_pose(t), T_robot_C(encoder(t) - theta0) @ goal_C, atol=1e-6)
         # orientation turns with the platform: yaw in the robot frame = 15° + θ − θ0
@@ -410,7 +419,7 @@ def test_the_platform_carrying_the_arm_out_faults_with_workspace_at_the_crossing
         move_id = rig.driver.move_linear(((800.0, 0.0, 620.0), (0.0, 0.0, 0.0)), speed=1.0)  # a 20 s crawl in C
         # the home flange crosses y_min = −1300 mm after ≈ 0.66 rad ≈ 14.5 s of platform; jump 40 s at once:
         # no request arrives meanwhile, the endpoint's poll finds the crossing in clock time
-        rig.advance(40.0, settle_s=0.0)
+        rig.advance(40.0, settle=False)
         assert rig.wait_for_fault() == "WORKSPACE"
         with pytest.raises(RobotMoveError) as caught:
             rig.driver.wait_done(move_id, timeout_s=1.0)
@@ -441,7 +450,7 @@ def test_an_encoder_jump_faults_instead_of_jumping_the_arm():
         start_synced(rig)
         jump["at"] = rig.clock.now_s() + 0.1
         before = rig.true_xyz()
-        rig.advance(1.0, settle_s=0.0)
+        rig.advance(1.0, settle=False)
         assert rig.wait_for_fault() == "ENCODER"
         assert float(np.linalg.norm(rig.true_xyz() - before)) < 20.0  # never the 0.5 rad (≈ 1 m) jump
         assert rig.driver.tracking_state()[0] == "OFF"
