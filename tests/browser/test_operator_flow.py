@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from tests.browser.conftest import sign_in
+from tests.waiting import wait_for
 
 pytestmark = pytest.mark.browser
 
@@ -257,6 +258,26 @@ def test_the_cow_in_the_stall_feeds_the_misidentification_check(operator, consol
     assert "good" in page.locator("#misid").get_attribute("class")
 
 
+def wait_newer_state_messages(page, console, count: int = 2, timeout_s: float = 15.0) -> None:
+    """Wait until `count` state messages composed after now (server t_s) have reached the page: what the
+    server published before them (late job events, answers) has been delivered by then."""
+    t_s = console.api("GET", "/state")["t_s"]
+    for _ in range(count):
+        page.wait_for_function("(t) => { const s = window.mothership.lastState; return s && s.t_s > t; }",
+                               arg=t_s, timeout=timeout_s * 1000)
+        t_s = page.evaluate("window.mothership.lastState.t_s")
+
+
+def state_sampled_after(console, t_monotonic: float, what: str, timeout_s: float = 10.0) -> dict:
+    """The first GET /state whose device sample was taken after `t_monotonic` (the console runs in this
+    process: its monotonic clock is ours; compose time >= our time before asking, less the sample's age)."""
+    def sampled():
+        asked = time.monotonic()
+        state = console.api("GET", "/state")
+        return state if asked - state["devices_age_s"] > t_monotonic else None
+    return wait_for(sampled, timeout_s, what)
+
+
 def wait_job(page, states: tuple[str, ...], timeout_s: float) -> dict:
     page.wait_for_function(
         "(states) => { const j = window.mothership.job; return j && states.includes(String(j.state || j.status)); }",
@@ -278,7 +299,7 @@ def test_apply_runs_the_job_to_four_cups_attached(operator, console):
     shown = wait_job(page, ("done", "aborted", "fault"), JOB_TIMEOUT_S)
     job = console.api("GET", f"/jobs/{shown['job_id']}")
     print(f"job {job['job_id']} ended {job['state']} after {time.monotonic() - started:.1f} s")
-    time.sleep(0.5)  # late responses and events must not move the page off the final state
+    wait_newer_state_messages(page, console)  # late responses and events must not move the page off the final state
     page.screenshot(path=SCREENSHOT.replace(".png", "-job.png"))
     assert page.evaluate("window.mothership.job.state") == job["state"]
     assert job["state"] == "done", f"job ended {job['state']}: {job.get('reason')} {job.get('reasons')} {job.get('stop')}"
@@ -342,10 +363,10 @@ def test_estop_in_the_middle_of_a_second_job_stops_it(operator, console):
     while time.monotonic() < deadline and console.api("GET", "/state")["robot"].get("moving"):
         time.sleep(0.05)
     assert not console.api("GET", "/state")["robot"].get("moving"), "the robot still moves 3 s after E-stop"
-    time.sleep(0.2)
-    first = console.api("GET", "/state")["robot"]["xyz_mm"]
-    time.sleep(0.5)
-    second = console.api("GET", "/state")["robot"]["xyz_mm"]
+    first = state_sampled_after(console, time.monotonic(), "a device sample taken after the robot came to rest")
+    first = first["robot"]["xyz_mm"]
+    second = state_sampled_after(console, time.monotonic() + 0.5, "a device sample taken 0.5 s later")
+    second = second["robot"]["xyz_mm"]
     assert math.dist(first, second) < 0.5, f"the robot still moves after E-stop: {first} → {second}"
     assert page.locator("#apply").is_disabled()
     page.click("#reset")
