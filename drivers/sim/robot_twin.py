@@ -135,6 +135,12 @@ class RobotTwin:
             event = p.EvtDone(move_id) if code is None else p.EvtErr(move_id, code)
             return p.format_reply(event)
 
+    def move_in_progress(self) -> bool:
+        """The controller program still counts a move as running (STATUS says MOVING): it clears that at its
+        first poll after the arm comes to rest, heard or not (for tests and diagnosis)."""
+        with self._lock:
+            return self._active_id is not None
+
     def next_event_s(self) -> float | None:
         """When poll() may next have something to say (for an in-process link that waits instead of polling):
         the active move's end when the arm moves in the robot frame; soon (the pty loop's period) while it

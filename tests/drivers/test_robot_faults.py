@@ -96,6 +96,8 @@ def test_a_dropped_line_mid_move_times_out_wait_done_instead_of_hanging():
         assert rig.driver.is_moving  # the driver does not pretend to know it stopped
         # The arm finished its move while nobody could hear; the line comes back; STATUS settles it.
         wait_for(lambda: not rig.physics.is_moving(rig.now_s()), 30.0, "the arm to finish its move unheard")
+        # ...and the controller's program to notice it (its next poll; on a busy host that can lag the physics)
+        wait_for(lambda: not rig.twin.move_in_progress(), 10.0, "the controller to count the move as ended")
         rig.twin.restore_link()
         assert rig.driver.refresh_status() == "IDLE"
         assert not rig.driver.is_moving
