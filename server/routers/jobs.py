@@ -57,6 +57,7 @@ def apply(principal: Operator, services: ServicesDep, body: Apply | None = None)
         if verdict.get("status") == "rejected":
             reasons.append(f"misidentification: {verdict.get('reason')}")
         raise HTTPException(422, "plan: the latest selection cannot be applied: " + ("; ".join(reasons) or "unusable"))
+    from drivers.errors import DeviceError  # noqa: PLC0415
     from server.executor.errors import EstopLatchedError, JobBusyError, NoValidPlanError  # noqa: PLC0415
 
     try:
@@ -66,6 +67,8 @@ def apply(principal: Operator, services: ServicesDep, body: Apply | None = None)
         raise HTTPException(409, str(error)) from None
     except NoValidPlanError as error:
         raise HTTPException(422, f"plan: {error}") from None
+    except DeviceError as error:  # reading where the devices are failed: nothing was sent, say which device
+        raise HTTPException(503, f"device {error.device}: {error}; nothing was moved") from None
     services.recorder.record("job", {"event": "requested", "selection_id": selection.get("selection_id")},
                              job_id=str(job_id), actor=principal.name, frame_id=selection.get("frame_id"))
     return {"job_id": job_id, "selection_id": selection.get("selection_id")}
