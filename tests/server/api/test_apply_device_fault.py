@@ -1,19 +1,9 @@
 """Apply with a device that does not answer: a 503 naming the device, nothing moved, the console keeps serving."""
 
-import pytest
-
 from drivers.sim.epos_twin import EposFault
-from tests.server.api.conftest import start_console
 from tests.server.api.test_api import request, true_selection
 
-
-@pytest.fixture(scope="module")
-def console(tmp_path_factory):
-    console, client = start_console(tmp_path_factory)
-    try:
-        yield console
-    finally:
-        client.__exit__(None, None, None)
+# `console` is conftest's module-scoped console: this file's own, so the silenced servo touches no other test.
 
 
 def test_apply_with_a_silent_servo_is_refused_naming_it_and_the_console_keeps_serving(console):
