@@ -222,8 +222,10 @@ class SnapMarkerObserver:
         again = self._snap(image, first.pixel, search_radius_px=8.0, min_area_px=low, max_area_px=high,
                            exclude_border=True, min_fill=0.55, max_aspect=2.5)
         if not again.found or np.hypot(*(again.pixel - guess)) > self.search_radius_px:
-            raise self._reject(f"{side}: the marker snap did not settle within {self.search_radius_px:g} px "
-                               "of the prediction")
+            # To the operator this is the same fault as finding nothing: no marker where it was
+            # predicted (or clicked); the wording says so first, then why.
+            raise self._reject(f"{side}: no marker near the predicted pixel (the snap did not settle "
+                               f"within {self.search_radius_px:g} px of the prediction)")
         return again.pixel
 
     def observe(self, expected_robot_mm: NDArray[np.float64] | None = None
