@@ -46,6 +46,18 @@ SERVO_KEYS = ("servo_1", "servo_2", "servo_3", "servo_4")
 CAMERA_KEYS = ("camera_left", "camera_right")
 TOP_LEVEL_KEYS = {"mode", "sim", "calibration", "effector", "motion", "devices", "server"}
 
+# A twin on a pty shares the host's cores with the drivers that talk to it, so on a busy host its
+# "answer time" is the scheduler's, not a device's: a read timeout sized for a real EPOS (ms)
+# would turn a descheduled twin thread into a device fault. Twin links on a real-time clock get
+# at least these read timeouts (seconds, per the driver type's keys); a silent twin is still a
+# timeout, just a later one. In-process twins on a virtual clock keep the configured values: they
+# answer in clock time and the host's load cannot delay them.
+PTY_TWIN_TIMEOUT_FLOOR_S: dict[str, dict[str, float]] = {
+    "epos": {"timeout_s": 1.0},
+    "line": {"timeout_s": 1.5},
+    "grbl": {"status_timeout_s": 1.5, "command_timeout_s": 2.0},
+}
+
 
 @dataclass
 class Lab:
@@ -159,6 +171,9 @@ def build_lab(config: Mapping[str, Any] | str | os.PathLike[str] | None = None, 
                     twins[twin_name].drop_hook = endpoint.drop_requested.set
                 values["port"] = endpoint.start()
                 endpoints.append(endpoint)
+                if isinstance(endpoint, TwinEndpoint):
+                    for name, floor_s in PTY_TWIN_TIMEOUT_FLOOR_S.get(str(values.get("type")), {}).items():
+                        values[name] = max(float(values.get(name, 0.0)), floor_s)
             return values
 
         robot_table = port_for("robot", _table(devices, "robot", "devices.robot"))

@@ -260,5 +260,11 @@ class RobotArm(Device):
         """True while a move this driver started has not reported its end."""
 
     @abc.abstractmethod
+    def wait_idle(self, timeout_s: float) -> bool:
+        """Wait up to `timeout_s` (clock seconds) for the move in progress to report its end; True
+        when no move is in progress (then wait_done(move_id) says how it ended), False on timeout.
+        Wakes the moment the end is reported, so a caller need not poll `is_moving`."""
+
+    @abc.abstractmethod
     def _send_move(self, T_robot_flange: NDArray[np.float64], speed_mm_s: float) -> int:
         """Send a checked pose and speed; return the move id once the controller accepted it."""

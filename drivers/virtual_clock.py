@@ -80,6 +80,22 @@ class VirtualEvent(_Channel):
                 self._flag = True
                 self._wake_all()
 
+    def set_at(self, t_s: float) -> None:
+        """Set the event at clock time `t_s` (now, if that has passed): a waiter wakes then and not
+        before, with no thread of its own spent on waiting for it."""
+        with self._clock._cv:
+            if t_s <= self._clock._now:
+                if not self._flag:
+                    self._flag = True
+                    self._wake_all()
+            else:
+                self._clock._schedule_set(self, float(t_s))
+
+    def _fire(self) -> None:  # clock lock held: a set_at come due
+        if not self._flag:
+            self._flag = True
+            self._wake_all()
+
     def clear(self) -> None:
         with self._clock._cv:
             self._flag = False
@@ -92,6 +108,17 @@ class VirtualEvent(_Channel):
         with clock._cv:
             deadline = INF if timeout_s is None else clock._now + max(0.0, float(timeout_s))
             return clock._block(self, lambda: self._flag, deadline, "event")
+
+
+class _TimedSet:
+    """A pending `VirtualEvent.set_at`, kept in the clock's heap of deadlines like a sleeper."""
+
+    __slots__ = ("event", "active", "woken", "generation", "participant", "name")
+
+    def __init__(self, event: VirtualEvent) -> None:
+        self.event = event
+        self.active, self.woken, self.generation, self.participant = True, False, 0, False
+        self.name = "set_at"
 
 
 class VirtualLock(_Channel):
@@ -382,8 +409,15 @@ class VirtualClock(Clock):
         self._dispatch()
         self._await_token(me)
 
-    def _wake(self, waiter: _Waiter) -> None:
+    def _schedule_set(self, event: VirtualEvent, t_s: float) -> None:
+        heapq.heappush(self._sleepers, (t_s, next(self._order), 0, _TimedSet(event)))
+
+    def _wake(self, waiter: _Waiter | _TimedSet) -> None:
         if not waiter.active or waiter.woken:
+            return
+        if isinstance(waiter, _TimedSet):
+            waiter.active = False
+            waiter.event._fire()
             return
         waiter.woken = True
         if waiter.participant:

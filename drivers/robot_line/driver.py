@@ -51,6 +51,10 @@ from drivers.robot import (
 from drivers.robot_line import protocol as p
 
 READ_POLL_S = 0.02
+# The reader's read returns at the port's timeout to look at its stop flag. An in-process twin's
+# port (drivers/sim/inproc.py) wakes a blocked read the moment it is closed, so there the timeout
+# can be long: on a virtual clock every empty return is a hand-over of the clock's token.
+INPROC_READ_POLL_S = 0.5
 MOVE_HISTORY = 256
 
 
@@ -111,7 +115,8 @@ class RobotLineDriver(RobotArm, DigitalIO):
     def _connect(self) -> None:
         if not self.port.is_open:
             self.port.open()
-        self.port.timeout = READ_POLL_S
+        in_process = str(getattr(self.port, "portstr", "") or "").startswith("inproc://")
+        self.port.timeout = INPROC_READ_POLL_S if in_process else READ_POLL_S
         self.port.reset_input_buffer()
         self._link_error = None
         self._reader_stop.clear()
@@ -162,6 +167,17 @@ class RobotLineDriver(RobotArm, DigitalIO):
     def is_moving(self) -> bool:
         with self._moves_cond:
             return self._active_move is not None
+
+    def wait_idle(self, timeout_s: float) -> bool:
+        # The reader thread clears the active move and notifies on EVT DONE/ERR (and on a lost link).
+        deadline = self.clock.now_s() + max(0.0, float(timeout_s))
+        with self._moves_cond:
+            while self._active_move is not None:
+                remaining = deadline - self.clock.now_s()
+                if remaining <= 0:
+                    return False
+                self._moves_cond.wait(remaining)
+            return True
 
     # -- tracking -------------------------------------------------------------------------
 

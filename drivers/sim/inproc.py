@@ -141,7 +141,11 @@ class InProcessSerial(SerialBase):
             at = endpoint.clock.now_s() + self._wire_s(len(data) + len(reply))
             self._deliveries.append((at, reply))
             if at < self._reader_wakes_at:  # a reader waiting past it must wake then (not now: nothing is in yet)
-                self._changed.set()
+                set_at = getattr(self._changed, "set_at", None)  # a virtual clock's event: wake it just then
+                if set_at is not None:
+                    set_at(at)
+                else:
+                    self._changed.set()
         return len(data)
 
     def _collect(self) -> None:

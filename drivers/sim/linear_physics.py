@@ -170,6 +170,8 @@ class LinearAxesPhysics:
         self.config = config or LinearPhysicsConfig()
         self.rng = rng if rng is not None else np.random.default_rng(seed)
         self._lock = threading.RLock()
+        self._timeline_version = 0  # bumped whenever a command re-plans an axis
+        self._last_pins: tuple[float, int, tuple[bool, ...]] = (math.nan, -1, ())
         self._group_counter = 0
         self._axes = []
         for i in range(N_AXES):
@@ -223,8 +225,13 @@ class LinearAxesPhysics:
     def first_limit_entry(self, t_from_s: float, t_to_s: float) -> tuple[float, int] | None:
         """The first time in (t_from, t_to] an axis enters a limit switch zone, and the axis."""
         with self._lock:
-            before = self.limit_pins(t_from_s)
+            # The twin asks at every clock instant while an axis moves, each time from the instant it
+            # last asked: the pins then are the last answer's, unless a command re-planned since.
+            cached_t, cached_version, cached_pins = self._last_pins
+            before = (cached_pins if cached_t == t_from_s and cached_version == self._timeline_version
+                      else self.limit_pins(t_from_s))
             after = self.limit_pins(t_to_s)
+            self._last_pins = (t_to_s, self._timeline_version, after)
             entering = [i for i in range(N_AXES) if after[i] and not before[i]]
             if not entering:
                 return None
@@ -384,6 +391,7 @@ class LinearAxesPhysics:
         timeline = self._axes[axis].timeline
         kept = [seg for seg in timeline if seg.t0 <= t_s]
         self._axes[axis].timeline = kept[-1:] + [segment]
+        self._timeline_version += 1
 
     def _new_group(self) -> int:
         self._group_counter += 1

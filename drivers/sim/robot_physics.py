@@ -45,7 +45,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.spatial.transform import Rotation, Slerp
+from scipy.spatial.transform import Rotation
 
 from core.motion_profile import TrapezoidalProfile
 from core.validation import as_finite_scalar, as_transform
@@ -216,10 +216,16 @@ class _Motion:
         self.t0 = t0
         self.p_from, self.p_to = T_from[:3, 3].copy(), T_to[:3, 3].copy()
         rotations = Rotation.from_matrix(np.stack([T_from[:3, :3], T_to[:3, :3]]))
-        self.slerp = Slerp([0.0, 1.0], rotations)
-        # the ends of the path, as the slerp gives them: most samples are of an arm at rest (u = 0 or 1)
-        self._R_ends = self.slerp([0.0, 1.0]).as_matrix()
-        angle_rad = (rotations[0].inv() * rotations[1]).magnitude()
+        # the ends of the path (orthonormalised): most samples are of an arm at rest (u = 0 or 1)
+        self._R_ends = rotations.as_matrix()
+        # Slerp R(u) = R0 · exp(u·[θ a]×), written out (Rodrigues) once per move: the world samples
+        # the flange thousands of times per job and scipy's Slerp object costs ~50 µs a call.
+        rotvec = (rotations[0].inv() * rotations[1]).as_rotvec()
+        angle_rad = float(np.linalg.norm(rotvec))
+        axis = rotvec / angle_rad if angle_rad > 0.0 else np.zeros(3)
+        self._K = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+        self._K2 = self._K @ self._K
+        self._angle_rad = angle_rad
         self.length = max(float(np.linalg.norm(self.p_to - self.p_from)), angle_rad * params.rotation_radius_mm)
         self.profile = TrapezoidalProfile(self.length, speed_mm_s, params.acceleration_mm_s2)
         self.error_from, self.error_to = error_from, error_to
@@ -261,7 +267,13 @@ class _Motion:
     def nominal(self, t: float) -> NDArray:
         u = self.u(t)
         T = np.eye(4)
-        T[:3, :3] = self._R_ends[0] if u <= 0.0 else self._R_ends[1] if u >= 1.0 else self.slerp([u]).as_matrix()[0]
+        if u <= 0.0:
+            T[:3, :3] = self._R_ends[0]
+        elif u >= 1.0:
+            T[:3, :3] = self._R_ends[1]
+        else:
+            theta = u * self._angle_rad
+            T[:3, :3] = self._R_ends[0] @ (np.eye(3) + math.sin(theta) * self._K + (1.0 - math.cos(theta)) * self._K2)
         T[:3, 3] = self.p_from + u * (self.p_to - self.p_from)
         return T
 

@@ -86,8 +86,10 @@ BENCH = "executor"
 # approach each E-stop waits for.
 DEFAULT_SPEED = 4.0
 # Cows run on this many processes, each its own lab and virtual clock (a fixed split: cow i on worker
-# i % workers), so the figures depend on the seed and this number, never on the host's load.
-DEFAULT_WORKERS = 2
+# i % workers), so the figures depend on the seed and this number, never on the host's load. Three on
+# a two-core host: a worker's threads pass the clock's token through the OS scheduler, so one worker
+# leaves its core idle ~12 % of the time; a third fills those gaps (measured: 1.43 s a cow against 1.70).
+DEFAULT_WORKERS = 3
 CLICK_SIGMA_PX = 1.0
 
 

@@ -156,9 +156,10 @@ class DeviceActions:
         if on_start is not None:
             on_start()
         what = f"robot move {move_id} to {np.round(T_robot_flange[:3, 3], 1).tolist()}"
-        while robot.is_moving:  # a flag the driver's reader thread clears on EVT DONE/ERR: cheap to poll
+        # Woken the moment the driver's reader sees EVT DONE/ERR; every slow tick meanwhile, a look at
+        # the cancel and the deadline (an abort's stop goes to the devices at once, not through here).
+        while not robot.wait_idle(self.slow_tick_s):
             self._check(cancel, deadline, what)
-            self.waits.sleep_s(self.tick_s)
         robot.wait_done(move_id, 1.0)  # returns, or RobotMoveError with the controller's code
         self.observe()
 

@@ -221,6 +221,8 @@ class JobExecutor:
                     f"job {job_id} is {self._jobs[job_id].state}")
             run.abort_reason = reason
             run.teats_event.set()
+            if run.plan_wake is not None:
+                run.plan_wake.set()
 
     def estop(self, source: str = "api") -> dict[str, Any]:
         """E-stop: stop every device at once, latch, end the job. Returns the stop report (latency)."""
@@ -239,6 +241,8 @@ class JobExecutor:
             if run is not None:
                 run.cancel.set()
                 run.teats_event.set()
+                if run.plan_wake is not None:
+                    run.plan_wake.set()
                 if not run.job.finished:
                     run.job.stop = report.as_dict()
         self._events.emit("estop", run, **report.as_dict())

@@ -38,9 +38,10 @@ __all__ = ["PlanRunner", "APPLICATION_PHASES", "OBSERVE_S"]
 APPLICATION_PHASES = ("approaching", "positioning", "applying", "releasing", "retracting")
 OBSERVE_S = 0.1           # clock seconds between cup observations while nothing is sent (every send observes
                           # first, so the simulated world is brought up to date before a command changes a path)
-SAFETY_TICK_S = 0.01      # clock seconds at most between rounds of the plan loop (the safety checks
-                          # read the inputs every INPUT_POLL_S): a step ending, a drive accepting its
-                          # command or a step falling due wakes it sooner, at that instant
+SAFETY_TICK_S = 0.02      # clock seconds at most between rounds of the plan loop: the safety checks
+                          # read the inputs every INPUT_POLL_S (the same 20 ms), and a step ending, a drive
+                          # accepting its command, a step falling due, abort() or an E-stop wakes it sooner,
+                          # at that instant (the E-stop's stops go to the devices at once, not through here)
 
 
 class PlanRunner:
@@ -72,6 +73,7 @@ class PlanRunner:
         ended: dict[str, float] = {}
         last_observe = waits.now_s()
         wake = waits.event()  # set by a step thread that ends or whose drives accepted their commands
+        run.plan_wake = wake  # and by abort() and the E-stop
 
         def run_step(*args: Any) -> None:
             try:

@@ -61,6 +61,7 @@ class JobRun:
     application: Plan | None = None
     teats: NDArray[np.float64] | None = None     # (4, 3) the clicked tips, robot frame
     abort_reason: str | None = None             # set by abort(); the plan loop raises Aborted with it
+    plan_wake: Any = None                       # the plan loop's event: a step ending, abort(), an E-stop
     phase: str = "idle"                         # the job's state as the plan loop last set it
     under_cow: bool = False                     # the application plan is running (the retract goes out by the entry)
     threads: list[Any] = field(default_factory=list)  # step and follower threads, joined at the end

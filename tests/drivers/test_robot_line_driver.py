@@ -51,6 +51,17 @@ def test_movel_then_done_reaches_the_pose_with_table_5_4_error():
         assert line.split()[-1] == b"500.000"  # "fast" resolved to the configured 500 mm/s
 
 
+def test_wait_idle_returns_when_the_move_ends_and_times_out_while_it_runs():
+    with robot_rig() as rig:
+        goal = offset(dx=150.0)
+        move_id = rig.driver.move_linear(goal, speed="slow", wait=False)
+        assert rig.driver.wait_idle(0.01) is False and rig.driver.is_moving  # 150 mm at 50 mm/s: 3 s
+        assert rig.driver.wait_idle(10.0) is True and not rig.driver.is_moving
+        rig.driver.wait_done(move_id, 0.1)  # ended at its target: no error
+        np.testing.assert_allclose(rig.driver.pose(), goal, atol=1e-3)
+        assert rig.driver.wait_idle(0.0) is True  # nothing in progress
+
+
 def test_move_linear_accepts_xyz_and_rpy():
     with robot_rig() as rig:
         xyz, rpy = xyz_rpy_from_transform(offset(dz=-30.0, rpy=(0.05, -0.05, 0.2)))

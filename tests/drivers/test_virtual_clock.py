@@ -245,3 +245,26 @@ def test_a_barrier_releases_all_at_the_last_arrival_and_breaks_on_abort_or_timeo
         with pytest.raises(threading.BrokenBarrierError):
             aborted.wait(5.0)
         assert clock.now_s() == pytest.approx(1.4)
+
+
+def test_set_at_wakes_a_waiter_exactly_then_and_a_past_time_sets_at_once():
+    clock = VirtualClock()
+    woke: list[tuple[float, bool]] = []
+    with clock.participate("main"):
+        event = clock.event()
+
+        def waiter() -> None:
+            was_set = event.wait(10.0)
+            woke.append((clock.now_s(), was_set))
+
+        thread = clock.start_thread(waiter, name="waiter")
+        clock.sleep_s(0.5)
+        event.set_at(2.25)  # from now on: the waiter sleeps on until 2.25 s, no earlier
+        assert not event.is_set()
+        clock.sleep_s(1.0)
+        assert woke == [] and not event.is_set()
+        thread.join()
+        assert woke == [(2.25, True)] and event.is_set()
+        event.clear()
+        event.set_at(clock.now_s() - 1.0)  # a time already past: set now
+        assert event.is_set() and clock.now_s() == 2.25
