@@ -82,9 +82,9 @@ from server.executor import JobExecutor, NoValidPlanError, prepare_lab, return_c
 
 BENCH = "executor"
 # The E-stop part's real-time clock (the cows run on a virtual one): the latency is wall time from the
-# request to the last stop written, which the clock's speed does not change; 4× only shortens the
-# approach each E-stop waits for.
-DEFAULT_SPEED = 4.0
+# request to the last stop written, which the clock's speed does not change (measured: median 5.4 ms at
+# 4×, 6.8 ms at 8×, both max < 17 ms); 8× shortens the approach each E-stop waits for (64 s → 37 s for 20).
+DEFAULT_SPEED = 8.0
 # Cows run on this many processes, each its own lab and virtual clock (a fixed split: cow i on worker
 # i % workers), so the figures depend on the seed and this number, never on the host's load. Three on
 # a two-core host: a worker's threads pass the clock's token through the OS scheduler, so one worker
