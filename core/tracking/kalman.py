@@ -112,6 +112,10 @@ class TeatTracker:
     initial_cov_scale: float | None = None
     nis_window: int = 20
     nis_confidence: float = 0.95
+    # Keep only the latest this many steps (None: all, for smoothing a recorded run). A live tracker
+    # updating at camera rate for hours sets it: each step holds three 24×24 matrices.
+    max_steps: int | None = None
+    _trimmed: bool = field(init=False, default=False, repr=False)
     _kf: KalmanFilter = field(init=False, repr=False)
     _first: tuple[float, NDArray[np.float64], NDArray[np.float64]] | None = field(init=False, default=None, repr=False)
     _time_s: float | None = field(init=False, default=None, repr=False)
@@ -126,6 +130,8 @@ class TeatTracker:
             self.measurement_cov_mm2 = as_measurement_cov("measurement_cov_mm2", self.measurement_cov_mm2)
         if self.initial_cov_scale is not None:
             self.initial_cov_scale = as_finite_scalar("initial_cov_scale", self.initial_cov_scale, positive=True)
+        if self.max_steps is not None and (not isinstance(self.max_steps, int) or self.max_steps < 1):
+            raise ValueError(f"max_steps: expected None or an integer >= 1, got {self.max_steps!r}")
         self._monitor = NisMonitor(window=self.nis_window, confidence=self.nis_confidence)
         self._kf = KalmanFilter(dim_x=STATE_DIM, dim_z=MEASUREMENT_DIM)
         self._kf.H = measurement_matrix()
@@ -183,6 +189,9 @@ class TeatTracker:
         self._monitor.add(value, int(rows.sum()))
         self._time_s = t
         self._steps.append(_Step(t, self._kf.x.copy(), self._kf.P.copy(), F, Q))
+        if self.max_steps is not None and len(self._steps) > self.max_steps:
+            del self._steps[: len(self._steps) - self.max_steps]
+            self._trimmed = True
         return self._estimate(t, self._kf.x, self._kf.P, value)
 
     def estimate(self) -> TeatEstimate:
@@ -229,6 +238,8 @@ class TeatTracker:
         """
         if not self._steps:
             raise ValueError("tracker: needs two measurements before it can smooth")
+        if self._trimmed:
+            raise ValueError(f"tracker: kept only the latest {self.max_steps} steps (max_steps); smoothing needs all")
         Xs = np.array([s.x for s in self._steps])
         Ps = np.array([s.P for s in self._steps])
         Fs = np.array([s.F for s in self._steps])

@@ -1,0 +1,261 @@
+"""Live tracking of the four teat tips in every new frame pair, from where the filter predicts them.
+
+Once a selection is made, each new stereo pair is measured near the prediction (issue 15):
+
+1. the filter (core/tracking/kalman.py) predicts the four tips at the pair's instant, with their
+   covariance; each is projected into both images (the calibrated rig and T_robot_camera);
+2. each image is searched for the tip's hole near that pixel (core/vision/hole_match.py): the
+   expected size from the tip's depth, a score, a refusal when doubtful;
+3. the two matches must be one point: the triangulation's reprojection residual (which is the
+   epipolar inconsistency shared between the two images) at most `max_residual_px`;
+4. triangulated with its first-order covariance and taken into the robot frame;
+5. gated by its normalised innovation squared against the prediction (χ², 3 degrees of freedom):
+   a measurement the filter finds implausible is refused, not folded in;
+6. folded into the filter with only the tips that passed.
+
+A tip not measured (hidden by a cup, the effector, a leg; refused) is reported as lost with its
+age, and predicted: the udder moves as one body, so while other tips are measured it is carried by
+their mean displacement since it was last seen (better than extrapolating its own velocity through
+a second of sway); with none measured, by the filter's model. `lost_too_long` says when the caller
+should stop relying on it. No step looks at the world's truth: it takes images, a rig and time.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from core.frames import transform_points
+from core.stereo_rig import StereoRig
+from core.tracking.kalman import TeatTracker
+from core.tracking.noise_models import AccelerationProcessNoise
+from core.triangulation import triangulate
+from core.validation import as_array, as_finite_scalar
+from core.vision.hole_match import HoleMatch, match_hole
+
+__all__ = ["TipMeasurement", "TrackedTips", "StereoTipTracker", "measure_tips", "NIS_GATE_3DOF"]
+
+NIS_GATE_3DOF = 16.27        # χ²₃ at 0.999: a true measurement is refused once in a thousand
+HOLE_DIAMETER_MM = 2.0       # the dummy teats' tip hole (thesis §2.1.6)
+TEATS = 4
+
+
+@dataclass(frozen=True)
+class TipMeasurement:
+    """One tip in one pair: robot_mm (3,) and covariance_robot_mm2 (3, 3) when `found`, else NaN;
+    the pixels where it was predicted and found, both images' matches, the residual."""
+
+    teat: int
+    found: bool
+    robot_mm: NDArray[np.float64]
+    covariance_robot_mm2: NDArray[np.float64]
+    predicted_px: dict[str, NDArray[np.float64]]
+    matches: dict[str, HoleMatch]
+    residual_px: float = math.nan
+    reason: str = ""
+
+
+def _project(rig: StereoRig, points_robot_mm: NDArray[np.float64]
+             ) -> tuple[dict[str, NDArray[np.float64]], NDArray[np.float64]]:
+    """Pixels (N, 2) in each image (NaN behind a camera) and the left-camera depths (N,) mm."""
+    T_camera_robot = np.linalg.inv(np.asarray(rig.T_robot_camera, dtype=np.float64))
+    left = transform_points(T_camera_robot, points_robot_mm)
+    right = left @ np.asarray(rig.R_right_left).T + np.asarray(rig.T)
+    out: dict[str, NDArray[np.float64]] = {}
+    for side, camera, points in (("left", rig.left, left), ("right", rig.right, right)):
+        pixels = np.full((len(points), 2), np.nan)
+        front = points[:, 2] > 1.0
+        if np.any(front):
+            pixels[front] = camera.project(points[front])
+        out[side] = pixels
+    return out, left[:, 2]
+
+
+def measure_tips(rig: StereoRig, left_image: ArrayLike, right_image: ArrayLike, predicted_robot_mm: ArrayLike, *,
+                 search_radius_px: float = 10.0, sigma_px: float = 0.3, max_residual_px: float = 1.5,
+                 hole_diameter_mm: float = HOLE_DIAMETER_MM) -> list[TipMeasurement]:
+    """Measure the four tips (rows of `predicted_robot_mm` (4, 3), robot frame) in one pair."""
+    if rig.T_robot_camera is None:
+        raise ValueError("rig: it has no T_robot_camera; run the camera→robot procedure first")
+    predicted = as_array("predicted_robot_mm", predicted_robot_mm, (TEATS, 3))
+    search = as_finite_scalar("search_radius_px", search_radius_px, positive=True)
+    images = {"left": np.asarray(left_image), "right": np.asarray(right_image)}
+    pixels, depth_mm = _project(rig, predicted)
+    T = np.asarray(rig.T_robot_camera, dtype=np.float64)
+    R = T[:3, :3]
+    out: list[TipMeasurement] = []
+    nan3, nan33 = np.full(3, np.nan), np.full((3, 3), np.nan)
+    for i in range(TEATS):
+        predicted_px = {side: pixels[side][i].copy() for side in ("left", "right")}
+        if not depth_mm[i] > 1.0 or not np.isfinite(pixels["right"][i]).all():
+            out.append(TipMeasurement(i + 1, False, nan3, nan33, predicted_px, {}, reason="behind a camera"))
+            continue
+        radius_px = 0.5 * hole_diameter_mm * float(np.mean(rig.left.fc)) / float(depth_mm[i])
+        matches = {side: match_hole(images[side], pixels[side][i], expected_radius_px=radius_px,
+                                    search_radius_px=search) for side in ("left", "right")}
+        missing = [f"{side}: {m.reason}" for side, m in matches.items() if not m.found]
+        if missing:
+            out.append(TipMeasurement(i + 1, False, nan3, nan33, predicted_px, matches, reason="; ".join(missing)))
+            continue
+        try:
+            tri = triangulate(rig, matches["left"].pixel[None, :], matches["right"].pixel[None, :], method="dlt",
+                              sigma_px=sigma_px)
+        except ValueError as error:
+            out.append(TipMeasurement(i + 1, False, nan3, nan33, predicted_px, matches, reason=str(error)))
+            continue
+        residual = float(np.max(tri.residual_px[0]))
+        if residual > max_residual_px:
+            out.append(TipMeasurement(i + 1, False, nan3, nan33, predicted_px, matches, residual,
+                                      f"the two images disagree: reprojection residual {residual:.2f} px "
+                                      f"> {max_residual_px:g} px"))
+            continue
+        robot = transform_points(T, tri.points_mm)[0]
+        covariance = R @ tri.covariance_mm2[0] @ R.T
+        out.append(TipMeasurement(i + 1, True, robot, covariance, predicted_px, matches, residual))
+    return out
+
+
+@dataclass
+class TrackedTips:
+    """The tracker's answer for one pair: the filtered tips (4, 3) with their 1σ per axis (4, 3),
+    which tips this pair measured (`measured`), each tip's age (s since its last measurement) and
+    why the others were not taken (`lost_reasons`)."""
+
+    time_s: float
+    tips_mm: NDArray[np.float64]
+    sigma_mm: NDArray[np.float64]
+    velocities_mm_s: NDArray[np.float64]
+    measured: NDArray[np.bool_]
+    age_s: NDArray[np.float64]
+    nis: list[float | None]
+    lost_reasons: list[str]
+    measurements: list[TipMeasurement] = field(default_factory=list)
+
+
+class StereoTipTracker:
+    """The filter of the four tips fed by `measure_tips` on each pair (module docstring).
+
+    Started from a selection (`start`: the clicked tips with their covariance at the click's
+    instant); `step(left, right, t_s)` for each later pair. Not thread-safe: one caller feeds it."""
+
+    def __init__(self, rig: StereoRig, *, acceleration_mm_s2: float = 20.0, search_radius_px: float = 10.0,
+                 sigma_px: float = 0.3, max_residual_px: float = 1.5, nis_gate: float = NIS_GATE_3DOF,
+                 lost_limit_s: float = 0.5, history_steps: int = 64) -> None:
+        if rig.T_robot_camera is None:
+            raise ValueError("rig: it has no T_robot_camera; run the camera→robot procedure first")
+        self.rig = rig
+        self.acceleration_mm_s2 = as_finite_scalar("acceleration_mm_s2", acceleration_mm_s2, positive=True)
+        self.search_radius_px = as_finite_scalar("search_radius_px", search_radius_px, positive=True)
+        self.sigma_px = as_finite_scalar("sigma_px", sigma_px, positive=True)
+        self.max_residual_px = as_finite_scalar("max_residual_px", max_residual_px, positive=True)
+        self.nis_gate = as_finite_scalar("nis_gate", nis_gate, positive=True)
+        self.lost_limit_s = as_finite_scalar("lost_limit_s", lost_limit_s, positive=True)
+        self.history_steps = int(history_steps)
+        self._filter: TeatTracker | None = None
+        self._start: tuple[NDArray[np.float64], NDArray[np.float64], float] | None = None
+        self._last_seen_s = np.full(TEATS, -math.inf)
+        self._last_time_s = -math.inf
+        self._estimate_when_seen: list[NDArray[np.float64] | None] = [None] * TEATS
+        self.pairs = 0
+        self.last: TrackedTips | None = None
+
+    @property
+    def started(self) -> bool:
+        return self._start is not None
+
+    def start(self, tips_robot_mm: ArrayLike, covariances_mm2: ArrayLike, time_s: float) -> None:
+        """Begin from a selection: (4, 3) tips and (4, 3, 3) covariances measured at `time_s`."""
+        tips = as_array("tips_robot_mm", tips_robot_mm, (TEATS, 3))
+        cov = as_array("covariances_mm2", covariances_mm2, (TEATS, 3, 3))
+        t = as_finite_scalar("time_s", time_s)
+        self._filter = TeatTracker(AccelerationProcessNoise(self.acceleration_mm_s2), max_steps=self.history_steps)
+        self._filter.update(tips, t, measurement_cov_mm2=cov)
+        self._start = (tips.copy(), cov.copy(), t)
+        self._last_seen_s = np.full(TEATS, t)
+        self._last_time_s = t
+        self._estimate_when_seen = [tips.copy() for _ in range(TEATS)]
+        self.pairs = 0
+        self.last = None
+
+    def lost_too_long(self, now_s: float) -> list[int]:
+        """Teats (1..4) not measured for more than `lost_limit_s` at `now_s`."""
+        return [i + 1 for i in range(TEATS) if now_s - self._last_seen_s[i] > self.lost_limit_s]
+
+    def predict(self, time_s: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """(tips (4, 3), position covariances (4, 3, 3)) the filter expects at `time_s`."""
+        if self._filter is None or self._start is None:
+            raise ValueError("tracker: not started; make a selection first")
+        if not self._filter.initialised:
+            return self._start[0].copy(), self._start[1].copy()
+        estimate = self._filter.predict_at(max(time_s, self._last_time_s))
+        return estimate.positions_mm, estimate.position_cov_mm2
+
+    def _carried(self, positions: NDArray[np.float64], seen: NDArray[np.bool_]) -> NDArray[np.float64]:
+        """`positions` with each tip not in `seen` moved with the mean displacement of the seen ones
+        since it was itself last seen (the udder moves as one body)."""
+        out = positions.copy()
+        for i in np.flatnonzero(~seen):
+            then = self._estimate_when_seen[i]
+            if then is not None:
+                out[i] = then[i] + np.mean(positions[seen] - then[seen], axis=0)
+        return out
+
+    def step(self, left_image: ArrayLike, right_image: ArrayLike, time_s: float) -> TrackedTips:
+        """Measure the pair taken at `time_s` near the prediction and fold in what passes."""
+        if self._filter is None or self._start is None:
+            raise ValueError("tracker: not started; make a selection first")
+        t = as_finite_scalar("time_s", time_s)
+        if t <= self._last_time_s:
+            raise ValueError(f"time_s: {t} is not after the last pair's {self._last_time_s}")
+        predicted, predicted_cov = self.predict(t)
+        if self.last is not None and not self.last.measured.all() and self.last.measured.any():
+            # look for a lost tip where the udder carried it, not where its own velocity would
+            predicted = self._carried(predicted, self.last.measured)
+        measurements = measure_tips(self.rig, left_image, right_image, predicted,
+                                    search_radius_px=self.search_radius_px, sigma_px=self.sigma_px,
+                                    max_residual_px=self.max_residual_px)
+        accepted = np.zeros(TEATS, dtype=bool)
+        reasons = ["" for _ in range(TEATS)]
+        nis_values: list[float | None] = [None] * TEATS
+        tips = predicted.copy()
+        cov = np.array([np.eye(3) for _ in range(TEATS)])
+        for i, m in enumerate(measurements):
+            if not m.found:
+                reasons[i] = m.reason
+                continue
+            innovation = m.robot_mm - predicted[i]
+            S = predicted_cov[i] + m.covariance_robot_mm2
+            value = float(innovation @ np.linalg.solve(S, innovation))
+            nis_values[i] = round(value, 3)
+            if value > self.nis_gate:
+                reasons[i] = f"refused: {np.linalg.norm(innovation):.1f} mm from the prediction (NIS {value:.1f})"
+                continue
+            accepted[i] = True
+            tips[i], cov[i] = m.robot_mm, m.covariance_robot_mm2
+        initialising = not self._filter.initialised
+        if initialising and not accepted.all():
+            pass  # the filter's second measurement must see all four: wait for a pair that does
+        elif accepted.any():
+            estimate = self._filter.update(tips, t, measurement_cov_mm2=cov, visible=accepted)
+            self._last_time_s = t
+            self._last_seen_s[accepted] = t
+        if self._filter.initialised:
+            estimate = self._filter.predict_at(max(t, self._last_time_s))
+            positions, position_cov, velocities = (estimate.positions_mm, estimate.position_cov_mm2,
+                                                   estimate.velocities_mm_s)
+        else:
+            positions, position_cov, velocities = self._start[0], self._start[1], np.zeros((TEATS, 3))
+        positions = positions.copy()
+        for i in range(TEATS):
+            if accepted[i]:
+                self._estimate_when_seen[i] = positions.copy()
+        if accepted.any():
+            positions = self._carried(positions, accepted)
+        sigma = np.sqrt(np.maximum(np.diagonal(position_cov, axis1=1, axis2=2), 0.0))
+        self.pairs += 1
+        self.last = TrackedTips(t, positions.copy(), sigma, velocities.copy(), accepted,
+                                np.maximum(t - self._last_seen_s, 0.0), nis_values, reasons, measurements)
+        return self.last

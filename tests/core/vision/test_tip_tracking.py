@@ -1,0 +1,107 @@
+"""The stereo tip tracker on synthetic pairs: measurements on the true points, a moving udder
+followed, a hidden tip lost and predicted, disagreeing images and implausible jumps refused."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from core.vision.tip_tracking import StereoTipTracker, measure_tips
+from tests.core.vision.synthetic_tips import TIPS_CAMERA_MM, projections, render_pair, rig_with_robot_on_left_camera
+
+RIG = rig_with_robot_on_left_camera()
+START_COV = np.array([np.eye(3) * 0.25] * 4)
+
+
+@settings(max_examples=15, deadline=None)
+@given(st.lists(st.floats(-1.5, 1.5), min_size=3, max_size=3), st.lists(st.floats(-1.5, 1.5), min_size=12,
+                                                                           max_size=12))
+def test_measured_tips_are_the_drawn_ones_from_a_prediction_millimetres_off(shift, miss):
+    tips = TIPS_CAMERA_MM + np.asarray(shift)
+    left, right = render_pair(RIG, tips)
+    predicted = tips + np.asarray(miss).reshape(4, 3)
+    measured = measure_tips(RIG, left, right, predicted)
+    assert all(m.found for m in measured), [m.reason for m in measured]
+    got = np.array([m.robot_mm for m in measured])
+    np.testing.assert_allclose(got, tips, atol=0.15)  # a twentieth of a pixel at 750 mm is ~0.02 mm laterally
+    for m in measured:
+        assert np.all(np.linalg.eigvalsh(m.covariance_robot_mm2) > 0) and m.residual_px < 0.5
+        assert np.linalg.norm(m.matches["left"].pixel - m.predicted_px["left"]) == pytest.approx(
+            m.matches["left"].moved_px)
+
+
+def test_images_that_disagree_are_refused_as_one_point():
+    tips = TIPS_CAMERA_MM
+    shift = np.zeros((4, 2))
+    shift[2] = [0.0, 4.0]  # teat 3's hole 4 px lower in the right image only: off its epipolar line
+    left, right = render_pair(RIG, tips, shift_right_px=shift)
+    measured = measure_tips(RIG, left, right, tips)
+    assert [m.found for m in measured] == [True, True, False, True]
+    assert "disagree" in measured[2].reason and np.isnan(measured[2].robot_mm).all()
+
+
+def _follow(tracker, path, t0=0.0, dt=1 / 15, hide=None):
+    outputs = []
+    for k, tips in enumerate(path):
+        left, right = render_pair(RIG, tips, hide=(hide or {}).get(k))
+        outputs.append(tracker.step(left, right, t0 + (k + 1) * dt))
+    return outputs
+
+
+def test_a_swaying_udder_is_followed_and_a_hidden_tip_is_predicted_then_lost_too_long():
+    times = np.arange(1, 31) / 15
+    sway = np.stack([3.0 * np.sin(2 * np.pi * times / 4.0), 2.0 * np.sin(2 * np.pi * times / 5.0),
+                     np.zeros_like(times)], axis=1)
+    path = [TIPS_CAMERA_MM + s for s in sway]
+    tracker = StereoTipTracker(RIG, lost_limit_s=0.5)
+    tracker.start(TIPS_CAMERA_MM, START_COV, 0.0)
+    hide = {k: {"left": [1]} for k in range(15, 30)}  # teat 2 hidden in the left image for a second
+    outputs = _follow(tracker, path, hide=hide)
+    for k in range(3, 15):
+        np.testing.assert_allclose(outputs[k].tips_mm, path[k], atol=0.3)
+        assert outputs[k].measured.all() and np.all(outputs[k].age_s == 0.0)
+    last = outputs[-1]
+    assert list(last.measured) == [True, False, True, True] and "left" in last.lost_reasons[1]
+    assert last.age_s[1] == pytest.approx(1.0, abs=1e-9) and tracker.lost_too_long(last.time_s) == [2]
+    assert last.sigma_mm[1].max() > last.sigma_mm[0].max()  # predicted, its uncertainty grows
+    assert np.linalg.norm(last.tips_mm[1] - path[-1][1]) < 0.5  # carried with the other three
+
+
+def test_a_jump_beyond_the_gate_is_refused_not_followed():
+    tracker = StereoTipTracker(RIG, search_radius_px=30.0)  # wide enough to see the jumped hole
+    tracker.start(TIPS_CAMERA_MM, START_COV, 0.0)
+    _follow(tracker, [TIPS_CAMERA_MM] * 5)
+    jumped = TIPS_CAMERA_MM.copy()
+    jumped[0] += [6.0, 0.0, 0.0]  # 6 mm in one frame: not sway
+    out = _follow(tracker, [jumped], t0=5 / 15)[0]
+    assert not out.measured[0] and "refused" in out.lost_reasons[0] and out.nis[0] > 16.27
+    np.testing.assert_allclose(out.tips_mm[0], TIPS_CAMERA_MM[0], atol=0.3)  # not dragged to the outlier
+    assert out.measured[1:].all()
+
+
+def test_the_tracker_needs_a_start_and_increasing_time():
+    tracker = StereoTipTracker(RIG)
+    left, right = render_pair(RIG, TIPS_CAMERA_MM)
+    with pytest.raises(ValueError, match="not started"):
+        tracker.step(left, right, 1.0)
+    tracker.start(TIPS_CAMERA_MM, START_COV, 1.0)
+    with pytest.raises(ValueError, match="time_s"):
+        tracker.step(left, right, 1.0)
+    with pytest.raises(ValueError, match="T_robot_camera"):
+        StereoTipTracker(RIG.with_T_robot_camera(None))
+    assert set(projections(RIG, TIPS_CAMERA_MM)) == {"left", "right"}
+
+
+def test_a_tip_hidden_while_the_udder_moves_is_found_again_where_the_udder_carried_it():
+    times = np.arange(1, 46) / 15
+    drift = np.stack([4.0 * times, np.zeros_like(times), np.zeros_like(times)], axis=1)  # 4 mm/s, steady
+    path = [TIPS_CAMERA_MM + d for d in drift]
+    tracker = StereoTipTracker(RIG, lost_limit_s=0.5)
+    tracker.start(TIPS_CAMERA_MM, START_COV, 0.0)
+    hide = {k: {"left": [3], "right": [3]} for k in range(10, 40)}  # teat 4 hidden for two seconds
+    outputs = _follow(tracker, path, hide=hide)
+    assert not outputs[39].measured[3] and outputs[39].age_s[3] == pytest.approx(2.0, abs=1e-9)
+    assert outputs[40].measured.all(), outputs[40].lost_reasons
+    np.testing.assert_allclose(outputs[-1].tips_mm, path[-1], atol=0.3)
