@@ -130,10 +130,16 @@ def create_app(settings: Settings | None = None, *, lab: Any = None, executor: A
                     services.estop_latch = executor.latch  # its latch is the console's: one latch
             if settings.viser_port is not None:
                 services.scene3d = _start_scene(the_lab, settings)
+            from server.live_tracking import LiveTracking  # noqa: PLC0415
+
+            services.live = LiveTracking(hub, lambda: services.lab.rig, the_lab.clock,
+                                         search_radius_px=settings.tracking_search_radius_px,
+                                         lost_limit_s=settings.tracking_lost_limit_s)
             services.monitor = StateMonitor(services)
             if services.executor is not None and settings.bring_up:
                 _bring_up(services)
             hub.start()
+            services.live.start()
             services.monitor.start()
             app.state.services = services
             yield
@@ -142,7 +148,7 @@ def create_app(settings: Settings | None = None, *, lab: Any = None, executor: A
                 if services.monitor is not None:
                     services.monitor.stop()
                 services.hub.stop()
-                for part in (services.executor, services.scene3d):
+                for part in (services.live, services.executor, services.scene3d):
                     stop = getattr(part, "close", None) or getattr(part, "stop", None)
                     if stop is not None:
                         try:

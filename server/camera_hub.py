@@ -106,6 +106,8 @@ class CameraHub:
 
     def stop(self, timeout_s: float = 10.0) -> None:
         self._stop.set()
+        with self._lock:
+            self._new_frame.notify_all()  # wake newest_after / wait_for_frame waiters
         if self._thread is not None:
             self._thread.join(timeout_s)
             self._thread = None
@@ -200,6 +202,22 @@ class CameraHub:
                     return None
                 self._new_frame.wait(remaining)
         return self.latest()
+
+    def newest_after(self, after_id: int | None, timeout_s: float) -> FramePair | None:
+        """The newest grabbed pair (frozen or not) once one newer than `after_id` is in; None on timeout
+        or stop. For the live tracker: it follows the cameras even while the operator's feeds are frozen."""
+        deadline = time.monotonic() + timeout_s  # wall time: the grabber's own pace
+        with self._lock:
+            while not self._stop.is_set():
+                if self._buffer:
+                    newest = next(reversed(self._buffer.values()))
+                    if after_id is None or newest.frame_id > after_id:
+                        return newest
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    return None
+                self._new_frame.wait(remaining)
+        return None
 
     def buffered_ids(self) -> list[int]:
         with self._lock:

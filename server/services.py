@@ -78,6 +78,7 @@ class Services:
     # the one E-stop latch (server/executor/latch.py), shared with the executor (the app gives it this one)
     estop_latch: EstopLatch = field(default_factory=EstopLatch)
     tracker: Any = None                       # server.teat_tracking.ConsoleTracker (made on first use)
+    live: Any = None                          # server.live_tracking.LiveTracking: the tips in every new pair
     _lock: threading.RLock = field(default_factory=threading.RLock)
 
     @property
@@ -228,6 +229,12 @@ class Services:
         body = jsonable(body)
         body["selection_id"] = self.recorder.record("selection", body, frame_id=pair.frame_id, actor=actor, plain=True)
         body["tracked"] = self._track(result, tag, pair.left.timestamp_s)
+        if self.live is not None:
+            try:  # from now on the tips are measured again in every new pair (server/live_tracking.py)
+                self.live.follow(result.tips_robot_mm, [t.covariance_robot_mm2 for t in result.teats],
+                                 float(pair.left.timestamp_s), pair.frame_id, tag)
+            except ValueError as error:
+                self.live.stop_following(f"cannot track this selection: {error}")
         with self._lock:
             self.selection, self.selection_result = body, result
         self.bus.publish("selection", body, plain=True)
@@ -491,6 +498,7 @@ class StateMonitor:
         state["estop"] = s.estop_state(executor_state)
         state["cow"] = s.cow_tag
         state["tracker"] = s.tracker.as_json() if s.tracker is not None else None
+        state["tracking"] = s.live.as_json() if s.live is not None else None
         state["bringup"] = {k: v for k, v in s.bringup.items() if k != "result"}
         frozen = s.hub.frozen
         latest = s.hub.latest()

@@ -42,6 +42,12 @@ class Settings(BaseSettings):
     clearance_mm: float = Field(default=30.0, ge=0, description="cups start this far below the lowest tip (core.placement)")
     snap_radius_px: float = Field(default=12.0, gt=0)
 
+    # live teat tracking (server/live_tracking.py): the tips measured again in every new pair
+    tracking_search_radius_px: float = Field(default=10.0, gt=0, le=100, description="how far from its "
+                                             "predicted pixel a tip's hole is looked for")
+    tracking_lost_limit_s: float = Field(default=0.5, gt=0, le=60, description="a tip not measured for longer "
+                                         "is lost too long: Apply is refused, a job's approach aborts")
+
     # jobs
     bring_up: bool = Field(default=True, description="home the axes and go to neutral at start (executor)")
     schedule: str = Field(default="overlapped", description="the executor's schedule: overlapped or sequential")

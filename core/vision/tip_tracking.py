@@ -75,13 +75,16 @@ def _project(rig: StereoRig, points_robot_mm: NDArray[np.float64]
 
 
 def measure_tips(rig: StereoRig, left_image: ArrayLike, right_image: ArrayLike, predicted_robot_mm: ArrayLike, *,
-                 search_radius_px: float = 10.0, sigma_px: float = 0.3, max_residual_px: float = 1.5,
+                 search_radius_px: float | ArrayLike = 10.0, sigma_px: float = 0.3, max_residual_px: float = 1.5,
                  hole_diameter_mm: float = HOLE_DIAMETER_MM) -> list[TipMeasurement]:
-    """Measure the four tips (rows of `predicted_robot_mm` (4, 3), robot frame) in one pair."""
+    """Measure the four tips (rows of `predicted_robot_mm` (4, 3), robot frame) in one pair;
+    `search_radius_px`: one radius, or one per tip (4,)."""
     if rig.T_robot_camera is None:
         raise ValueError("rig: it has no T_robot_camera; run the camera→robot procedure first")
     predicted = as_array("predicted_robot_mm", predicted_robot_mm, (TEATS, 3))
-    search = as_finite_scalar("search_radius_px", search_radius_px, positive=True)
+    radii = np.broadcast_to(np.asarray(search_radius_px, dtype=np.float64), (TEATS,))
+    if not (np.all(np.isfinite(radii)) and np.all(radii > 0)):
+        raise ValueError(f"search_radius_px: must be finite and > 0, got {search_radius_px!r}")
     images = {"left": np.asarray(left_image), "right": np.asarray(right_image)}
     pixels, depth_mm = _project(rig, predicted)
     T = np.asarray(rig.T_robot_camera, dtype=np.float64)
@@ -95,7 +98,7 @@ def measure_tips(rig: StereoRig, left_image: ArrayLike, right_image: ArrayLike, 
             continue
         radius_px = 0.5 * hole_diameter_mm * float(np.mean(rig.left.fc)) / float(depth_mm[i])
         matches = {side: match_hole(images[side], pixels[side][i], expected_radius_px=radius_px,
-                                    search_radius_px=search) for side in ("left", "right")}
+                                    search_radius_px=float(radii[i])) for side in ("left", "right")}
         missing = [f"{side}: {m.reason}" for side, m in matches.items() if not m.found]
         if missing:
             out.append(TipMeasurement(i + 1, False, nan3, nan33, predicted_px, matches, reason="; ".join(missing)))
@@ -143,7 +146,8 @@ class StereoTipTracker:
 
     def __init__(self, rig: StereoRig, *, acceleration_mm_s2: float = 20.0, search_radius_px: float = 10.0,
                  sigma_px: float = 0.3, max_residual_px: float = 1.5, nis_gate: float = NIS_GATE_3DOF,
-                 lost_limit_s: float = 0.5, history_steps: int = 64) -> None:
+                 lost_limit_s: float = 0.5, history_steps: int = 64, start_speed_mm_s: float = 15.0,
+                 max_search_radius_px: float = 40.0) -> None:
         if rig.T_robot_camera is None:
             raise ValueError("rig: it has no T_robot_camera; run the camera→robot procedure first")
         self.rig = rig
@@ -152,8 +156,13 @@ class StereoTipTracker:
         self.sigma_px = as_finite_scalar("sigma_px", sigma_px, positive=True)
         self.max_residual_px = as_finite_scalar("max_residual_px", max_residual_px, positive=True)
         self.nis_gate = as_finite_scalar("nis_gate", nis_gate, positive=True)
+        self.max_search_radius_px = max(self.search_radius_px,
+                                        as_finite_scalar("max_search_radius_px", max_search_radius_px, positive=True))
         self.lost_limit_s = as_finite_scalar("lost_limit_s", lost_limit_s, positive=True)
         self.history_steps = int(history_steps)
+        # How fast a standing udder may move (sway peaks at ~6 mm/s in the herd model) for the gate of
+        # the first pairs after the selection, before the filter has a velocity.
+        self.start_speed_mm_s = as_finite_scalar("start_speed_mm_s", start_speed_mm_s, positive=True)
         self._filter: TeatTracker | None = None
         self._start: tuple[NDArray[np.float64], NDArray[np.float64], float] | None = None
         self._last_seen_s = np.full(TEATS, -math.inf)
@@ -189,9 +198,20 @@ class StereoTipTracker:
         if self._filter is None or self._start is None:
             raise ValueError("tracker: not started; make a selection first")
         if not self._filter.initialised:
-            return self._start[0].copy(), self._start[1].copy()
+            # no velocity yet: the tips may have moved since the selection at up to the sway speed
+            dt = max(0.0, time_s - self._start[2])
+            spread = (self.start_speed_mm_s * dt) ** 2 * np.eye(3)
+            return self._start[0].copy(), self._start[1] + spread
         estimate = self._filter.predict_at(max(time_s, self._last_time_s))
         return estimate.positions_mm, estimate.position_cov_mm2
+
+    def _search_radii(self, predicted: NDArray[np.float64], cov: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Per tip: 3σ of the prediction in pixels, at least `search_radius_px`, at most
+        `max_search_radius_px` (a wide window is safe: two like candidates are refused as ambiguous)."""
+        _, depth_mm = _project(self.rig, predicted)
+        sigma_mm = np.sqrt(np.max(np.linalg.eigvalsh(cov), axis=1).clip(min=0.0))
+        pixels_per_mm = float(np.mean(self.rig.left.fc)) / np.maximum(depth_mm, 1.0)
+        return np.clip(3.0 * sigma_mm * pixels_per_mm, self.search_radius_px, self.max_search_radius_px)
 
     def _carried(self, positions: NDArray[np.float64], seen: NDArray[np.bool_]) -> NDArray[np.float64]:
         """`positions` with each tip not in `seen` moved with the mean displacement of the seen ones
@@ -215,8 +235,8 @@ class StereoTipTracker:
             # look for a lost tip where the udder carried it, not where its own velocity would
             predicted = self._carried(predicted, self.last.measured)
         measurements = measure_tips(self.rig, left_image, right_image, predicted,
-                                    search_radius_px=self.search_radius_px, sigma_px=self.sigma_px,
-                                    max_residual_px=self.max_residual_px)
+                                    search_radius_px=self._search_radii(predicted, predicted_cov),
+                                    sigma_px=self.sigma_px, max_residual_px=self.max_residual_px)
         accepted = np.zeros(TEATS, dtype=bool)
         reasons = ["" for _ in range(TEATS)]
         nis_values: list[float | None] = [None] * TEATS

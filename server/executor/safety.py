@@ -83,6 +83,8 @@ class SafetyMonitor:
             raise Aborted(f"the teat watch failed ({type(error).__name__}: {error}); cannot see the teats") from error
         if seen is None:
             return
+        if isinstance(seen, tuple):  # (tips, the clock time of their frame)
+            seen = seen[0]
         tips = np.asarray(seen, float).reshape(4, 3)
         expected = run.expected_tips(self.ctx.waits.now_s())
         if expected is None:

@@ -42,7 +42,8 @@ MOVEMENT_SAMPLES = 3       # reads averaged for the movement abort (0.15 s: a 0.
 class TeatTrack:
     """The watch's samples, relative to the clicked tips once the teats are known (module docstring).
 
-    watch() -> (4, 3) | None (robot frame, mm; `watch.latency_s` old). `start()` runs the reader
+    watch() -> (4, 3) | None (robot frame, mm; `watch.latency_s` old), or ((4, 3), t_s) with the
+    clock time t_s of the frame they were measured in. `start()` runs the reader
     thread (from the job's start: samples around the click instant pin down the offset there)
     until `stop()`; `set_reference(known_s, expected)` when the teats are known: `known_s` is the
     clock time of the images the clicks came from, `expected(t) -> (4, 3)` where the plan puts the
@@ -103,8 +104,14 @@ class TeatTrack:
         seen = self.watch()
         if seen is None:
             return
-        t = self.clock.now_s() - self.latency_s
+        if isinstance(seen, tuple):  # (tips, the clock time of their frame): a camera tracker says when
+            seen, t = seen
+            t = float(t)
+        else:
+            t = self.clock.now_s() - self.latency_s
         with self._lock:
+            if self._samples and t <= self._samples[-1][0]:
+                return  # the same estimate read again
             self.reads += 1
             self._samples.append((t, np.asarray(seen, float).reshape(4, 3)))
             keep_from = t - HISTORY_S

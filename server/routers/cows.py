@@ -88,7 +88,10 @@ def arrive(tag: str, principal: Operator, services: ServicesDep) -> dict:
     tag = _tag(tag)
     services.cows.register(tag)
     with services._lock:
+        changed = services.cow_tag != tag
         services.cow_tag = tag
+    if changed and services.live is not None:
+        services.live.stop_following(f"cow {tag} arrived: select her teats")
     services.recorder.record("cow", {"tag": tag, "event": "arrived"}, actor=principal.name)
     services.bus.publish("cow", {"tag": tag, "event": "arrived"})
     return cow_json(services, tag)

@@ -60,18 +60,31 @@ def apply(principal: Operator, services: ServicesDep, body: Apply | None = None)
     from drivers.errors import DeviceError  # noqa: PLC0415
     from server.executor.errors import EstopLatchedError, JobBusyError, NoValidPlanError  # noqa: PLC0415
 
+    live = services.live
+    # The live tracker's view of the tips (server/live_tracking.py): the arms follow it, a teat that
+    # moves aborts, the cup retries have it. Without it (not following: no selection tracked yet) the
+    # job runs on the clicks alone, as the record says.
+    watch = live.watch if live is not None and live.following else None
+    # The tips where the tracker sees them now (the clicks carried forward by every pair since) and
+    # the instant of that pair; before its first pair, the clicks and the instant they were made.
+    tips, observed_at_s = result.tips_robot_mm, selection.get("timestamp_s")
+    latest = watch() if watch is not None else None
+    if latest is not None:
+        tips, observed_at_s = latest
     try:
-        job_id = executor.start_job(teats_robot_mm=result.tips_robot_mm, schedule=services.settings.schedule,
-                                    cow_tag=services.cow_tag)
+        job_id = executor.start_job(teats_robot_mm=tips, schedule=services.settings.schedule,
+                                    cow_tag=services.cow_tag, teat_watch=watch,
+                                    observed_at_s=None if observed_at_s is None else float(observed_at_s))
     except (JobBusyError, EstopLatchedError) as error:
         raise HTTPException(409, str(error)) from None
     except NoValidPlanError as error:
         raise HTTPException(422, f"plan: {error}") from None
     except DeviceError as error:  # reading where the devices are failed: nothing was sent, say which device
         raise HTTPException(503, f"device {error.device}: {error}; nothing was moved") from None
-    services.recorder.record("job", {"event": "requested", "selection_id": selection.get("selection_id")},
+    services.recorder.record("job", {"event": "requested", "selection_id": selection.get("selection_id"),
+                                     "teats_tracked": watch is not None},
                              job_id=str(job_id), actor=principal.name, frame_id=selection.get("frame_id"))
-    return {"job_id": job_id, "selection_id": selection.get("selection_id")}
+    return {"job_id": job_id, "selection_id": selection.get("selection_id"), "teats_tracked": watch is not None}
 
 
 @router.get("/jobs")

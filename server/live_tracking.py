@@ -1,0 +1,189 @@
+"""The console's live teat tracking: after a selection, every new frame pair is measured (issue 15).
+
+A selection starts it from the clicked (or snapped) tips with their covariance, at the instant of
+the pair they were clicked on. From then a thread takes each newer pair from the camera hub (the
+newest one: a slow step skips frames, nothing queues; frozen feeds do not stop it) and runs the
+stereo tip tracker (core/vision/tip_tracking.py) on it. What it knows is:
+
+- `as_json()`: the tracked tips with their 1σ, each tip's age and whether this pair measured it,
+  why the others were not, the rate (pairs per second, wall) and the latency (frame instant →
+  estimate, clock seconds) — in `GET /api/v1/state` and the `/ws` state messages, drawn on both
+  feeds and in the 3D view;
+- `watch()`: the executor's teat watch (server/executor/teat_track.py): the latest estimate and the
+  clock time of its frame, or None before the first or when the latest pair measured no tip at all
+  (the cups over the tips during the rise: the executor's motion model carries on);
+- `lost_too_long()`: teats not measured for longer than the limit (the job stops on it).
+
+It reads only images, the calibrated rig and the clock: never the simulated world's truth.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from core.vision.tip_tracking import StereoTipTracker, TrackedTips
+
+__all__ = ["LiveTracking"]
+
+log = logging.getLogger(__name__)
+
+WAIT_FOR_PAIR_S = 0.5       # wall seconds the loop waits for a new pair before looking at its stop flag
+
+
+class LiveTracking:
+    """See the module docstring. `rig()` gives the calibrated rig in use (it may be re-calibrated)."""
+
+    def __init__(self, hub: Any, rig: Callable[[], Any], clock: Any, *, search_radius_px: float = 10.0,
+                 lost_limit_s: float = 0.5, on_update: Callable[[dict[str, Any]], None] | None = None) -> None:
+        self.hub, self.rig, self.clock = hub, rig, clock
+        self.search_radius_px = float(search_radius_px)
+        self.lost_limit_s = float(lost_limit_s)
+        self.on_update = on_update
+        self._lock = threading.Lock()
+        self._tracker: StereoTipTracker | None = None
+        self._generation = 0
+        self._after_id: int | None = None
+        self._cow: str | None = None
+        self._stopped_reason: str | None = "no selection yet"
+        self._last: TrackedTips | None = None
+        self._last_frame_id: int | None = None
+        self._latencies_s: deque[float] = deque(maxlen=30)
+        self._pair_walls: deque[float] = deque(maxlen=30)
+        self._error: str | None = None
+        self._stop = threading.Event()
+        self._wake = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    # -- lifecycle ------------------------------------------------------------------------------
+
+    def start(self) -> None:
+        if self._thread is None:
+            self._stop.clear()
+            self._thread = threading.Thread(target=self._run, name="live-tracking", daemon=True)
+            self._thread.start()
+
+    def close(self) -> None:
+        self._stop.set()
+        self._wake.set()
+        if self._thread is not None:
+            self._thread.join(5.0)
+            self._thread = None
+
+    def follow(self, tips_robot_mm: ArrayLike, covariances_mm2: ArrayLike, time_s: float, frame_id: int,
+               cow: str | None) -> None:
+        """Start (again) from a selection: its tips (4, 3), covariances (4, 3, 3), its pair's instant and id."""
+        tracker = StereoTipTracker(self.rig(), search_radius_px=self.search_radius_px, lost_limit_s=self.lost_limit_s)
+        tracker.start(tips_robot_mm, covariances_mm2, time_s)
+        with self._lock:
+            self._tracker, self._after_id, self._cow = tracker, int(frame_id), cow
+            self._generation += 1
+            self._stopped_reason, self._last, self._error = None, None, None
+            self._latencies_s.clear()
+            self._pair_walls.clear()
+        self._wake.set()
+
+    def stop_following(self, reason: str) -> None:
+        with self._lock:
+            self._tracker, self._stopped_reason = None, reason
+            self._generation += 1
+
+    # -- what it knows -----------------------------------------------------------------------------
+
+    @property
+    def following(self) -> bool:
+        with self._lock:
+            return self._tracker is not None and self._error is None
+
+    def watch(self) -> tuple[NDArray[np.float64], float] | None:
+        """(tips (4, 3), the clock time of their frame) of the latest estimate that measured a tip, else
+        None (the executor's teat watch; a reader tells a new estimate from the time)."""
+        with self._lock:
+            last = self._last
+            if last is None or not last.measured.any():
+                return None  # nothing yet, or nothing seen in that pair (cups over the tips): no new information
+            return last.tips_mm.copy(), float(last.time_s)
+
+    def lost_too_long(self) -> list[int]:
+        with self._lock:
+            tracker = self._tracker
+        return [] if tracker is None or not tracker.started else tracker.lost_too_long(self.clock.now_s())
+
+    def as_json(self) -> dict[str, Any]:
+        with self._lock:
+            last, tracker = self._last, self._tracker
+            walls = list(self._pair_walls)
+            latencies = list(self._latencies_s)
+            body: dict[str, Any] = {"following": tracker is not None and self._error is None, "cow": self._cow,
+                                    "stopped": self._stopped_reason, "error": self._error,
+                                    "pairs": 0 if tracker is None else tracker.pairs}
+        body["rate_hz"] = round((len(walls) - 1) / (walls[-1] - walls[0]), 2) if len(walls) > 1 and walls[-1] > walls[0] \
+            else None
+        body["latency_ms"] = round(1000.0 * float(np.median(latencies)), 1) if latencies else None
+        if last is not None:
+            body.update({
+                "time_s": round(float(last.time_s), 4),
+                "frame_id": self._last_frame_id,
+                "tips_mm": np.round(last.tips_mm, 3).tolist(),
+                "sigma_mm": np.round(last.sigma_mm, 4).tolist(),
+                "age_s": np.round(last.age_s, 3).tolist(),
+                "measured": [bool(v) for v in last.measured],
+                "lost_reasons": [r[:160] for r in last.lost_reasons],
+                "pixels": {side: [None if not np.isfinite(m.matches[side].pixel).all() else
+                                  np.round(m.matches[side].pixel if m.found else m.predicted_px[side], 2).tolist()
+                                  if side in m.matches else None for m in last.measurements]
+                           for side in ("left", "right")},
+            })
+            if tracker is not None:
+                body["lost_too_long"] = tracker.lost_too_long(self.clock.now_s())
+        return body
+
+    # -- the loop ----------------------------------------------------------------------------------
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            with self._lock:
+                tracker, after_id, generation = self._tracker, self._after_id, self._generation
+            if tracker is None:
+                self._wake.wait(WAIT_FOR_PAIR_S)
+                self._wake.clear()
+                continue
+            pair = self.hub.newest_after(after_id, WAIT_FOR_PAIR_S)
+            if pair is None:
+                continue
+            try:
+                out = tracker.step(pair.left.image, pair.right.image, float(pair.left.timestamp_s))
+            except ValueError as error:  # e.g. a pair no newer than the last: skip it, say so
+                log.debug("live tracking skipped pair %s: %s", pair.frame_id, error)
+                with self._lock:
+                    if generation == self._generation:
+                        self._after_id = pair.frame_id
+                continue
+            except Exception as error:  # noqa: BLE001 - a broken tracker is reported, the console keeps going
+                log.exception("live tracking failed")
+                with self._lock:
+                    if generation == self._generation:
+                        self._error = f"{type(error).__name__}: {error}"
+                        self._tracker = None
+                        self._stopped_reason = "tracker error"
+                continue
+            latency_s = max(0.0, self.clock.now_s() - float(pair.left.timestamp_s))
+            with self._lock:
+                if generation != self._generation:
+                    continue  # a new selection came meanwhile: this result is of the old one
+                self._after_id = pair.frame_id
+                self._last, self._last_frame_id = out, int(pair.frame_id)
+                self._latencies_s.append(latency_s)
+                self._pair_walls.append(time.monotonic())  # wall time: the rate shown, never a decision
+            if self.on_update is not None:
+                try:
+                    self.on_update(self.as_json())
+                except Exception:  # noqa: BLE001
+                    log.exception("live tracking update handler failed")
