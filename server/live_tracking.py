@@ -9,9 +9,9 @@ stereo tip tracker (core/vision/tip_tracking.py) on it. What it knows is:
   why the others were not, the rate (pairs per second, wall) and the latency (frame instant →
   estimate, clock seconds) — in `GET /api/v1/state` and the `/ws` state messages, drawn on both
   feeds and in the 3D view;
-- `watch()`: the executor's teat watch (server/executor/teat_track.py): the latest estimate and the
-  clock time of its frame, or None before the first or when the latest pair measured no tip at all
-  (the cups over the tips during the rise: the executor's motion model carries on);
+- `watch()`: the executor's teat watch (server/executor/teat_track.py): the latest estimate of a pair
+  that measured at least three tips, with the clock time of its frame (while the cups cover the tips
+  during the rise it stays the same, and the executor's motion model holds);
 - `lost_too_long()`: teats not measured for longer than the limit (the job stops on it).
 
 It reads only images, the calibrated rig and the clock: never the simulated world's truth.
@@ -35,6 +35,9 @@ __all__ = ["LiveTracking"]
 
 log = logging.getLogger(__name__)
 
+# The executor gets a sample only from a pair that measured at least three tips: the udder moves as one
+# body, so three fix where the fourth is; one or two seen past a cup's rim are too easily a false match.
+MIN_TIPS_FOR_WATCH = 3
 WAIT_FOR_PAIR_S = 0.5       # wall seconds the loop waits for a new pair before looking at its stop flag
 
 
@@ -55,6 +58,7 @@ class LiveTracking:
         self._stopped_reason: str | None = "no selection yet"
         self._last: TrackedTips | None = None
         self._last_frame_id: int | None = None
+        self._last_good: TrackedTips | None = None   # the latest with MIN_TIPS_FOR_WATCH tips measured
         self._latencies_s: deque[float] = deque(maxlen=30)
         self._pair_walls: deque[float] = deque(maxlen=30)
         self._error: str | None = None
@@ -86,6 +90,7 @@ class LiveTracking:
             self._tracker, self._after_id, self._cow = tracker, int(frame_id), cow
             self._generation += 1
             self._stopped_reason, self._last, self._error = None, None, None
+            self._last_good = None
             self._latencies_s.clear()
             self._pair_walls.clear()
         self._wake.set()
@@ -93,6 +98,7 @@ class LiveTracking:
     def stop_following(self, reason: str) -> None:
         with self._lock:
             self._tracker, self._stopped_reason = None, reason
+            self._last_good = None
             self._generation += 1
 
     # -- what it knows -----------------------------------------------------------------------------
@@ -103,13 +109,11 @@ class LiveTracking:
             return self._tracker is not None and self._error is None
 
     def watch(self) -> tuple[NDArray[np.float64], float] | None:
-        """(tips (4, 3), the clock time of their frame) of the latest estimate that measured a tip, else
-        None (the executor's teat watch; a reader tells a new estimate from the time)."""
+        """(tips (4, 3), the clock time of their frame) of the latest pair that measured at least three
+        tips, or None before the first (the executor's teat watch; a reader tells a new one by its time)."""
         with self._lock:
-            last = self._last
-            if last is None or not last.measured.any():
-                return None  # nothing yet, or nothing seen in that pair (cups over the tips): no new information
-            return last.tips_mm.copy(), float(last.time_s)
+            good = self._last_good
+        return None if good is None else (good.tips_mm.copy(), float(good.time_s))
 
     def lost_too_long(self) -> list[int]:
         with self._lock:
@@ -180,6 +184,8 @@ class LiveTracking:
                     continue  # a new selection came meanwhile: this result is of the old one
                 self._after_id = pair.frame_id
                 self._last, self._last_frame_id = out, int(pair.frame_id)
+                if int(out.measured.sum()) >= MIN_TIPS_FOR_WATCH:
+                    self._last_good = out
                 self._latencies_s.append(latency_s)
                 self._pair_walls.append(time.monotonic())  # wall time: the rate shown, never a decision
             if self.on_update is not None:

@@ -35,6 +35,7 @@ const state = {
   selectionKey: "",
   jobId: null,
   job: null,
+  tracking: null,          // the live tracker's latest (state.tracking of /state): markers on both feeds
   stepStatus: {},          // job id → {step name → "running" | "done"} from the events
   role: sessionRole(),
   lastState: null,
@@ -477,6 +478,7 @@ function drawOverlay(cam) {
       overlay.append(svg("circle", { cx: snapped[0], cy: snapped[1], r: 2 * px, fill: colour, class: `snapped t${i + 1}` }));
     }
   }
+  drawTrackedMarkers(cam, overlay, px);
 }
 
 // --- selection → results ---------------------------------------------------------------------
@@ -827,9 +829,53 @@ function renderJob() {
       el("span", { class: "step-name", text: `applying · retry ${r.attempt} for cup ${cups}` }),
       el("span", { class: "step-status", text: after == null ? "re-aiming" : after.every(Boolean) ? "on" : "not on" })));
   }
-  const cups = job.cups || job.cup_outcomes || job.per_cup || job.outcome;
+  const cups = job.cups || job.cup_outcomes || job.per_cup;
   if (cups) renderCups(cups);
+  // Why it ended as it did, in words: an abort's reason, or the cups left off (job.outcome).
+  const reason = document.getElementById("job-reason");
+  const outcome = job.outcome && typeof job.outcome === "object" ? job.outcome : null;
+  const words = job.reason || (outcome && isTerminal(job) ? outcome.summary : "");
+  reason.hidden = !words;
+  reason.textContent = words ? `${isTerminal(job) ? "ended" : "now"}: ${words}` : "";
+  reason.className = `status ${outcome && !outcome.complete ? "bad" : /abort|fault|stop/i.test(text) ? "bad" : ""}`;
   renderApply();
+}
+
+// The live tracker (server/live_tracking.py): each tip's marker follows the teat on both feeds.
+function renderTracking(tracking) {
+  const node = document.getElementById("tracking-status");
+  if (!tracking) { node.textContent = "tracking: off"; drawTracked(null); return; }
+  if (!tracking.following) {
+    node.textContent = `tracking: ${tracking.error || tracking.stopped || "not following"}`;
+    drawTracked(null);
+    return;
+  }
+  const measured = tracking.measured || [];
+  const seen = measured.filter(Boolean).length;
+  const rate = Number.isFinite(tracking.rate_hz) ? `${tracking.rate_hz.toFixed(1)} Hz` : "—";
+  const latency = Number.isFinite(tracking.latency_ms) ? `${Math.round(tracking.latency_ms)} ms` : "—";
+  const lost = (tracking.lost_too_long || []).length ? ` · lost: teat ${tracking.lost_too_long.join(", ")}` : "";
+  node.textContent = `tracking: ${seen} of 4 tips in the last pair · ${rate} · latency ${latency}${lost}`;
+  drawTracked(tracking);
+}
+
+function drawTracked(tracking) {
+  state.tracking = tracking;
+  for (const cam of CAMS) drawOverlay(cam);
+}
+
+// Called by drawOverlay: a ring per tracked tip (solid: measured in the last pair; dashed: predicted).
+function drawTrackedMarkers(cam, overlay, px) {
+  const tracking = state.tracking;
+  const pixels = tracking && tracking.pixels && tracking.pixels[cam];
+  if (!Array.isArray(pixels)) return;
+  pixels.forEach((p, i) => {
+    if (!Array.isArray(p)) return;
+    const seen = Boolean(tracking.measured && tracking.measured[i]);
+    overlay.append(svg("circle", { class: `tracked ${seen ? "seen" : "lost"}`, cx: p[0], cy: p[1], r: 11 * px,
+      fill: "none", stroke: TEAT_COLOURS[i + 1], "stroke-width": 1.5 * px,
+      "stroke-dasharray": seen ? "" : `${4 * px} ${3 * px}`, "data-teat": i + 1 }));
+  });
 }
 
 function cupText(cup) {
@@ -866,6 +912,7 @@ function onState(s) {
     ? `faults: ${faults.map((f) => (typeof f === "string" ? f : f.message || f.device || JSON.stringify(f))).join("; ")}` : "";
   if (s.cups) renderCups(s.cups);
   if (s.job && typeof s.job === "object") mergeJob(s.job);
+  if ("tracking" in s) renderTracking(s.tracking);
   if (s.frozen !== undefined || (s.cameras && s.cameras.frozen !== undefined)) {
     const frozen = s.frozen ?? s.cameras.frozen;
     const frameId = s.frozen_frame_id ?? (s.cameras && s.cameras.frozen_frame_id);

@@ -14,8 +14,8 @@ Once a selection is made, each new stereo pair is measured near the prediction (
 6. folded into the filter with only the tips that passed.
 
 A tip not measured (hidden by a cup, the effector, a leg; refused) is reported as lost with its
-age, and predicted: the udder moves as one body, so while other tips are measured it is carried by
-their mean displacement since it was last seen (better than extrapolating its own velocity through
+age, and predicted: the udder moves as one body, so while two or more other tips are measured it is
+carried by their mean displacement since it was last seen (better than extrapolating its own velocity through
 a second of sway); with none measured, by the filter's model. `lost_too_long` says when the caller
 should stop relying on it. No step looks at the world's truth: it takes images, a rig and time.
 """
@@ -41,6 +41,7 @@ __all__ = ["TipMeasurement", "TrackedTips", "StereoTipTracker", "measure_tips", 
 NIS_GATE_3DOF = 16.27        # χ²₃ at 0.999: a true measurement is refused once in a thousand
 HOLE_DIAMETER_MM = 2.0       # the dummy teats' tip hole (thesis §2.1.6)
 TEATS = 4
+MIN_TIPS_TO_CARRY = 2        # a lost tip is carried by the mean displacement of at least this many measured ones
 
 
 @dataclass(frozen=True)
@@ -147,7 +148,7 @@ class StereoTipTracker:
     def __init__(self, rig: StereoRig, *, acceleration_mm_s2: float = 20.0, search_radius_px: float = 10.0,
                  sigma_px: float = 0.3, max_residual_px: float = 1.5, nis_gate: float = NIS_GATE_3DOF,
                  lost_limit_s: float = 0.5, history_steps: int = 64, start_speed_mm_s: float = 15.0,
-                 max_search_radius_px: float = 40.0) -> None:
+                 max_search_radius_px: float = 40.0, max_extrapolation_s: float = 0.3) -> None:
         if rig.T_robot_camera is None:
             raise ValueError("rig: it has no T_robot_camera; run the camera→robot procedure first")
         self.rig = rig
@@ -156,6 +157,7 @@ class StereoTipTracker:
         self.sigma_px = as_finite_scalar("sigma_px", sigma_px, positive=True)
         self.max_residual_px = as_finite_scalar("max_residual_px", max_residual_px, positive=True)
         self.nis_gate = as_finite_scalar("nis_gate", nis_gate, positive=True)
+        self.max_extrapolation_s = as_finite_scalar("max_extrapolation_s", max_extrapolation_s, positive=True)
         self.max_search_radius_px = max(self.search_radius_px,
                                         as_finite_scalar("max_search_radius_px", max_search_radius_px, positive=True))
         self.lost_limit_s = as_finite_scalar("lost_limit_s", lost_limit_s, positive=True)
@@ -202,8 +204,12 @@ class StereoTipTracker:
             dt = max(0.0, time_s - self._start[2])
             spread = (self.start_speed_mm_s * dt) ** 2 * np.eye(3)
             return self._start[0].copy(), self._start[1] + spread
-        estimate = self._filter.predict_at(max(time_s, self._last_time_s))
-        return estimate.positions_mm, estimate.position_cov_mm2
+        t = max(time_s, self._last_time_s)
+        estimate = self._filter.predict_at(t)
+        held = self._filter.predict_at(min(t, self._last_time_s + self.max_extrapolation_s))
+        # a sway reverses within a period: its velocity is carried a little past the last measurement,
+        # then the position is held, while the uncertainty (so the search window) keeps growing
+        return held.positions_mm, estimate.position_cov_mm2
 
     def _search_radii(self, predicted: NDArray[np.float64], cov: NDArray[np.float64]) -> NDArray[np.float64]:
         """Per tip: 3σ of the prediction in pixels, at least `search_radius_px`, at most
@@ -231,7 +237,7 @@ class StereoTipTracker:
         if t <= self._last_time_s:
             raise ValueError(f"time_s: {t} is not after the last pair's {self._last_time_s}")
         predicted, predicted_cov = self.predict(t)
-        if self.last is not None and not self.last.measured.all() and self.last.measured.any():
+        if self.last is not None and not self.last.measured.all() and self.last.measured.sum() >= MIN_TIPS_TO_CARRY:
             # look for a lost tip where the udder carried it, not where its own velocity would
             predicted = self._carried(predicted, self.last.measured)
         measurements = measure_tips(self.rig, left_image, right_image, predicted,
@@ -263,16 +269,15 @@ class StereoTipTracker:
             self._last_time_s = t
             self._last_seen_s[accepted] = t
         if self._filter.initialised:
-            estimate = self._filter.predict_at(max(t, self._last_time_s))
-            positions, position_cov, velocities = (estimate.positions_mm, estimate.position_cov_mm2,
-                                                   estimate.velocities_mm_s)
+            positions, position_cov = self.predict(t)
+            velocities = self._filter.predict_at(max(t, self._last_time_s)).velocities_mm_s
         else:
             positions, position_cov, velocities = self._start[0], self._start[1], np.zeros((TEATS, 3))
         positions = positions.copy()
         for i in range(TEATS):
             if accepted[i]:
                 self._estimate_when_seen[i] = positions.copy()
-        if accepted.any():
+        if accepted.sum() >= MIN_TIPS_TO_CARRY:
             positions = self._carried(positions, accepted)
         sigma = np.sqrt(np.maximum(np.diagonal(position_cov, axis1=1, axis2=2), 0.0))
         self.pairs += 1

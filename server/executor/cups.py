@@ -146,4 +146,37 @@ def count_states(cups: list[dict[str, Any]]) -> dict[str, int]:
     return counts
 
 
-__all__ = ["WorldCups", "PadCupModel", "cup_source_for", "count_states", "CUP_STATES"]
+# Why a cup that is not on its teat at the end is where it is, in the operator's words.
+MISSED_CUP_REASONS = {
+    "dropped": "released but not on its teat (it fell)",
+    "held": "still on its vacuum pad (never released)",
+    "on_stand": "never taken from the stand",
+}
+
+
+def cups_outcome(cups: list[dict[str, Any]], reattach: dict[str, Any] | None = None) -> dict[str, Any]:
+    """How many cups ended on their teats, and for each that did not, its state and why (with the
+    re-attach attempts made for it, if any): the job's `outcome`, never hidden behind a `done`."""
+    tried: dict[int, int] = {}
+    for attempt in (reattach or {}).get("attempts") or []:
+        for cup in attempt.get("missed_cups") or []:
+            tried[int(cup)] = tried.get(int(cup), 0) + 1
+    missed = []
+    for cup in cups:
+        if cup["state"] == "attached":
+            continue
+        reason = MISSED_CUP_REASONS.get(cup["state"], cup["state"])
+        if cup.get("verified") is False:
+            reason += " (no cup sensor: inferred from where its pad let go)"
+        if tried.get(int(cup["cup"])):
+            reason += f" after {tried[int(cup['cup'])]} re-attach attempt(s)"
+        missed.append({"cup": int(cup["cup"]), "state": cup["state"], "reason": reason})
+    on = sum(1 for cup in cups if cup["state"] == "attached")
+    summary = f"{on} of {len(cups)} cups on" + ("" if not missed else ": " + "; ".join(
+        f"cup {m['cup']} {m['reason']}" for m in missed))
+    return {"cups_on": on, "cups": len(cups), "complete": on == len(cups) and len(cups) > 0, "missed": missed,
+            "summary": summary}
+
+
+__all__ = ["WorldCups", "PadCupModel", "cup_source_for", "count_states", "cups_outcome", "CUP_STATES",
+           "MISSED_CUP_REASONS"]

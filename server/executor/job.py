@@ -43,6 +43,8 @@ class Job:
     stop: dict[str, Any] | None = None
     planned: dict[str, Any] = field(default_factory=dict)
     cow_tag: str | None = None  # the cow in the stall when the job was asked for (her RFID tag)
+    # set when the job ends: cups on of 4, and each missed cup with its reason (cups.cups_outcome)
+    outcome: dict[str, Any] | None = None
     # set when the job ends; the executor gives its clock's event (a wait on it is a clock wait)
     done_event: Any = field(default_factory=threading.Event, repr=False)
 
@@ -87,6 +89,7 @@ class Job:
             "retracted": self.retracted,
             "stop": self.stop,
             "planned": dict(self.planned),
+            "outcome": None if self.outcome is None else dict(self.outcome),
         }
 
 

@@ -28,7 +28,7 @@ from core.planning.mothership import plan_park
 from core.planning.plan import Plan
 from server.executor.context import ExecutorContext
 from server.executor.conveyor import ConveyorTracking
-from server.executor.cups import count_states
+from server.executor.cups import count_states, cups_outcome
 from server.executor.following import ArmFollowing
 from server.executor.plan_runner import PlanRunner
 from server.executor.planning import JobPlanning
@@ -101,13 +101,18 @@ class JobWorker:
             self.following.stop(run)
             if run.track is not None:
                 run.track.stop()
+                job.planned["teat_watch"] = run.track.summary()
             job.cups = ctx.observer.observe()
             ctx.cups.set_fine(True)
+            job.outcome = cups_outcome(job.cups, job.planned.get("reattach"))
+            if final == "done" and not job.outcome["complete"]:
+                reason = job.outcome["summary"]  # a job that leaves a cup off says so: never a bare "done"
             job.reason = reason
             job.ended_s = ctx.waits.now_s()
             events.set_state(run, final)
             counts = count_states(job.cups)
-            events.emit("job_finished", run, result=final, reason=reason, cups=job.cups, cup_counts=counts,
+            events.emit("job_finished", run, result=final, reason=reason, outcome=job.outcome, cups=job.cups,
+                        cup_counts=counts,
                         cups_on_time_s=job.cups_on_time_s, placement_error_mm=job.placement_error_mm)
             job.done_event.set()
 

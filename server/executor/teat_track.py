@@ -37,6 +37,11 @@ SHAPE_S = 1.0              # clock seconds after the click over which each teat'
 HISTORY_S = 2.0            # clock seconds of samples kept
 FIT_S = 0.35               # constant-velocity fit window (≈ 7 samples)
 MOVEMENT_SAMPLES = 3       # reads averaged for the movement abort (0.15 s: a 0.3 s step still shows)
+# A camera tracker slower than 20 Hz (the console's, a few Hz while it renders full frames): the fits
+# take its first / last three samples instead, if they lie within these spans.
+MAX_EXTRAPOLATION_S = 0.3  # clock seconds the fitted velocity is carried past the newest sample
+SLOW_SHAPE_S = 2.0
+SLOW_FIT_S = 1.0
 
 
 class TeatTrack:
@@ -143,6 +148,9 @@ class TeatTrack:
         known = self.known_s
         rows = [(t, self._residual(t, w)) for t, w in self._samples if known - REFERENCE_S <= t <= known + SHAPE_S]
         rows = [(t, r) for t, r in rows if r is not None]
+        if len(rows) < 3:  # a slower tracker (a few Hz): its first three samples from the click on
+            later = [(t, self._residual(t, w)) for t, w in self._samples if known - REFERENCE_S <= t <= known + SLOW_SHAPE_S]
+            rows = [(t, r) for t, r in later if r is not None][:3]
         if len(rows) < 3:
             return previous
         ts = np.array([t for t, _ in rows])
@@ -164,11 +172,14 @@ class TeatTrack:
         t_last = self._samples[-1][0]
         bias = self._bias.mean(axis=0)  # type: ignore[union-attr]
         window = []
-        for t, w in self._samples:
-            if t >= t_last - FIT_S:
-                r = self._residual(t, w)
-                if r is not None:
-                    window.append((t, r.mean(axis=0) - bias))
+        # the last FIT_S, or the last three samples when a slower tracker gave fewer (within SLOW_FIT_S)
+        recent = [(t, w) for t, w in self._samples if t >= t_last - FIT_S]
+        if len(recent) < 3:
+            recent = [(t, w) for t, w in self._samples if t >= t_last - SLOW_FIT_S][-3:]
+        for t, w in recent:
+            r = self._residual(t, w)
+            if r is not None:
+                window.append((t, r.mean(axis=0) - bias))
         ts = np.array([t for t, _ in window])
         common = np.stack([c for _, c in window])
         if len(window) < 3:
@@ -199,14 +210,32 @@ class TeatTrack:
                 return None
             return np.mean(recent, axis=0) - self._bias
 
+    def summary(self) -> dict[str, Any]:
+        """What the job record keeps of the watch: reads, whether its motion model was ready, the clock
+        times of the click reference and of the first and newest samples kept."""
+        with self._lock:
+            first = self._samples[0][0] if self._samples else None
+            newest = self._samples[-1][0] if self._samples else None
+            return {"reads": self.reads, "ready": self._model is not None, "bias_fitted": self._bias is not None,
+                    "known_s": None if self.known_s is None else round(self.known_s, 4),
+                    "first_sample_s": None if first is None else round(first, 4),
+                    "newest_sample_s": None if newest is None else round(newest, 4)}
+
     def predict_mm(self, t_s: float) -> NDArray[np.float64] | None:
         """(3,) the udder's displacement predicted at clock time t_s (constant velocity over FIT_S)."""
         with self._lock:
             model = self._model
+            newest_s = self._samples[-1][0] if self._samples else None
         if model is None:
             return None
         mean, velocity, t_mean = model
-        return mean + velocity * (float(t_s) - t_mean)
+        t = float(t_s)
+        if newest_s is not None:
+            # A sway is an oscillation: its velocity holds for a fraction of a period. When the watch
+            # stops seeing the tips (the effector and cups in front of them during the rise), the
+            # last motion is carried MAX_EXTRAPOLATION_S past the newest sample, then held.
+            t = min(t, newest_s + MAX_EXTRAPOLATION_S)
+        return mean + velocity * (t - t_mean)
 
     def velocity_mm_s(self) -> NDArray[np.float64] | None:
         with self._lock:

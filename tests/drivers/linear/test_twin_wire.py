@@ -22,7 +22,8 @@ def wire():
     twin = make_standalone_twin(0, clock)
     traffic = Traffic(twin)
     with TwinEndpoint(twin) as endpoint:
-        port = serial.serial_for_url(endpoint.url, baudrate=115200, timeout=0.3)
+        # a read of N bytes returns once they are in: the timeout only bounds a twin that never answers
+        port = serial.serial_for_url(endpoint.url, baudrate=115200, timeout=10.0)
         port.twin, port.clock, port.traffic = twin, clock, traffic
         # Opening a pty flushes what the twin printed before: power it up again, now that we listen.
         # Two polls since the start: the first power-up banner has been written, so the flush takes it.
@@ -42,7 +43,7 @@ def collect(port, *, first_byte_s: float = 1.0, quiet_s: float = 0.05) -> bytes:
         port.timeout = quiet_s
         while chunk := port.read(max(1, port.in_waiting)):
             out += chunk
-    port.timeout = 0.3
+    port.timeout = 10.0
     return bytes(out)
 
 
@@ -177,7 +178,7 @@ def test_socket_listen_and_connection_lost_keeps_the_machine():
     twin = GrblTwin(make_standalone_twin(1, clock).physics, clock, homing_lock=False)
     traffic = Traffic(twin)
     with TwinEndpoint(twin, listen="socket://127.0.0.1:0") as endpoint:
-        port = serial.serial_for_url(endpoint.url, timeout=0.3)
+        port = serial.serial_for_url(endpoint.url, timeout=10.0)  # a read returns once its bytes are in
         assert port.read(len(BANNER_BYTES)) == BANNER_BYTES      # no homing lock: Idle at power-up
         traffic.wait_polls(2)                                    # a whole poll after the banner...
         assert not port.in_waiting                               # ...sent nothing more
@@ -185,7 +186,7 @@ def test_socket_listen_and_connection_lost_keeps_the_machine():
         wait_for(lambda: traffic.received >= 4, 10.0, "the twin to receive the half line")
         port.close()
         wait_for(lambda: traffic.lost >= 1, 10.0, "the twin to notice the lost connection")
-        port = serial.serial_for_url(endpoint.url, timeout=0.3)
+        port = serial.serial_for_url(endpoint.url, timeout=10.0)  # a read returns once its bytes are in
         port.write(b"G1 X2 F100\r")
         assert port.read(4) == b"ok\r\n"                         # the half line was forgotten
         port.close()

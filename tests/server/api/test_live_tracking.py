@@ -1,0 +1,94 @@
+"""The console's live teat tracking (issue 15): after a selection the tips are measured again in every
+new pair, shown in /state, and Apply follows them. A real console (twins on ptys, rendered cameras);
+the world's truth (`/api/v1/sim/*`) only scores."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from server.executor import return_cups_to_stand
+from tests.server.api.conftest import start_console
+from tests.waiting import wait_for
+
+
+@pytest.fixture(scope="module")
+def console(tmp_path_factory):
+    console, client = start_console(tmp_path_factory, camera_min_period_s=0.2)
+    try:
+        yield console
+    finally:
+        client.__exit__(None, None, None)
+
+
+def _call(console, method, path, role="operator", body=None):
+    return console.client.request(method, path, headers=console.headers(role), json=body)
+
+
+def _tracking(console) -> dict:
+    return _call(console, "GET", "/api/v1/state", "viewer").json()["tracking"]
+
+
+def _tracking_of(console, selection: dict, what: str) -> dict:
+    """The /state tracking of this selection's cow with all four tips measured in a pair newer than it."""
+    return wait_for(lambda: (t := _tracking(console)) and t.get("cow") == selection["cow"] and t.get("following")
+                    and t.get("time_s", -1.0) > selection["timestamp_s"] and all(t.get("measured", [])) and t,
+                    timeout_s=60.0, what=what, poll_s=0.1)
+
+
+def _select_true_tips(console, seed: int, tag: str) -> dict:
+    assert _call(console, "POST", "/api/v1/sim/cow", body={"seed": seed}).status_code == 200
+    assert _call(console, "POST", f"/api/v1/cows/{tag}/arrive").status_code == 200
+    before = console.frame_id()  # rendered, perhaps, before she came in: click on a pair of her
+    frame_id = wait_for(lambda: console.frame_id() > before + 1 and console.frame_id(), timeout_s=30.0,
+                        what="a pair rendered after the cow came in", poll_s=0.05)
+    truth = _call(console, "GET", f"/api/v1/sim/projections?frame_id={frame_id}", "viewer").json()
+    rng = np.random.default_rng(seed)  # a careful operator: 0.5 px from the true holes
+    body = {"frame_id": truth["frame_id"], "snap": False,
+            "left": (np.array(truth["left"]) + rng.normal(0.0, 0.5, (4, 2))).tolist(),
+            "right": (np.array(truth["right"]) + rng.normal(0.0, 0.5, (4, 2))).tolist()}
+    selected = _call(console, "POST", "/api/v1/selection", body=body)
+    assert selected.status_code == 200, selected.text
+    return selected.json()
+
+
+def test_after_a_selection_every_new_pair_is_measured_on_the_holes(console):
+    selection = _select_true_tips(console, 3, "TRACK-3")
+    first = _tracking_of(console, selection, "a tracked pair with all four tips measured")
+    later = wait_for(lambda: (t := _tracking(console)) and t.get("pairs", 0) >= 3 and t.get("rate_hz") and t,
+                     timeout_s=30.0, what="three tracked pairs and a rate", poll_s=0.1)
+    assert first["following"] and first["cow"] == "TRACK-3" and first["stopped"] is None
+    truth = _call(console, "GET", f"/api/v1/sim/projections?frame_id={first['frame_id']}", "viewer").json()
+    error_px = np.concatenate([np.linalg.norm(np.array(first["pixels"][side]) - np.array(truth[side]), axis=1)
+                               for side in ("left", "right")])
+    # On the holes themselves, not on the 0.5 px clicks: ~0.03 px, except where the render put a glint
+    # over part of a hole's rim, which pulls that centroid by up to ~0.7 px (measured on 64 holes:
+    # median 0.024 px, p95 0.52 px).
+    assert np.all(error_px < 1.0) and np.sum(error_px < 0.1) >= 4, error_px
+    assert np.all(np.array(first["sigma_mm"]) < 1.0) and first["age_s"] == [0.0] * 4
+    assert later["rate_hz"] > 0 and later["latency_ms"] > 0 and later["time_s"] > first["time_s"]
+    assert first["time_s"] > selection["timestamp_s"]  # newer pairs than the clicked one
+
+
+def test_a_new_cow_stops_the_tracking_until_her_teats_are_selected(console):
+    _tracking_of(console, _select_true_tips(console, 4, "TRACK-4"), "tracking")
+    assert _call(console, "POST", "/api/v1/cows/TRACK-5/arrive").status_code == 200
+    stopped = wait_for(lambda: (t := _tracking(console)) and not t["following"] and t, timeout_s=10.0,
+                       what="the state to say the tracking stopped", poll_s=0.1)  # /state is sampled
+    assert "TRACK-5 arrived" in stopped["stopped"]
+
+
+def test_apply_on_a_swaying_cow_follows_the_tracked_teats_and_puts_every_cup_on(console):
+    return_cups_to_stand(console.services.lab)
+    _tracking_of(console, _select_true_tips(console, 6, "TRACK-6"), "all four tips tracked")
+    started = _call(console, "POST", "/api/v1/apply")
+    assert started.status_code == 202, started.text
+    assert started.json()["teats_tracked"] is True
+    job_id = started.json()["job_id"]
+    job = wait_for(lambda: (j := _call(console, "GET", f"/api/v1/jobs/{job_id}", "viewer").json()).get("state")
+                   in ("done", "aborted", "fault") and j, timeout_s=180.0, what="the job's end", poll_s=0.2)
+    assert job["state"] == "done", job.get("reason")
+    assert job["outcome"]["complete"] and job["outcome"]["cups_on"] == 4 and job["reason"] is None, job["outcome"]
+    watch = job["planned"]["teat_watch"]
+    assert watch["ready"] and watch["reads"] >= 3, str(watch)  # the executor read the console's tracker
+    assert job["planned"]["arm_follow_updates"] >= 1  # and the arms followed what it saw
