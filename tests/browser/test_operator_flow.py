@@ -225,6 +225,25 @@ def test_clicking_the_true_tips_gives_robot_positions_within_5_mm(operator, cons
     print(f"robot-frame errors (mm): {np.round(errors, 3)}; screenshot {SCREENSHOT}")
 
 
+def test_the_live_tracker_rings_each_tip_on_both_feeds(operator, console):
+    """After the selection the console measures the tips in every new pair; the page draws a ring on
+    each tracked tip (solid: measured in that pair) and says how many it saw, at what rate."""
+    page = operator
+    page.wait_for_function("document.getElementById('tracking-status').textContent.startsWith('tracking: 4 of 4')",
+                           timeout=60000)
+    for cam in ("left", "right"):
+        page.wait_for_function("(cam) => document.querySelectorAll(`#feed-${cam} svg circle.tracked.seen`).length === 4",
+                               arg=cam, timeout=10000)
+    tracking = page.evaluate("window.mothership.tracking")
+    assert tracking["following"] and all(tracking["measured"])
+    truth = console.api("GET", f"/sim/projections?frame_id={tracking['frame_id']}")
+    for cam in ("left", "right"):
+        error_px = np.linalg.norm(np.asarray(tracking["pixels"][cam]) - np.asarray(truth[cam]), axis=1)
+        assert np.all(error_px < 1.0), (cam, error_px)  # on the holes (a glint can pull one by ~0.7 px)
+        ring = page.locator(f"#feed-{cam} svg circle.tracked[data-teat='1']")
+        assert float(ring.get_attribute("cx")) == pytest.approx(tracking["pixels"][cam][0][0], abs=0.5)  # a newer pair may be drawn
+
+
 def test_snap_to_tip_refines_the_same_clicks(operator, console):
     page = operator
     truth = np.asarray(console.api("GET", "/sim/truth")["tips_mm"], dtype=float)
