@@ -39,7 +39,7 @@ FIT_S = 0.35               # constant-velocity fit window (≈ 7 samples)
 MOVEMENT_SAMPLES = 3       # reads averaged for the movement abort (0.15 s: a 0.3 s step still shows)
 # A camera tracker slower than 20 Hz (the console's, a few Hz while it renders full frames): the fits
 # take its first / last three samples instead, if they lie within these spans.
-MAX_EXTRAPOLATION_S = 0.3  # clock seconds the fitted velocity is carried past the newest sample
+MAX_EXTRAPOLATION_S = 0.3  # clock seconds the fitted velocity is carried on once no new sample comes
 SLOW_SHAPE_S = 2.0
 SLOW_FIT_S = 1.0
 
@@ -69,6 +69,7 @@ class TeatTrack:
         self._thread: ClockThread | None = None
         self.failed: BaseException | None = None
         self.reads = 0
+        self._newest_read_s: float | None = None   # clock time the newest sample came in
 
     # -- the reader ----------------------------------------------------------------------
 
@@ -118,6 +119,7 @@ class TeatTrack:
             if self._samples and t <= self._samples[-1][0]:
                 return  # the same estimate read again
             self.reads += 1
+            self._newest_read_s = self.clock.now_s()
             self._samples.append((t, np.asarray(seen, float).reshape(4, 3)))
             keep_from = t - HISTORY_S
             if self.known_s is not None and t <= self.known_s + SHAPE_S + 0.5:
@@ -225,16 +227,17 @@ class TeatTrack:
         """(3,) the udder's displacement predicted at clock time t_s (constant velocity over FIT_S)."""
         with self._lock:
             model = self._model
-            newest_s = self._samples[-1][0] if self._samples else None
+            read_s = self._newest_read_s
         if model is None:
             return None
         mean, velocity, t_mean = model
         t = float(t_s)
-        if newest_s is not None:
+        stale_s = self.clock.now_s() - read_s if read_s is not None else 0.0
+        if stale_s > MAX_EXTRAPOLATION_S:
             # A sway is an oscillation: its velocity holds for a fraction of a period. When the watch
-            # stops seeing the tips (the effector and cups in front of them during the rise), the
-            # last motion is carried MAX_EXTRAPOLATION_S past the newest sample, then held.
-            t = min(t, newest_s + MAX_EXTRAPOLATION_S)
+            # stops giving new samples (the effector and cups in front of the tips during the rise),
+            # the motion is carried MAX_EXTRAPOLATION_S on from the last new one, then held there.
+            t -= stale_s - MAX_EXTRAPOLATION_S
         return mean + velocity * (t - t_mean)
 
     def velocity_mm_s(self) -> NDArray[np.float64] | None:

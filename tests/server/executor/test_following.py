@@ -112,3 +112,19 @@ def test_the_follower_aims_each_cup_at_its_teat_predicted_at_the_given_instant(r
     # each arm alone: the others keep the plan's targets
     x1, th1 = follower.joints_at(t_aim, (2,))
     assert th1[2] == pytest.approx(th[2]) and th1[0] == pytest.approx(placement.theta_rad[0])
+
+
+def test_when_the_watch_goes_quiet_the_motion_is_carried_a_little_then_held():
+    clock = ManualClock(0.0)
+    watch, clicked = _moving_watch(clock, np.zeros((4, 3)))
+    track = TeatTrack(watch, clock)
+    track.set_reference(0.0, lambda t: clicked)
+    _run_track(clock, track, 2.0)
+    quiet_from = clock.now_s() - WATCH_PERIOD_S  # the last read (the loop then slept one period)
+    fresh = track.predict_mm(clock.now_s() + 0.1)
+    np.testing.assert_allclose(fresh, VELOCITY * (clock.now_s() + 0.1), atol=1e-6)
+    clock.advance_s(1.5)  # no reads: the cups hide the tips
+    held = track.predict_mm(clock.now_s() + 0.1)
+    np.testing.assert_allclose(held, VELOCITY * (quiet_from + 0.3 + 0.1), atol=1e-6)  # 0.3 s on, then held
+    clock.advance_s(1.0)
+    np.testing.assert_allclose(track.predict_mm(clock.now_s() + 0.1), held, atol=1e-9)
