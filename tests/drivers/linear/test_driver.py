@@ -32,7 +32,12 @@ def manual_rig():
 
 
 def test_powers_up_in_alarm_until_homed(rig):
-    status = rig.driver.status()
+    # The power-up lines ("'$H'|'$X' to unlock", which is how the driver knows the alarm is 11) may
+    # have gone out before the pty was opened, or come after the first status reply on a loaded host:
+    # power the twin up again while the driver listens, and wait for the driver's picture to settle.
+    rig.twin.power_cycle()
+    status = wait_for(lambda: (s := rig.driver.status()).alarm_code == 11 and s, 10.0,
+                      "the driver to see the power-up alarm (homing lock)", poll_s=0.02)
     assert status.state == "Alarm" and status.alarm_code == 11
     with pytest.raises(LinearAlarmError, match="linear-test.*error:9.*home"):
         rig.driver.move_to_mm([10, 10, 10, 10], feed_mm_min=1000)
