@@ -154,6 +154,11 @@ class TeatTrack:
             later = [(t, self._residual(t, w)) for t, w in self._samples if known - REFERENCE_S <= t <= known + SLOW_SHAPE_S]
             rows = [(t, r) for t, r in later if r is not None][:3]
         if len(rows) < 3:
+            at_known = [r for t, r in rows if abs(t - known) <= 1e-6]
+            if previous is None and at_known:
+                # a sample of the very instant the plan's tips are from (a camera tracker whose estimate
+                # the plan was made on): its offset is the reference, measured, not fitted
+                return at_known[0]
             return previous
         ts = np.array([t for t, _ in rows])
         rs = np.stack([r for _, r in rows])                          # (K, 4, 3)

@@ -179,6 +179,11 @@ def test_socket_listen_and_connection_lost_keeps_the_machine():
     traffic = Traffic(twin)
     with TwinEndpoint(twin, listen="socket://127.0.0.1:0") as endpoint:
         port = serial.serial_for_url(endpoint.url, timeout=10.0)  # a read returns once its bytes are in
+        # pyserial's socket open() flushes what already came in, which can be the power-up banner the
+        # twin sent the moment it accepted: let that poll finish, drop it, and power up again now.
+        traffic.wait_polls(2)
+        port.reset_input_buffer()
+        twin.power_cycle()
         assert port.read(len(BANNER_BYTES)) == BANNER_BYTES      # no homing lock: Idle at power-up
         traffic.wait_polls(2)                                    # a whole poll after the banner...
         assert not port.in_waiting                               # ...sent nothing more

@@ -128,3 +128,18 @@ def test_when_the_watch_goes_quiet_the_motion_is_carried_a_little_then_held():
     np.testing.assert_allclose(held, VELOCITY * (quiet_from + 0.3 + 0.1), atol=1e-6)  # 0.3 s on, then held
     clock.advance_s(1.0)
     np.testing.assert_allclose(track.predict_mm(clock.now_s() + 0.1), held, atol=1e-9)
+
+
+def test_a_sample_of_the_reference_instant_fixes_the_offset_even_from_a_slow_tracker():
+    """A camera tracker at a few Hz whose estimate the plan was made on: the sample of that instant is
+    the reference (no three samples needed), so the arms can follow from the first new one."""
+    clock = ManualClock(10.0)
+    seen = {"tips": TIPS.copy(), "t": 10.0}
+    track = TeatTrack(lambda: (seen["tips"].copy(), seen["t"]), clock)
+    track.set_reference(10.0, lambda t: TIPS)
+    track.read_once()
+    clock.advance_s(0.5)
+    seen["tips"], seen["t"] = TIPS + [1.0, 0.0, 0.0], 10.4
+    track.read_once()
+    assert track.ready and np.allclose(track.bias_mm, 0.0)
+    np.testing.assert_allclose(track.movement_mm(), np.tile([0.5, 0.0, 0.0], (4, 1)), atol=1e-9)  # mean of 2 reads
