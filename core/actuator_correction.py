@@ -120,8 +120,22 @@ class ServoCorrection:
     def harmonics(self) -> int:
         return len(self.cos_rad)
 
+    def _error_scalar(self, c: float) -> float:
+        value = self.offset_rad
+        for k, (a, b) in enumerate(zip(self.cos_rad, self.sin_rad), start=1):
+            value += a * math.cos(k * c) + b * math.sin(k * c)
+        return value
+
+    def _slope_scalar(self, c: float) -> float:
+        value = 0.0
+        for k, (a, b) in enumerate(zip(self.cos_rad, self.sin_rad), start=1):
+            value += -k * a * math.sin(k * c) + k * b * math.cos(k * c)
+        return value
+
     def error_rad(self, commanded_rad: ArrayLike) -> NDArray[np.float64] | float:
         """e(c): the repeatable error at commanded angle(s) c."""
+        if isinstance(commanded_rad, (float, int)):  # one angle (every servo command): plain floats, no numpy
+            return self._error_scalar(float(commanded_rad))
         c = np.asarray(commanded_rad, float)
         value = self.offset_rad + np.zeros_like(c)
         for k, (a, b) in enumerate(zip(self.cos_rad, self.sin_rad), start=1):
@@ -141,6 +155,12 @@ class ServoCorrection:
 
     def command_for(self, true_rad: ArrayLike) -> NDArray[np.float64] | float:
         """The command c with c + e(c) = true (Newton on a map whose slope is 1 + e'(c) ∈ [0.5, 1.5])."""
+        if isinstance(true_rad, (float, int)):
+            goal = float(true_rad)
+            command = goal - self._error_scalar(goal)
+            for _ in range(_NEWTON_STEPS):
+                command -= (command + self._error_scalar(command) - goal) / (1.0 + self._slope_scalar(command))
+            return command
         target = np.asarray(true_rad, float)
         c = target - self.error_rad(target)
         for _ in range(_NEWTON_STEPS):

@@ -20,7 +20,7 @@ def as_array(name: str, value: ArrayLike, shape: Sequence[int | None]) -> NDArra
         raise ValueError(f"{name}: expected numbers of shape {_shape_text(shape)}, got {value!r:.80}") from error
     if array.ndim != len(shape) or any(want is not None and got != want for got, want in zip(array.shape, shape)):
         raise ValueError(f"{name}: expected shape {_shape_text(shape)}, got {array.shape}")
-    if not np.all(np.isfinite(array)):
+    if not np.isfinite(array).all():  # the method: np.all's dispatch costs more than the test on small arrays
         raise ValueError(f"{name}: contains NaN or infinity; every value must be finite")
     return array
 

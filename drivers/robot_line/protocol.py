@@ -115,6 +115,7 @@ class TrackOff:
 Request = Ping | MoveL | GetPose | GetIO | SetIO | Stop | Reset | Status | TrackOn | TrackOff
 
 _NO_ARGS = {"PING": Ping, "GETPOSE": GetPose, "GETIO": GetIO, "STOP": Stop, "RESET": Reset, "STATUS": Status}
+_NO_ARGS_VERB = {v: k for k, v in _NO_ARGS.items()}
 
 
 def _number(text: str, what: str) -> float:
@@ -144,7 +145,7 @@ def _ascii(line: bytes | str) -> str:
             line = line.decode("ascii")
         except UnicodeDecodeError:
             raise ProtocolSyntaxError(ERR_SYNTAX, "line is not ASCII") from None
-    if any(not (32 <= ord(c) < 127) for c in line):
+    if not (line.isascii() and line.isprintable()):  # every character in 32..126
         raise ProtocolSyntaxError(ERR_SYNTAX, "line holds control characters")
     return line.strip()
 
@@ -223,7 +224,7 @@ def format_request(request: Request) -> bytes:
     elif isinstance(request, TrackOff):
         text = "TRACK OFF"
     else:
-        text = {v: k for k, v in _NO_ARGS.items()}[type(request)]
+        text = _NO_ARGS_VERB[type(request)]
     return text.encode("ascii") + EOL
 
 
