@@ -30,12 +30,12 @@ from core.camera import CameraModel
 from core.effector import EffectorConstants, cup_positions_robot
 from core.frames import invert_transform, transform_points
 from core.stereo_rig import StereoRig
-from core.validation import as_transform
+from core.validation import as_array, as_transform
 from drivers.camera import Frame
 from drivers.sim.clock import SimClock
 from drivers.sim.cup_physics import CupPhysics, CupReport
 from drivers.sim.effector_state import EffectorStateSource, JointState
-from drivers.sim.herd import Cow, Herd
+from drivers.sim.herd import Cow, CowMovement, Herd
 from drivers.sim.microscribe import Microscribe
 from drivers.sim.render.marker import MarkerMount
 from drivers.sim.render.primitives import GlintPatch
@@ -178,6 +178,17 @@ class World:
         with self._lock:
             self.cow = self.herd.cow(int(seed))
             return self.cow
+
+    def move_cow(self, kind: str, displacement_mm: ArrayLike, duration_s: float, t_s: float | None = None) -> CowMovement:
+        """The cow in the stall makes a sudden movement (a step or a kick) starting at `t_s` (now): her
+        teats move with it and the cow-movement sensor reports it while it lasts."""
+        with self._lock:
+            if self.cow is None:
+                raise ValueError("no cow in the stall (the teat rig is in use): bring a cow in first")
+            movement = CowMovement(self._t(t_s), kind, tuple(float(v) for v in as_array(
+                "displacement_mm", displacement_mm, (3,))), float(duration_s))
+            self.cow.movements = [*self.cow.movements, movement]
+            return movement
 
     def use_rig(self) -> None:
         with self._lock:

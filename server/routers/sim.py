@@ -3,11 +3,12 @@ pixel projections of the tips in a buffered frame pair (thesis numbering, teats 
 
 from __future__ import annotations
 
-from typing import Annotated, Any
+import math
+from typing import Annotated, Any, Literal
 
 import numpy as np
 from fastapi import APIRouter, Depends, HTTPException, Query
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from server.auth import Operator, Viewer
 from server.events import jsonable
@@ -76,6 +77,37 @@ def new_cow(body: NewCow, principal: Operator, services: ServicesDep) -> dict:
     services.lab.world.new_cow(body.seed)
     services.recorder.record("sim", {"event": "new_cow", "seed": body.seed}, actor=principal.name)
     return {"seed": body.seed, "tips_mm": np.round(services.lab.world.true_tips_robot(), 4).tolist()}
+
+
+class CowMovementBody(BaseModel):
+    """A sudden movement of the cow in the stall, starting now (thesis §2.2.1: the cow-movement sensor)."""
+    model_config = ConfigDict(extra="forbid")
+    kind: Literal["step", "kick"] = "step"   # a step shifts the udder and stays; a kick goes out and back
+    displacement_mm: list[float] = Field(min_length=3, max_length=3)
+    duration_s: float = Field(default=0.3, gt=0.0, le=5.0)
+
+    @field_validator("displacement_mm")
+    @classmethod
+    def _small(cls, value: list[float]) -> list[float]:
+        for axis, v in zip("xyz", value):
+            if not math.isfinite(v) or abs(v) > SIM_MOVEMENT_MAX_MM:
+                raise ValueError(f"displacement_mm {axis} = {v}: must be finite and within ±{SIM_MOVEMENT_MAX_MM:g} mm")
+        return value
+
+
+SIM_MOVEMENT_MAX_MM = 100.0  # a step or a kick of the udder, not a cow leaving the stall
+
+
+@router.post("/cow/movement")
+def cow_movement(body: CowMovementBody, principal: Operator, services: ServicesDep) -> dict:
+    """The cow moves suddenly: her teats move and the cow-movement input is on while it lasts."""
+    try:
+        movement = services.lab.world.move_cow(body.kind, body.displacement_mm, body.duration_s)
+    except ValueError as error:
+        raise HTTPException(409, str(error)) from None
+    services.recorder.record("sim", {"event": "cow_movement", **body.model_dump()}, actor=principal.name)
+    return {"kind": movement.kind, "t_s": round(movement.t_s, 4), "displacement_mm": list(movement.displacement_mm),
+            "duration_s": movement.duration_s}
 
 
 @router.get("/projections")
