@@ -116,7 +116,7 @@ def create_app(settings: Settings | None = None, *, lab: Any = None, executor: A
             bus = EventBus()
             recorder = Recorder(db, mode=the_lab.mode)
             hub = CameraHub(the_lab.stereo, capacity=settings.frame_buffer, jpeg_quality=settings.jpeg_quality,
-                             min_period_s=settings.camera_min_period_s)
+                             min_period_s=settings.camera_min_period_s, idle_after_s=settings.camera_idle_after_s)
             services = Services(settings=settings, lab=the_lab, db=db, tokens=tokens, cows=CowRecords(db),
                                 recorder=recorder, hub=hub, bus=bus, admin_token_path=admin_path, version=_version())
             hub.on_fault = services.fault

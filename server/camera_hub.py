@@ -11,6 +11,13 @@ the same frame id) and it cannot fall out of the buffer, though grabbing goes on
 
 Back-pressure lives in the consumers (routers/cameras.py): each client waits for "a newer frame
 than the one I sent" and then takes the newest, so a slow client skips frames and nothing queues.
+
+Grabbing only while someone looks (`idle_after_s`): every consumer's call (a stream's next frame,
+`latest()`, `get()`, the live tracker's `newest_after()`, `wait_for_frame()`) says "frames are
+wanted" for the next `idle_after_s` wall seconds; with no such call for that long the grabber
+stops reading the cameras (in simulation: stops rendering) until the next one. The last pair
+stays buffered, so a late caller gets it at once and fresh ones follow. `peek_latest()` is for
+the state monitor: it looks without asking for frames.
 """
 
 from __future__ import annotations
@@ -75,7 +82,7 @@ class CameraHub:
     """Grabs `stereo.read_pair()` in a thread into a bounded buffer; see the module docstring."""
 
     def __init__(self, stereo: Any, *, capacity: int = 32, jpeg_quality: int = 80,
-                 on_fault: Any = None, min_period_s: float = 0.0) -> None:
+                 on_fault: Any = None, min_period_s: float = 0.0, idle_after_s: float | None = None) -> None:
         if capacity < 2:
             raise ValueError(f"capacity: at least 2 frame pairs, got {capacity}")
         self.stereo = stereo
@@ -94,6 +101,12 @@ class CameraHub:
         self.errors = 0
         self.last_error: str | None = None
         self._grab_times: list[float] = []
+        if idle_after_s is not None and not idle_after_s > 0:
+            raise ValueError(f"idle_after_s: must be > 0 (or None: always grab), got {idle_after_s!r}")
+        self.idle_after_s = idle_after_s
+        self._wanted_until = -float("inf")   # wall time (monotonic) until which frames are wanted
+        self._wanted = threading.Event()     # set by want(): wakes an idle grabber
+        self.idle = False                    # the grabber is waiting for someone to want frames
 
     # -- lifecycle --------------------------------------------------------------------------------
 
@@ -113,9 +126,33 @@ class CameraHub:
             self._thread = None
         self._notify()
 
+    def want(self) -> None:
+        """Frames are wanted for the next `idle_after_s` seconds (every consumer calls this)."""
+        if self.idle_after_s is None:
+            return
+        self._wanted_until = time.monotonic() + self.idle_after_s  # wall time: how much work to do, not control
+        self._wanted.set()
+
+    def _wait_until_wanted(self) -> bool:
+        """True at once while frames are wanted; else wait (idle) until they are or the hub stops."""
+        if self.idle_after_s is None or time.monotonic() < self._wanted_until:
+            return True
+        self._wanted.clear()
+        if time.monotonic() < self._wanted_until:  # a want() between the check and the clear
+            return True
+        self.idle = True
+        try:
+            while not self._stop.is_set() and not self._wanted.wait(1.0):
+                pass
+        finally:
+            self.idle = False
+        return not self._stop.is_set()
+
     def _run(self) -> None:
         backoff_s = 0.1
         while not self._stop.is_set():
+            if not self._wait_until_wanted():
+                break
             started = time.monotonic()
             try:
                 left, right = self.stereo.read_pair()
@@ -166,7 +203,12 @@ class CameraHub:
                 self._waiters.discard((loop, event))
 
     def latest(self) -> FramePair | None:
-        """The frozen pair if frozen, else the newest grabbed."""
+        """The frozen pair if frozen, else the newest grabbed (and frames are wanted: see want())."""
+        self.want()
+        return self.peek_latest()
+
+    def peek_latest(self) -> FramePair | None:
+        """latest() without asking for frames (the state monitor's look)."""
         with self._lock:
             if self._frozen is not None:
                 return self._frozen
@@ -176,6 +218,7 @@ class CameraHub:
 
     def get(self, frame_id: int | None) -> FramePair:
         """The pair `frame_id` (None: `latest()`); FrameNotBufferedError if it is gone or never was."""
+        self.want()
         if frame_id is None:
             pair = self.latest()
             if pair is None:
@@ -194,6 +237,7 @@ class CameraHub:
 
     def wait_for_frame(self, timeout_s: float) -> FramePair | None:
         """Block until at least one pair is grabbed (for start-up, tests, the CLI)."""
+        self.want()
         deadline = time.monotonic() + timeout_s
         with self._lock:
             while not self._buffer and not self._stop.is_set():
@@ -206,6 +250,7 @@ class CameraHub:
     def newest_after(self, after_id: int | None, timeout_s: float) -> FramePair | None:
         """The newest grabbed pair (frozen or not) once one newer than `after_id` is in; None on timeout
         or stop. For the live tracker: it follows the cameras even while the operator's feeds are frozen."""
+        self.want()
         deadline = time.monotonic() + timeout_s  # wall time: the grabber's own pace
         with self._lock:
             while not self._stop.is_set():
@@ -224,9 +269,10 @@ class CameraHub:
             return list(self._buffer)
 
     def fps(self) -> float:
+        """Pairs per second over the last 30 grabs (0 while idle: nobody wants frames)."""
         with self._lock:
             times = list(self._grab_times)
-        if len(times) < 2 or times[-1] <= times[0]:
+        if self.idle or len(times) < 2 or times[-1] <= times[0]:
             return 0.0
         return (len(times) - 1) / (times[-1] - times[0])
 
@@ -260,7 +306,7 @@ class CameraHub:
         self._waiters.add(key)
         try:
             while not self._stop.is_set():
-                pair = self.latest()
+                pair = self.latest()  # (wants frames: a stream is watching)
                 if pair is not None and pair.frame_id != after_id:
                     return pair
                 event.clear()

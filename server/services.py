@@ -501,10 +501,10 @@ class StateMonitor:
         state["tracking"] = s.live.as_json() if s.live is not None else None
         state["bringup"] = {k: v for k, v in s.bringup.items() if k != "result"}
         frozen = s.hub.frozen
-        latest = s.hub.latest()
+        latest = s.hub.peek_latest()  # the state sample must not keep the cameras busy
         state["cameras"] = {"frozen": frozen is not None, "frozen_frame_id": None if frozen is None else frozen.frame_id,
                             "latest_frame_id": None if latest is None else latest.frame_id,
-                            "fps": round(s.hub.fps(), 2)}
+                            "fps": round(s.hub.fps(), 2), "idle": bool(s.hub.idle)}
         state = jsonable(state)
         encoded = json.dumps(state, allow_nan=False).encode()
         with self._lock:

@@ -32,6 +32,9 @@ class Settings(BaseSettings):
     jpeg_quality: int = Field(default=80, ge=10, le=100)
     camera_min_period_s: float = Field(default=0.0, ge=0, le=60, description="rest between grabs (0: as fast as "
                                        "the cameras deliver; tests raise it to spare the CPU)")
+    camera_idle_after_s: float | None = Field(default=2.0, gt=0, le=3600, description=(
+        "stop grabbing (in simulation: rendering) this many wall seconds after the last consumer "
+        "(a stream, a selection, the live tracker) asked for a frame; null: grab always"))
 
     # selection (thesis §3.2.4: triangulate the clicked pair, transform to the robot frame)
     # "midpoint" is Bouguet's stereo_triangulation.m, what the thesis's LabVIEW system ran (§3.2.3) and

@@ -200,7 +200,9 @@ function renderState(s) {
   rows.push(["E-stop", estop.latched ? `LATCHED (${estop.source || "?"}, ${estop.at || ""})` : "clear"]);
   rows.push(["cow in stall", s.cow ?? "—"]);
   const cams = s.cameras || {};
-  rows.push(["cameras", `${fmt(cams.fps, 1)} frames/s · frame ${cams.latest_frame_id ?? "—"}${cams.frozen ? ` · FROZEN at ${cams.frozen_frame_id}` : ""}`]);
+  // idle: nobody streams, selects or tracks, so the console does not grab (or render) frames
+  const rate = cams.idle ? "idle (no viewer)" : `${fmt(cams.fps, 1)} frames/s`;
+  rows.push(["cameras", `${rate} · frame ${cams.latest_frame_id ?? "—"}${cams.frozen ? ` · FROZEN at ${cams.frozen_frame_id}` : ""}`]);
   const faults = Array.isArray(s.faults) ? s.faults : [];
   rows.push(["recent faults", faults.length ? faults.slice(-3).map((f) => (typeof f === "string" ? f : `${f.source || ""}: ${String(f.message || "").slice(0, 120)}`)).join(" | ") : "none"]);
   const list = document.getElementById("live");

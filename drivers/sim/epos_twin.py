@@ -184,6 +184,10 @@ class EposTwin:
     def poll(self) -> bytes:
         return b""
 
+    def next_event_s(self) -> float | None:
+        """Never: the drive only answers (EPOS2 RS232 has no unsolicited frames), so a link need not poll."""
+        return None
+
     def connection_lost(self) -> None:
         with self._lock:
             self._rx = _Rx.IDLE

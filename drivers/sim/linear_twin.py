@@ -30,6 +30,8 @@ from drivers.grbl import protocol as P
 from drivers.sim.clock import SimClock
 from drivers.sim.linear_physics import LinearAxesPhysics, LinearPhysicsConfig
 
+EVENT_POLL_S = 0.005   # clock s between polls while the axes move, hold or home (the in-process link's POLL_S)
+IDLE_POLL_S = 0.05     # clock s between polls of an idle controller (only a power cycle speaks unprompted)
 FAULT_KINDS = ("no_answer", "garbage", "drop", "limit_hit", "home_sensor_dead", "home_sensor_stuck")
 
 _NUMBER_RE = re.compile(r"[-+]?(?:\d+\.?\d*|\.\d+)")
@@ -97,6 +99,17 @@ class GrblTwin:
             self._advance(self.clock.now_s())
             out, self._outbox = bytes(self._outbox), bytearray()
             return out
+
+    def next_event_s(self) -> float | None:
+        """When poll() may next have something to say: soon while the axes move, hold or home (a limit
+        switch, the end of a move, homing done can come at any instant: every EVENT_POLL_S), now if
+        output is waiting, else every IDLE_POLL_S (a power cycle's banner is the only unprompted
+        output of an idle controller). A link that waits instead of polling sleeps until then."""
+        with self._lock:
+            now = self.clock.now_s()
+            if self._outbox:
+                return now
+            return now + (EVENT_POLL_S if self._state in ("Run", "Hold", "Home") else IDLE_POLL_S)
 
     def connection_lost(self) -> None:
         # The controller keeps running (and moving); a new connection starts with a clean line.

@@ -27,7 +27,9 @@ class TwinProtocol(Protocol):
 class TwinEndpoint:
     """Runs one twin protocol in a background thread on a pty (default) or a listening socket."""
 
-    POLL_INTERVAL_S = 0.005
+    POLL_INTERVAL_S = 0.005   # wall s between polls of a twin that gives no hint of its next event
+    IDLE_WAIT_S = 0.25        # wall s at most between looks at the stop flag while the twin has nothing to say
+    MIN_WAIT_S = 0.0005       # wall s: never a spin, even for an event due now
 
     def __init__(self, protocol: TwinProtocol, *, listen: str = "pty") -> None:
         if listen != "pty" and not listen.startswith("socket://"):
@@ -91,11 +93,29 @@ class TwinEndpoint:
 
     # -- serving loops -------------------------------------------------------------------
 
+    def _wait_s(self) -> float:
+        """How long to wait for the driver's bytes before polling the twin again: until the twin's own
+        next event if it says when (`next_event_s()`, clock time; None: only when spoken to), else
+        POLL_INTERVAL_S. An idle console then wakes a few times a second, not 200 times per twin."""
+        hint = getattr(self.protocol, "next_event_s", None)
+        clock = getattr(self.protocol, "clock", None)
+        if hint is None or clock is None:
+            return self.POLL_INTERVAL_S
+        at = hint()
+        if at is None:
+            return self.IDLE_WAIT_S
+        ahead_s = max(0.0, float(at) - clock.now_s())
+        to_real = getattr(clock, "real_seconds", None)
+        wall_s = to_real(ahead_s) if to_real is not None else ahead_s
+        if ahead_s > 0.0 and wall_s <= 0.0:
+            return self.POLL_INTERVAL_S  # a manual clock (a test moves it): its time cannot be waited for
+        return min(max(wall_s, self.MIN_WAIT_S), self.IDLE_WAIT_S)
+
     def _serve_pty(self) -> None:
         assert self._master_fd is not None
         fd = self._master_fd
         while not self._stop.is_set():
-            readable, _, _ = select.select([fd], [], [], self.POLL_INTERVAL_S)
+            readable, _, _ = select.select([fd], [], [], self._wait_s())
             if readable:
                 try:
                     data = os.read(fd, 4096)
@@ -133,7 +153,7 @@ class TwinEndpoint:
             while not self._stop.is_set():
                 if self.drop_requested.is_set():
                     return
-                readable, _, _ = select.select([client], [], [], self.POLL_INTERVAL_S)
+                readable, _, _ = select.select([client], [], [], self._wait_s())
                 if readable:
                     try:
                         data = client.recv(4096)

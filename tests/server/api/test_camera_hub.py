@@ -84,3 +84,49 @@ def test_a_failing_camera_is_one_fault_per_streak_and_the_grabber_survives():
         hub.stop()
     assert faults == [("camera", "OSError: unplugged"), ("camera", "OSError: unplugged")]
     assert hub.latest().frame_id >= 6
+
+
+class CountingPair:
+    """A stereo pair that counts its captures (each one a render in simulation)."""
+
+    def __init__(self) -> None:
+        self.reads = 0
+
+    def read_pair(self):
+        self.reads += 1
+        return pair(self.reads)
+
+
+def test_with_nobody_wanting_frames_the_grabber_rests_until_someone_does():
+    stereo = CountingPair()
+    hub = CameraHub(stereo, idle_after_s=0.3, min_period_s=0.01)
+    hub.start()
+    try:
+        assert hub.wait_for_frame(10.0) is not None  # start-up wants a frame
+        wait_for(lambda: hub.idle, timeout_s=10.0, what="the grabber to go idle 0.3 s after the last want")
+        resting = stereo.reads
+        for _ in range(20):  # the state monitor's look does not wake it
+            assert hub.peek_latest().frame_id == resting
+        assert hub.fps() == 0.0 and hub.idle and stereo.reads == resting
+        newest = hub.latest()  # a consumer: the last pair at once, and fresh ones follow
+        assert newest.frame_id == resting
+        wait_for(lambda: stereo.reads >= resting + 3, timeout_s=10.0, what="grabbing to resume after want()")
+        assert hub.latest().frame_id > resting
+    finally:
+        hub.stop()
+
+
+def test_without_an_idle_limit_the_grabber_never_rests():
+    stereo = CountingPair()
+    hub = CameraHub(stereo, min_period_s=0.01)
+    hub.start()
+    try:
+        wait_for(lambda: stereo.reads >= 60, timeout_s=20.0, what="60 captures with nobody asking")
+        assert not hub.idle
+    finally:
+        hub.stop()
+
+
+def test_an_idle_limit_must_be_positive():
+    with pytest.raises(ValueError, match="idle_after_s"):
+        CameraHub(None, idle_after_s=0.0)
