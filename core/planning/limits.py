@@ -40,6 +40,7 @@ _SCALARS: tuple[tuple[str, str, str, float, bool], ...] = (
     ("application", "vacuum_release_s", "vacuum_release_s", 1.0, False),
     ("application", "attachment_check_s", "attachment_check_s", 1.0, False),
     ("application", "teat_movement_abort_mm", "teat_movement_abort_mm", 1.0, True),
+    ("application", "teat_watch_max_age_s", "teat_watch_max_age_s", 1.0, True),
     ("application", "reattach_attempts", "reattach_attempts", 1.0, False),
     ("application", "reattach_offset_mm", "reattach_offset_mm", 1.0, True),
     ("stand", "phi_deg", "stand_phi_rad", math.pi / 180.0, False),
@@ -92,6 +93,9 @@ class MotionLimits:
     `vacuum_on_s` / `vacuum_release_s`: pad vacuum build-up / vent times; `attachment_check_s`:
     reading the cup sensors; `teat_movement_abort_mm`: the executor aborts when a tracked teat
     moves more than this from its planned position during approach or application (§2.2.1);
+    `teat_watch_max_age_s`: a camera tracker's newest measurement may be at most this old while the
+    cups are retrieved, or the job aborts before the effector goes under the cow (the floor
+    cameras lose the tips once it is there, so what it goes in on must be fresh);
     `reattach_attempts`: how many more rises the executor makes for cups whose sensor says no teat
     went in (0: none), each missed cup re-aimed `reattach_offset_mm` further along the cameras'
     line of sight, alternately beyond and short of the click (core/planning/reattach.py).
@@ -144,6 +148,7 @@ class MotionLimits:
     vacuum_release_s: float = 0.3
     attachment_check_s: float = 0.1
     teat_movement_abort_mm: float = 10.0
+    teat_watch_max_age_s: float = 5.0
     reattach_attempts: int = 2
     reattach_offset_mm: float = 3.0
     stand_contact_flange_xyz_mm: tuple[float, float, float] = (1250.0, 650.0, 250.0)

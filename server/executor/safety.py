@@ -10,6 +10,10 @@
   frame's noise counts as movement — before the track has fitted the click's offset, the raw
   watch against the plan's tips; a watch that fails aborts too (a blind tracker must not hide a
   moving cow). `Aborted` with the reason.
+- Stale teats — while the cups are retrieved, the watch's newest measurement older than
+  `limits.teat_watch_max_age_s` (or none that long since the job began): `Aborted` before the
+  effector goes under the cow, where the floor cameras lose the tips (a tracker that stalled or
+  lost the teats must not send the cups to where they were).
 - The inputs are read at most every INPUT_POLL_S clock seconds (each read is a serial exchange).
 """
 
@@ -24,10 +28,11 @@ from drivers.errors import DeviceError
 from server.executor.context import ExecutorContext
 from server.executor.run_state import Aborted, Estopped, Failed, JobRun
 
-__all__ = ["SafetyMonitor", "COW_PHASES", "WATCH_PHASES", "INPUT_POLL_S"]
+__all__ = ["SafetyMonitor", "COW_PHASES", "WATCH_PHASES", "FRESH_WATCH_PHASES", "INPUT_POLL_S"]
 
 COW_PHASES = ("approaching", "positioning", "applying", "releasing")  # cow-movement input aborts here
 WATCH_PHASES = ("approaching", "positioning", "applying")             # tracked teats abort here (§2.2.1)
+FRESH_WATCH_PHASES = ("retrieving",)   # the watch must be fresh here: next the effector goes under the cow
 INPUT_POLL_S = 0.02       # clock seconds between reads of the estop / cow_movement inputs (50 Hz: each read is
                           # a GETIO round trip; the controller itself stops the arm on its E-stop input)
 
@@ -59,6 +64,20 @@ class SafetyMonitor:
                 raise Aborted(f"the cow moved (cow_movement input) while {run.phase}")
             if run.teat_watch is not None and run.phase in WATCH_PHASES:
                 self.check_teats(run)
+            if run.teat_watch is not None and run.phase in FRESH_WATCH_PHASES:
+                self.check_fresh(run, now)
+
+    def check_fresh(self, run: JobRun, now_s: float) -> None:
+        track = run.track
+        if track is None:
+            return
+        limit = self.ctx.limits.teat_watch_max_age_s
+        newest = track.newest_sample_s()
+        since = newest if newest is not None else run.job.created_s
+        if since is not None and now_s - since > limit:
+            what = (f"the cameras' newest measurement of the teats is {now_s - since:.1f} s old" if newest is not None
+                    else f"the cameras have not measured the teats in the {now_s - since:.1f} s since the job began")
+            raise Aborted(f"{what} (> {limit:g} s) while {run.phase}: not going under the cow on old teat positions")
 
     def check_teats(self, run: JobRun) -> None:
         limit = self.ctx.limits.teat_movement_abort_mm

@@ -85,6 +85,11 @@ class TeatTrack:
         if self._thread is not None and not self._thread.is_current():
             self.waits.join(self._thread, timeout_s)
 
+    def newest_sample_s(self) -> float | None:
+        """Clock time of the newest sample's frame (None before the first): its age is how stale the watch is."""
+        with self._lock:
+            return self._samples[-1][0] if self._samples else None
+
     def set_reference(self, known_s: float, expected: Callable[[float], NDArray | None]) -> None:
         with self._lock:
             self.known_s, self.expected = float(known_s), expected

@@ -94,3 +94,31 @@ def test_a_small_shift_of_the_udder_is_followed_by_the_arms_not_the_robot(rig):
     errors = {e["cup"]: e["horizontal_mm"] for e in job["placement_error_mm"]}
     assert errors[2] < 3.0 and errors[4] < 3.0, errors
     recorder.check_cups_always_accounted()
+
+
+def test_a_stalled_camera_tracker_aborts_before_the_effector_goes_under_the_cow(rig):
+    """The watch keeps giving the same frame (a tracker that stopped): once it is older than
+    teat_watch_max_age_s while the cups are retrieved, the job aborts before the approach."""
+    lab, executor, recorder = rig
+    tips = lab.world.true_tips_robot()
+    frame_s = lab.clock.now_s()
+    job_id = executor.start_job(teats_robot_mm=tips, teat_watch=lambda: (tips.copy(), frame_s))
+    job = executor.wait(job_id, 60.0)
+    assert job["state"] == "aborted", (job["state"], job["reason"])
+    assert "newest measurement of the teats is" in job["reason"] and "old teat positions" in job["reason"]
+    assert "approaching" not in [s["state"] for s in job["states"]]  # it never went under the cow
+    aborted_at = next(s["t_s"] for s in job["states"] if s["state"] == "retracting")
+    limit = executor.limits.teat_watch_max_age_s
+    # seen within a safety tick of the limit; "retracting" begins once every device has stopped (≈ 0.3 s)
+    assert limit < aborted_at - frame_s < limit + 0.5, [(s["state"], s["t_s"]) for s in job["states"]]
+    assert job["retracted"] is True
+    recorder.check_cups_always_accounted()
+
+
+def test_a_tracker_that_never_measured_the_teats_aborts_too(rig):
+    lab, executor, recorder = rig
+    job_id = executor.start_job(teats_robot_mm=lab.world.true_tips_robot(), teat_watch=lambda: None)
+    job = executor.wait(job_id, 60.0)
+    assert job["state"] == "aborted" and "have not measured the teats" in job["reason"], job["reason"]
+    assert "approaching" not in [s["state"] for s in job["states"]]
+    recorder.check_cups_always_accounted()
