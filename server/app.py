@@ -134,7 +134,8 @@ def create_app(settings: Settings | None = None, *, lab: Any = None, executor: A
 
             services.live = LiveTracking(hub, lambda: services.lab.rig, the_lab.clock,
                                          search_radius_px=settings.tracking_search_radius_px,
-                                         lost_limit_s=settings.tracking_lost_limit_s)
+                                         lost_limit_s=settings.tracking_lost_limit_s,
+                                         on_update=services.draw_tracked_tips)
             services.monitor = StateMonitor(services)
             if services.executor is not None and settings.bring_up:
                 _bring_up(services)

@@ -246,6 +246,16 @@ class Services:
                 log.exception("scene3d could not draw the estimates")
         return body
 
+    def draw_tracked_tips(self, tracking: dict[str, Any]) -> None:
+        """The live tracker's newest estimate (its `as_json()`) into the 3D view: each tip with its 1σ."""
+        if self.scene3d is None or not tracking.get("following") or tracking.get("tips_mm") is None:
+            return
+        try:
+            self.scene3d.set_teat_estimates(np.asarray(tracking["tips_mm"], float),
+                                            [np.asarray(s, float) for s in tracking["sigma_mm"]])
+        except Exception:  # noqa: BLE001 - the 3D view must never stop the tracker
+            log.exception("scene3d could not draw the tracked tips")
+
     # -- e-stop -----------------------------------------------------------------------------------
 
     def estop(self, source: str) -> dict[str, Any]:

@@ -32,7 +32,7 @@ def start_console(tmp_path_factory, **overrides) -> tuple[Console, TestClient]:
     data_dir = tmp_path_factory.mktemp("console")
     settings = Settings(data_dir=data_dir, camera_min_period_s=overrides.pop("camera_min_period_s", 0.5),
                         state_hz=overrides.pop("state_hz", 5.0),
-                        viser_port=None, **overrides)
+                        viser_port=overrides.pop("viser_port", None), **overrides)
     app = create_app(settings)
     client = TestClient(app)
     client.__enter__()

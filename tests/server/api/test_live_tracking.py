@@ -14,7 +14,7 @@ from tests.waiting import wait_for
 
 @pytest.fixture(scope="module")
 def console(tmp_path_factory):
-    console, client = start_console(tmp_path_factory, camera_min_period_s=0.2)
+    console, client = start_console(tmp_path_factory, camera_min_period_s=0.2, viser_port=0)  # a real 3D view
     try:
         yield console
     finally:
@@ -68,6 +68,22 @@ def test_after_a_selection_every_new_pair_is_measured_on_the_holes(console):
     assert np.all(np.array(first["sigma_mm"]) < 1.0) and first["age_s"] == [0.0] * 4
     assert later["rate_hz"] > 0 and later["latency_ms"] > 0 and later["time_s"] > first["time_s"]
     assert first["time_s"] > selection["timestamp_s"]  # newer pairs than the clicked one
+
+
+def test_the_3d_view_draws_the_tracked_tips(console):
+    """Each processed pair's estimate goes to the viser scene: a centre at each tracked tip."""
+    from server.scene3d import MM  # noqa: PLC0415
+
+    scene = console.services.scene3d
+    assert scene is not None and scene.is_running
+    _tracking_of(console, _select_true_tips(console, 5, "TRACK-3D"), "all four tips tracked")
+
+    def drawn_as_tracked():
+        tracked = console.services.live.as_json()
+        centres = np.array([np.asarray(c.position) / MM for _, c in scene._estimates])
+        return tracked.get("tips_mm") is not None and np.allclose(centres, tracked["tips_mm"], atol=1e-6)
+    wait_for(drawn_as_tracked, timeout_s=30.0, what="the 3D view's teat centres at the tracked tips", poll_s=0.01)
+    assert all(c.visible for _, c in scene._estimates)
 
 
 def test_a_new_cow_stops_the_tracking_until_her_teats_are_selected(console):
