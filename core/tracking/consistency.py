@@ -12,6 +12,8 @@ the Microscribe after the fact.
 
 from __future__ import annotations
 
+import functools
+
 from collections import deque
 from dataclasses import dataclass
 from typing import Literal
@@ -42,8 +44,13 @@ def nis_bounds(dim_z: int, window: int, *, confidence: float = 0.95) -> tuple[fl
     c = as_finite_scalar("confidence", confidence)
     if not 0 < c < 1:
         raise ValueError(f"confidence: must be in (0, 1), got {c}")
-    dof = dim_z * window
-    tail = (1 - c) / 2
+    return _chi2_window_bounds(int(dim_z) * int(window), int(window), c)
+
+
+@functools.lru_cache(maxsize=256)
+def _chi2_window_bounds(dof: int, window: int, confidence: float) -> tuple[float, float]:
+    # scipy's ppf costs ~1 ms a call and every new filter asks for the same few (a selection builds two)
+    tail = (1 - confidence) / 2
     return float(chi2.ppf(tail, dof) / window), float(chi2.ppf(1 - tail, dof) / window)
 
 
