@@ -13,6 +13,8 @@ virtual one (drivers/sim/inproc.py). The drivers cannot tell a twin from the lab
 
 from __future__ import annotations
 
+import inspect
+
 import os
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -185,7 +187,7 @@ def build_lab(config: Mapping[str, Any] | str | os.PathLike[str] | None = None, 
                               where=f"devices.{key}").build(clock=link_clock)
             for key in SERVO_KEYS
         )
-        stereo = _build_cameras(devices, world)
+        stereo = _build_cameras(devices, world, clock)
         unknown_devices = sorted(set(devices) - {"robot", "linear", "cameras", *SERVO_KEYS, *CAMERA_KEYS})
         if unknown_devices:
             raise ConfigError(f"devices: unknown device(s) {unknown_devices}")
@@ -232,7 +234,7 @@ def _build_sim_world(sim: Mapping[str, Any], *, clock: Clock, seed: int, effecto
     return world, twins
 
 
-def _build_cameras(devices: Mapping[str, Any], world: Any) -> Any:
+def _build_cameras(devices: Mapping[str, Any], world: Any, clock: Clock | None = None) -> Any:
     """`[devices.cameras]` (a pair: "sim" or "replay") or `[devices.camera_left]` + `[devices.camera_right]`."""
     if "cameras" in devices:
         if any(key in devices for key in CAMERA_KEYS):
@@ -244,7 +246,9 @@ def _build_cameras(devices: Mapping[str, Any], world: Any) -> Any:
             if world is None:
                 raise ConfigError("devices.cameras.type = 'sim' needs mode = 'sim' (there is no simulated world)")
             return config.build(world=world)
-        pair = config.build()
+        # a pair paced by time (a replay) takes the lab's clock, as the serial devices take theirs
+        takes_clock = clock is not None and "clock" in inspect.signature(config.build).parameters
+        pair = config.build(clock=clock) if takes_clock else config.build()
         if not hasattr(pair, "read_pair"):
             raise ConfigError(f"devices.cameras.type = {table.get('type')!r} is a single camera; use "
                               "[devices.camera_left] and [devices.camera_right] for two of those")

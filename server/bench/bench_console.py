@@ -18,11 +18,10 @@ Figures (targets of the issue's table; this 2-core machine, simulation):
   from /api/v1/sim/projections, snap off as the operator page sends it; the 4 streams on);
 - stream_fps_min_20fps, stream_cpu_cores_20fps: a second serve with [devices.cameras] fps = 20;
 - product_cpu_cores_4_clients: a third serve in hardware mode (no world, no twins in it) — the
-  cameras replay pairs rendered here (uncompressed image sequences through the opencv camera
-  driver, paced at the default rate with MOTHERSHIP_CAMERA_MIN_PERIOD_S: the `replay` camera type
-  cannot be configured for serve, see REPLAY_NOTE), the devices on TCP sockets to `mothership
-  twin` processes started beside it (not its descendants, so not in its CPU; reported in extra)
-  — with the 4 stream clients.
+  cameras replay pairs rendered here (`[devices.cameras] type = "replay"`, `cache = true`: each
+  image decoded once, as a camera hands over raw pixels; paced at the default rate by the lab's
+  clock), the devices on TCP sockets to `mothership twin` processes started beside it (not its
+  descendants, so not in its CPU; reported in extra) — with the 4 stream clients.
 
 Every serve runs without MOTHERSHIP_* settings variables from this environment (dropped names
 are in extra), so what is measured is the default config.
@@ -54,10 +53,6 @@ HOST = "127.0.0.1"
 STREAM_CAMS = ("left", "left", "right", "right")  # 2 clients per camera
 N_VIEWERS = 20
 FAST_FPS = 20.0
-REPLAY_NOTE = ("drivers/lab.py refuses [devices.cameras] type = 'replay' as 'a single camera' (ReplayStereoPair "
-               "has no read_pair), and a per-side [devices.camera_left] type = 'replay' builds a ReplayStereoPair, "
-               "not a camera")
-
 # name -> (unit, target text, limit, sense): the table
 SPECS: dict[str, tuple[str, str, float, str]] = {
     "idle_cpu_cores": ("cores", "<= 0.25 core", 0.25, "<="),
@@ -194,8 +189,9 @@ def _render(ctx: BenchContext, plan: Plan, replay_dir: Path) -> tuple[Figure, di
     figure = _figure("render_ms_median", median, len(cpu_s),
                      "CPU (time.process_time of this process around one render, in-process, not in a serve "
                      "process) of one frame of one camera, median over both cameras", extra)
-    replay = {"sources": patterns, "pairs": written, "format": f"{suffix} (uncompressed)",
-              "read_cpu_ms_median": round(percentile_ms(read_s, 50), 2), "rate": rate}
+    replay = {"folder": str(replay_dir), "sources": patterns, "pairs": written, "format": f"{suffix} (uncompressed)",
+              "decode_cpu_ms_median": round(percentile_ms(read_s, 50), 2), "rate": rate,
+              "greyscale": shape is None or len(shape) == 2}
     return figure, replay
 
 
@@ -599,12 +595,8 @@ def _product_config(work: Path, twins: dict[str, tuple[Served, str]], replay: di
         # these twins share the host's cores too: the read-timeout floors the lab gives its twin links
         for name, floor_s in PTY_TWIN_TIMEOUT_FLOOR_S.get(str(device.get("type")), {}).items():
             device[name] = max(float(device.get(name, 0.0)), floor_s)
-    # Replay through the real-camera driver on the image sequence: [devices.cameras] type = "replay" is
-    # refused by drivers/lab.py (its ReplayStereoPair has no read_pair), see REPLAY_NOTE.
-    del table["devices"]["cameras"]
-    for side, source in replay["sources"].items():
-        table["devices"][f"camera_{side}"] = {"type": "opencv", "name": side, "source": source, "loop": True,
-                                              "greyscale": True}
+    table["devices"]["cameras"] = {"type": "replay", "folder": replay["folder"], "fps": replay["rate"],
+                                   "loop": True, "cache": True, "greyscale": replay["greyscale"]}
     return _write_config(table, work / "product.toml")
 
 
@@ -617,9 +609,8 @@ async def _product(console: Console, plan: Plan, twins: dict[str, tuple[Served, 
              "rest_cores": round(rest["cores"], 3) if rest else None,
              "twins_cores": round(window.get("others_cores", float("nan")), 3),
              "twins": {key: url for key, (_, url) in twins.items()},
-             "replay": {**replay, "cameras": "[devices.camera_left/right] type = 'opencv' on the image "
-                        "sequences, loop = true", "paced_by": "MOTHERSHIP_CAMERA_MIN_PERIOD_S = 1/fps (a file "
-                        "source delivers as fast as it is read)", "why_not_type_replay": REPLAY_NOTE},
+             "replay": {**replay, "cameras": "[devices.cameras] type = 'replay', cache = true (decoded once), "
+                        "paced by the lab's clock at fps"},
              "errors": errors, "load_average_at_start": load}
     return _figure("product_cpu_cores_4_clients", window["cores"], len(window["cores_per_s"]),
                    "CPU of the serve process tree in hardware mode (no world, no twins in it: they run as separate "
@@ -687,8 +678,7 @@ def run(ctx: BenchContext) -> list[Figure]:
             twins = _start_twins(work, env)
             try:
                 config = _product_config(work, twins, replay)
-                console = Console(work, "product", config=config,
-                                  env_extra={"MOTHERSHIP_CAMERA_MIN_PERIOD_S": repr(1.0 / replay["rate"])})
+                console = Console(work, "product", config=config)
                 try:
                     _log(f"serve (hardware mode, replay cameras) on port {console.port}")
                     console.wait_ready()

@@ -102,3 +102,41 @@ def test_opencv_camera_unopenable_source_is_a_clear_error(tmp_path):
     assert not camera.is_connected
     with pytest.raises(ConfigError, match="source"):
         OpenCvCameraConfig(name="left", source=" ")
+
+
+def _small_folder(tmp_path, count=3):
+    for i in range(1, count + 1):
+        for side in ("left", "right"):
+            cv2.imwrite(str(tmp_path / f"{side}{i}.png"), np.full((4, 6), 10 * i + (side == "right"), np.uint8))
+    return tmp_path
+
+
+def test_replay_as_a_stereo_pair_paces_and_stamps_by_the_clock(tmp_path):
+    from drivers.clock import ManualClock
+
+    clock = ManualClock(100.0)
+    table = {"type": "replay", "folder": str(_small_folder(tmp_path)), "fps": 10.0, "cache": True}
+    pair = config_from_table("camera", table, where="devices.cameras").build(clock=clock)
+    with pytest.raises(DeviceNotConnectedError):
+        pair.read_pair()
+    pair.left.connect()
+    pair.right.connect()
+    frames = [pair.read_pair() for _ in range(4)]
+    assert [(l.frame_id, r.frame_id) for l, r in frames] == [(1, 1), (2, 2), (3, 3), (4, 4)]
+    np.testing.assert_allclose([l.timestamp_s for l, _ in frames], [100.0, 100.1, 100.2, 100.3])
+    assert [int(l.image[0, 0]) for l, _ in frames] == [10, 20, 30, 10]      # looped
+    assert [int(r.image[0, 0]) for _, r in frames] == [11, 21, 31, 11]
+    assert frames[3][0].image is frames[0][0].image  # cached: decoded once
+    clock.advance_s(5.0)  # a late read is not followed by a burst of catch-up pairs
+    late, _ = pair.read_pair()
+    following, _ = pair.read_pair()
+    assert late.timestamp_s == pytest.approx(105.3) and following.timestamp_s == pytest.approx(105.4)
+
+
+def test_the_lab_takes_a_replay_folder_as_its_stereo_pair(tmp_path):
+    from drivers.clock import ManualClock
+    from drivers.lab import _build_cameras
+
+    clock = ManualClock()
+    stereo = _build_cameras({"cameras": {"type": "replay", "folder": str(_small_folder(tmp_path))}}, None, clock)
+    assert isinstance(stereo, ReplayStereoPair) and stereo.clock is clock
