@@ -375,6 +375,11 @@ def test_estop_in_the_middle_of_a_second_job_stops_it(operator, console):
     page.wait_for_function("document.getElementById('estop-status').textContent.includes('latched')", timeout=5000)
     job = wait_job(page, ("aborted", "fault", "done"), 10.0)
     assert job["state"] in ("aborted", "fault"), f"the E-stopped job ended {job['state']}"
+    # the page says why, in words: the job's own reason
+    reason = console.api("GET", f"/jobs/{job['job_id']}")["reason"]
+    assert reason, "an E-stopped job must carry its reason"
+    page.wait_for_function("(r) => { const n = document.getElementById('job-reason'); "
+                           "return !n.hidden && n.textContent.includes(r); }", arg=reason, timeout=5000)
     assert console.api("GET", "/state")["estop"]["latched"] is True
     # The robot comes to rest on its deceleration ramp (v²/2a: a fast transfer needs a few tenths
     # of a second) and then holds still.
