@@ -5,7 +5,8 @@ right camera are the same world instant (as a hardware-triggered pair). Reading 
 already delivered the newest instant starts a new instant (the clock's now, or the next 1/fps tick
 if `fps` > 0, sleeping on the clock until then); reading the other camera then delivers that same
 instant. So a loop reading left then right always gets matching ids; a camera read twice in a row
-skips ahead (dropping a frame, as a real pair would). `read_pair()` renders both at one instant.
+skips ahead (dropping a frame, as a real pair would). `read_pair()` renders both at one instant
+(the world's scene of that instant built once for both).
 
 Renderer per camera (drivers/sim/render/renderer.py), effects from config; a frame's noise is
 seeded from (seed, frame id, side), so a run is reproducible.
@@ -25,7 +26,7 @@ from drivers.errors import ConfigError
 from drivers.registry import register_device
 from drivers.sim.clock import SimClock
 from drivers.sim.render.effects import Effects
-from drivers.sim.render.renderer import CameraRenderer
+from drivers.sim.render.renderer import CameraRenderer, Scene
 from drivers.sim.world import World
 
 SIDES = ("left", "right")
@@ -49,6 +50,7 @@ class SimStereoPair:
         self._render_locks = {side: threading.Lock() for side in SIDES}
         self._latest: tuple[int, float] = (0, -math.inf)
         self._delivered = {side: 0 for side in SIDES}
+        self._floor_views: tuple | None = None  # (mount, rig, T_left_robot, T_right_robot)
 
     @property
     def clock(self) -> SimClock:
@@ -79,19 +81,36 @@ class SimStereoPair:
             self.clock.sleep_s(wait_s)
         return frame_id, t
 
-    def render(self, side: str, frame_id: int, t_s: float, *, effects: Effects | None = None) -> Frame:
-        """The frame of `side` for instant (frame_id, t_s)."""
+    def render(self, side: str, frame_id: int, t_s: float, *, effects: Effects | None = None,
+               scene: Scene | None = None) -> Frame:
+        """The frame of `side` for instant (frame_id, t_s); `scene`: the world's scene of that instant,
+        if already built (both cameras of a pair see the same one)."""
         if side not in SIDES:
             raise ValueError(f"side: expected 'left' or 'right', got {side!r}")
         renderer = self.renderer(side)
-        scene = self.world.scene(t_s, frame_id)
-        T_left, T_right = self.world.camera_poses(t_s)
-        T_robot_camera = T_left if side == "left" else T_right
+        if scene is None:
+            scene = self.world.scene(t_s, frame_id)
+        T_camera_robot = self._camera_from_robot(side, t_s)
         rng = np.random.default_rng([self.seed, int(frame_id), SIDES.index(side)])
         with self._render_locks[side]:  # a renderer's caches are not shared between threads
-            image = renderer.render(invert_transform(T_robot_camera), scene, effects or self.effects, rng)
+            image = renderer.render(T_camera_robot, scene, effects or self.effects, rng)
         name = self.left.name if side == "left" else self.right.name
         return Frame(name, int(frame_id), float(t_s), image)
+
+    def _camera_from_robot(self, side: str, t_s: float) -> np.ndarray:
+        """T_camera_robot of `side` at t_s; cameras on the floor stand still, so theirs is kept
+        (while the world's mount and rig are the same objects)."""
+        world = self.world
+        mount, rig = world.mount, world.true_rig
+        if mount.kind != "floor":
+            T_left, T_right = world.camera_poses(t_s)
+            return invert_transform(T_left if side == "left" else T_right)
+        views = self._floor_views
+        if views is None or views[0] is not mount or views[1] is not rig:
+            T_left, T_right = world.camera_poses(t_s)
+            views = (mount, rig, invert_transform(T_left), invert_transform(T_right))
+            self._floor_views = views
+        return views[2] if side == "left" else views[3]
 
     def read_pair(self) -> tuple[Frame, Frame]:
         """Both cameras at one new instant (rendered in two threads: cv2/numpy release the GIL)."""
@@ -101,10 +120,12 @@ class SimStereoPair:
         frame_id, t = self._next_instant("left")
         with self._lock:
             self._delivered["right"] = frame_id
+        scene = self.world.scene(t, frame_id)  # one instant: built once for both cameras
         result: dict[str, Frame] = {}
-        worker = threading.Thread(target=lambda: result.__setitem__("right", self.render("right", frame_id, t)))
+        worker = threading.Thread(target=lambda: result.__setitem__("right", self.render("right", frame_id, t,
+                                                                                          scene=scene)))
         worker.start()
-        result["left"] = self.render("left", frame_id, t)
+        result["left"] = self.render("left", frame_id, t, scene=scene)
         worker.join()
         return result["left"], result["right"]
 

@@ -8,7 +8,8 @@
 - Blur: a Gaussian of `blur_sigma_px` (lens and demosaic softness).
 - Noise: additive Gaussian of `noise_sigma_dn` grey levels, clipped to 0..255. Drawing 1.4 M
   normal numbers costs ~6 ms a frame, so a bank of noise (four frames' worth plus a margin, drawn
-  once per σ and shape) is sliced at a random offset for each frame: every frame's noise is
+  once per σ and shape, kept as its positive and negative parts in 8 bits so that adding it is a
+  few uint8 passes) is sliced at a random offset for each frame: every frame's noise is
   Gaussian with the right σ, and consecutive frames' noise is uncorrelated unless the same bank
   and offset come up (1 in ~16 000).
 """
@@ -69,32 +70,53 @@ def blur_by_depth(image: NDArray[np.uint8], depth: NDArray[np.float32], camera: 
 
 def apply_effects(image: NDArray[np.uint8], effects: Effects, rng: np.random.Generator | None = None
                   ) -> NDArray[np.uint8]:
+    """Blur, then noise (`image` itself if neither is on)."""
     out = image
     if effects.blur_sigma_px > 0.0:
         out = cv2.GaussianBlur(out, (0, 0), effects.blur_sigma_px)
+    return add_noise(out, effects, rng)
+
+
+def add_noise(image: NDArray[np.uint8], effects: Effects, rng: np.random.Generator | None = None
+              ) -> NDArray[np.uint8]:
+    """The sensor noise of `effects` added (a new image), or `image` itself if there is none."""
+    out = image
     if effects.noise_sigma_dn > 0.0:
         rng = rng or np.random.default_rng()
-        bank = _noise_bank(out.shape, float(effects.noise_sigma_dn))
-        k = int(rng.integers(0, bank.shape[0]))
+        room, down = _noise_bank(out.shape, float(effects.noise_sigma_dn))
+        k = int(rng.integers(0, room.shape[0]))
         dv, du = (int(x) for x in rng.integers(0, _BANK_MARGIN, size=2))
         h, w = out.shape[:2]
-        out = cv2.add(out, bank[k, dv:dv + h, du:du + w], dtype=cv2.CV_8U)
+        part = (k, slice(dv, dv + h), slice(du, du + w))
+        # clip(image + n) in 8 bits, each pixel's noise n = u − d with u = max(n, 0) = 255 − room and
+        # d = max(−n, 0): min(a, room) − room + 255 = min(a + u, 255) (exact modulo 256), then
+        # max(b, d) − d = max(b − d, 0). (In numpy: OpenCV's thread pool, woken for this, would keep
+        # a core spinning after every frame.)
+        headroom, below = room[part], down[part]
+        out = np.minimum(out, headroom)
+        out -= headroom
+        out += np.uint8(255)
+        np.maximum(out, below, out=out)
+        out -= below
     return out
 
 
 _BANK_MARGIN = 64
-_BANKS: dict[tuple, NDArray[np.int16]] = {}
+_BANKS: dict[tuple, tuple[NDArray[np.uint8], NDArray[np.uint8]]] = {}
 _BANKS_LOCK = threading.Lock()
 
 
-def _noise_bank(shape: tuple[int, ...], sigma: float) -> NDArray[np.int16]:
+def _noise_bank(shape: tuple[int, ...], sigma: float) -> tuple[NDArray[np.uint8], NDArray[np.uint8]]:
+    """Four frames' worth of rounded Gaussian noise n (and a margin) in 8 bits: 255 − max(n, 0) and
+    max(−n, 0) (adding it is a few uint8 operations that cannot overflow)."""
     key = (shape, sigma)
     with _BANKS_LOCK:
         bank = _BANKS.get(key)
         if bank is None:
             rng = np.random.default_rng(12345)
             full = (4, shape[0] + _BANK_MARGIN, shape[1] + _BANK_MARGIN) + tuple(shape[2:])
-            bank = np.round(rng.normal(0.0, sigma, size=full)).astype(np.int16)
+            noise = np.round(rng.normal(0.0, sigma, size=full))
+            bank = (255 - np.clip(noise, 0, 255).astype(np.uint8), np.clip(-noise, 0, 255).astype(np.uint8))
             if len(_BANKS) > 4:
                 _BANKS.clear()
             _BANKS[key] = bank

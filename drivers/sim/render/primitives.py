@@ -1,7 +1,8 @@
 """Shapes the renderer casts rays at: capped cylinders (teats, cups, pipes), boxes, textured quads.
 
-`coarse` primitives are cast at every second pixel (2×2 blocks): the effector, cups and plates
-are big, near and never measured, and this quarters their cost.
+`coarse` cylinders are cast at every second pixel (2×2 blocks at even pixel coordinates): cups,
+rods and hoses are big, near and never measured, and this quarters their cost. (Boxes — the
+effector's chassis, plates — are flat-shaded and cast at every pixel whatever `coarse` says.)
 
 Each primitive is defined in some frame (the robot frame, as the world describes it) and
 `transformed(T_cam_frame)` re-expresses it in a camera's optical frame, where rays start at the
@@ -33,11 +34,22 @@ def _xf_dir(T: NDArray, v: NDArray) -> NDArray:
     return T[:3, :3] @ v
 
 
-def _perpendicular_basis(a: NDArray) -> tuple[NDArray, NDArray]:
-    helper = np.array([1.0, 0.0, 0.0]) if abs(a[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    e1 = np.cross(a, helper)
+def _cross(a: NDArray, b: NDArray) -> NDArray:
+    """a × b of two 3-vectors (np.cross's arithmetic, without its per-call overhead)."""
+    a0, a1, a2 = float(a[0]), float(a[1]), float(a[2])
+    b0, b1, b2 = float(b[0]), float(b[1]), float(b[2])
+    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+
+
+def perpendicular_basis(a: NDArray) -> tuple[NDArray, NDArray]:
+    """Unit e1, e2 with (e1, e2, a) right-handed and orthonormal for a unit axis a."""
+    helper = (1.0, 0.0, 0.0) if abs(a[0]) < 0.9 else (0.0, 1.0, 0.0)
+    e1 = _cross(a, helper)
     e1 /= np.linalg.norm(e1)
-    return e1, np.cross(a, e1)
+    return e1, _cross(a, e1)
+
+
+_perpendicular_basis = perpendicular_basis
 
 
 @dataclass(frozen=True, eq=False)
@@ -266,14 +278,25 @@ class Quad:
 
 
 # --- textures -----------------------------------------------------------------------------
+# Each texture is a frozen dataclass, equal by value: a board placed at the same pose again is the
+# same primitive, so the renderer can keep what it cast of it (renderer.CameraRenderer's patches).
 
 def checker_texture(square_mm: float, squares: tuple[int, int], *, dark: float = 0.08, light: float = 0.92
                     ) -> Texture:
     """An anti-aliased checkerboard of squares[0] × squares[1] squares starting at (0, 0); the margin
     around it (the rest of the quad) is white. Edges are soft over one pixel footprint."""
-    nu, nv = squares
+    return CheckerTexture(float(square_mm), (int(squares[0]), int(squares[1])), float(dark), float(light))
 
-    def texture(u: NDArray, v: NDArray, footprint: NDArray) -> NDArray:
+
+@dataclass(frozen=True)
+class CheckerTexture:
+    square_mm: float
+    squares: tuple[int, int]
+    dark: float = 0.08
+    light: float = 0.92
+
+    def __call__(self, u: NDArray, v: NDArray, footprint: NDArray) -> NDArray:
+        square_mm, (nu, nv), dark, light = self.square_mm, self.squares, self.dark, self.light
         su, sv = u / square_mm, v / square_mm
         w = np.maximum(footprint / square_mm, 1e-6)
         value = _soft_square_wave(su, w, nu) * _soft_square_wave(sv, w, nv)
@@ -281,8 +304,6 @@ def checker_texture(square_mm: float, squares: tuple[int, int], *, dark: float =
         inside = _soft_box(su, w, nu) * _soft_box(sv, w, nv)
         s = inside * value + (1.0 - inside) * 1.0
         return dark + (light - dark) * 0.5 * (1.0 + s)
-
-    return texture
 
 
 def _soft_square_wave(s: NDArray, w: NDArray, count: int) -> NDArray:
@@ -298,14 +319,23 @@ def _soft_box(s: NDArray, w: NDArray, count: int) -> NDArray:
 
 
 def tiles_texture(tile_mm: float, *, base: float = 0.45, grout: float = 0.3, grout_mm: float = 6.0) -> Texture:
-    def texture(u: NDArray, v: NDArray, footprint: NDArray) -> NDArray:
+    return TilesTexture(float(tile_mm), float(base), float(grout), float(grout_mm))
+
+
+@dataclass(frozen=True)
+class TilesTexture:
+    tile_mm: float
+    base: float = 0.45
+    grout: float = 0.3
+    grout_mm: float = 6.0
+
+    def __call__(self, u: NDArray, v: NDArray, footprint: NDArray) -> NDArray:
+        tile_mm = self.tile_mm
         fu = np.abs(((u / tile_mm) + 0.5) % 1.0 - 0.5) * tile_mm
         fv = np.abs(((v / tile_mm) + 0.5) % 1.0 - 0.5) * tile_mm
-        line = (np.minimum(fu, fv) < grout_mm / 2.0)
-        shade = base + 0.04 * np.sin(u * 0.013) * np.cos(v * 0.017)
-        return np.where(line, grout, shade)
-
-    return texture
+        line = (np.minimum(fu, fv) < self.grout_mm / 2.0)
+        shade = self.base + 0.04 * np.sin(u * 0.013) * np.cos(v * 0.017)
+        return np.where(line, self.grout, shade)
 
 
 def blotch_texture(base: float, *, amplitude: float = 0.08, seed: int = 0) -> Texture:
@@ -314,14 +344,22 @@ def blotch_texture(base: float, *, amplitude: float = 0.08, seed: int = 0) -> Te
     k = rng.uniform(2 * math.pi / 600.0, 2 * math.pi / 80.0, size=6)
     theta = rng.uniform(0.0, math.pi, size=6)
     phase = rng.uniform(0.0, 2 * math.pi, size=6)
+    return BlotchTexture(float(base), float(amplitude), tuple(k), tuple(theta), tuple(phase))
 
-    def texture(u: NDArray, v: NDArray, footprint: NDArray) -> NDArray:
+
+@dataclass(frozen=True)
+class BlotchTexture:
+    base: float
+    amplitude: float
+    k: tuple
+    theta: tuple
+    phase: tuple
+
+    def __call__(self, u: NDArray, v: NDArray, footprint: NDArray) -> NDArray:
         total = np.zeros_like(u)
-        for ki, th, ph in zip(k, theta, phase):
+        for ki, th, ph in zip(self.k, self.theta, self.phase):
             total += np.sin(ki * (u * math.cos(th) + v * math.sin(th)) + ph)
-        return base + amplitude * total / 3.0
-
-    return texture
+        return self.base + self.amplitude * total / 3.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -354,10 +392,11 @@ class GlintPatch:
             t = np.where(dd > 1e-12, float(self.tip @ self.axis) / dd, np.inf)
         q = t[:, None] * d - self.tip
         e1, e2 = _perpendicular_basis(self.axis)
-        rho = np.linalg.norm(q, axis=1)
-        psi = np.arctan2(q @ e2, q @ e1)
-        dpsi = np.angle(np.exp(1j * (psi - self.angle_rad)))
-        inside = (np.isfinite(t) & (t > 0) & (rho > 0.55 * self.hole_radius_mm) & (rho < 1.6 * self.hole_radius_mm)
-                  & (np.abs(dpsi) < self.half_width_rad))
+        with np.errstate(invalid="ignore"):  # rays parallel to the face: t = inf
+            rho = np.linalg.norm(q, axis=1)
+            psi = np.arctan2(q @ e2, q @ e1)
+            dpsi = np.angle(np.exp(1j * (psi - self.angle_rad)))
+            inside = (np.isfinite(t) & (t > 0) & (rho > 0.55 * self.hole_radius_mm)
+                      & (rho < 1.6 * self.hole_radius_mm) & (np.abs(dpsi) < self.half_width_rad))
         t = np.where(inside, t, np.inf)
         return t, np.tile(-self.axis, (n, 1)), np.zeros(n), np.where(inside, 250.0, 0.0)
