@@ -156,14 +156,8 @@ def build_lab(config: Mapping[str, Any] | str | os.PathLike[str] | None = None, 
         def port_for(key: str, device_table: Mapping[str, Any]) -> dict[str, Any]:
             values = dict(device_table)
             port = values.get("port", "")
-            if isinstance(port, str) and port.startswith("twin:"):
-                twin_name = port.removeprefix("twin:")
-                if mode != "sim":
-                    raise ConfigError(f"devices.{key}.port = {port!r}: twins exist only in simulation "
-                                      "(mode = 'sim'); give a real port such as /dev/ttyUSB0")
-                if twin_name not in twins:
-                    raise ConfigError(f"devices.{key}.port = {port!r}: no twin named {twin_name!r}; "
-                                      f"choose one of {sorted(twins)}")
+            twin_name = twin_of_port(key, port, mode, twins)
+            if twin_name is not None:
                 # A virtual clock's twins answer in-process, in clock time; a real-time one's on a pty.
                 endpoint = (InProcessEndpoint(twins[twin_name], link_clock, name=twin_name) if link_clock.is_virtual
                             else TwinEndpoint(twins[twin_name]))
@@ -234,6 +228,20 @@ def _build_sim_world(sim: Mapping[str, Any], *, clock: Clock, seed: int, effecto
     return world, twins
 
 
+def twin_of_port(key: str, port: Any, mode: str, twin_names: Any) -> str | None:
+    """The twin a device's `port = "twin:NAME"` names (None for a real port); ConfigError naming the key
+    for a twin outside simulation or an unknown name. The lab factory's rule, shared with `doctor`."""
+    if not (isinstance(port, str) and port.startswith("twin:")):
+        return None
+    twin = port.removeprefix("twin:")
+    if mode != "sim":
+        raise ConfigError(f"devices.{key}.port = {port!r}: twins exist only in simulation "
+                          "(mode = 'sim'); give a real port such as /dev/ttyUSB0")
+    if twin not in twin_names:
+        raise ConfigError(f"devices.{key}.port = {port!r}: no twin named {twin!r}; choose one of {sorted(twin_names)}")
+    return twin
+
+
 def _build_cameras(devices: Mapping[str, Any], world: Any, clock: Clock | None = None) -> Any:
     """`[devices.cameras]` (a pair: "sim" or "replay") or `[devices.camera_left]` + `[devices.camera_right]`."""
     if "cameras" in devices:
@@ -285,4 +293,4 @@ def replace_config(config: Mapping[str, Any], **sections: Any) -> dict[str, Any]
     return copy
 
 
-__all__ = ["Lab", "build_lab", "load_lab_config", "replace_config"]
+__all__ = ["Lab", "build_lab", "load_lab_config", "replace_config", "twin_of_port"]

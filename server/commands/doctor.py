@@ -58,7 +58,7 @@ class Plan:
 def validate_config(config: Mapping[str, Any]) -> Plan:
     """Every structural rule build_lab enforces, as a ConfigError naming the key (exit 2)."""
     from drivers.errors import ConfigError
-    from drivers.lab import CAMERA_KEYS, SERVO_KEYS
+    from drivers.lab import CAMERA_KEYS, SERVO_KEYS, twin_of_port
     from drivers.registry import config_from_table
     from server.doctor_checks import SerialDevice
 
@@ -90,15 +90,7 @@ def validate_config(config: Mapping[str, Any]) -> Plan:
     serial, tables = [], {}
     for key, kind in (("robot", "robot"), ("linear", "linear"), *((key, "servo") for key in SERVO_KEYS)):
         table = _table(devices, key, f"devices.{key}")
-        port, twin = table.get("port", ""), None
-        if isinstance(port, str) and port.startswith("twin:"):
-            twin = port.removeprefix("twin:")
-            if mode != "sim":
-                raise ConfigError(f"devices.{key}.port = {port!r}: twins exist only in simulation (mode = 'sim'); "
-                                  "give a real port such as /dev/ttyUSB0")
-            if twin not in twin_names:
-                raise ConfigError(f"devices.{key}.port = {port!r}: no twin named {twin!r}; choose one of "
-                                  f"{sorted(twin_names)}")
+        twin = twin_of_port(key, table.get("port", ""), mode, twin_names)
         device_config = config_from_table(kind, table, where=f"devices.{key}")
         serial.append(SerialDevice(key, kind, str(table["type"]), device_config, twin))
         tables[key] = table
