@@ -71,9 +71,14 @@ class StereoRig:
 
     @property
     def R_right_left(self) -> NDArray[np.float64]:
-        """(3, 3) R(om): rotates left-frame coordinates into the right frame."""
-        # A writable copy: scipy's Rotation refuses read-only buffers.
-        return rotation_from_rotvec(np.array(self.om))
+        """(3, 3) R(om): rotates left-frame coordinates into the right frame (a fresh copy each call)."""
+        # om is frozen, so R(om) is computed once (scipy's Rotation costs ~70 µs, and a selection or a
+        # tracked frame asks several times); callers get a copy they may write to.
+        cached = self.__dict__.get("_R_right_left")
+        if cached is None:
+            cached = rotation_from_rotvec(np.array(self.om))  # a writable input: scipy refuses read-only ones
+            object.__setattr__(self, "_R_right_left", cached)
+        return cached.copy()
 
     @property
     def T_right_left(self) -> NDArray[np.float64]:

@@ -23,7 +23,8 @@ import logging
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from typing import Any
 
 import numpy as np
@@ -39,6 +40,7 @@ log = logging.getLogger(__name__)
 # body, so three fix where the fourth is; one or two seen past a cup's rim are too easily a false match.
 MIN_TIPS_FOR_WATCH = 3
 WAIT_FOR_PAIR_S = 0.5       # wall seconds the loop waits for a new pair before looking at its stop flag
+HOLD_MAX_S = 1.0            # wall seconds a held tracker waits at most (a stuck request never stops it for good)
 
 
 class LiveTracking:
@@ -65,6 +67,8 @@ class LiveTracking:
         self._stop = threading.Event()
         self._wake = threading.Event()
         self._thread: threading.Thread | None = None
+        self._held = 0
+        self._released = threading.Condition(self._lock)
 
     # -- lifecycle ------------------------------------------------------------------------------
 
@@ -94,6 +98,21 @@ class LiveTracking:
             self._latencies_s.clear()
             self._pair_walls.clear()
         self._wake.set()
+
+    @contextmanager
+    def held(self) -> Iterator[None]:
+        """No new pair is started while this is held (a step under way finishes). A selection holds it:
+        it restarts the tracker anyway, and on a 2-core machine a pair's measurement would compete with
+        the operator's request for the interpreter. Never longer than HOLD_MAX_S per pair."""
+        with self._lock:
+            self._held += 1
+        try:
+            yield
+        finally:
+            with self._lock:
+                self._held -= 1
+                if not self._held:
+                    self._released.notify_all()
 
     def stop_following(self, reason: str) -> None:
         with self._lock:
@@ -162,6 +181,11 @@ class LiveTracking:
             pair = self.hub.newest_after(after_id, WAIT_FOR_PAIR_S)
             if pair is None:
                 continue
+            with self._lock:
+                if self._held:
+                    self._released.wait_for(lambda: not self._held, HOLD_MAX_S)
+                    if generation != self._generation:
+                        continue  # a selection came meanwhile: start again from it
             try:
                 out = tracker.step(pair.left.image, pair.right.image, float(pair.left.timestamp_s))
             except ValueError as error:  # e.g. a pair no newer than the last: skip it, say so

@@ -40,6 +40,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from core.effector import EffectorConstants, cup_positions_flange, folded_joints, joints_from_actuators
+from server.latest_call import LatestCall
 
 __all__ = ["Scene3D", "state_from_lab", "plan_path_mm", "MM"]
 
@@ -193,6 +194,8 @@ class Scene3D:
         self._path: Any = None
         self._path_key: tuple | None = None
         self._cup_length_mm = _CUP_LENGTH_MM
+        # post_teat_estimates: drawn off the caller's thread, at most 10 times a second (the tracker has ~15)
+        self._later = LatestCall("scene3d-estimates", min_interval_s=0.1)
         world = getattr(lab, "world", None)
         cups = getattr(world, "cups", None) if world is not None else None
         if cups is not None:
@@ -236,6 +239,7 @@ class Scene3D:
             raise
 
     def stop(self) -> None:
+        self._later.close()
         server, self._server = self._server, None
         if server is not None:
             server.stop()
@@ -305,6 +309,13 @@ class Scene3D:
                 teats = [{"robot_mm": p, "sigma_mm": s} for p, s in zip(points, sigmas)]
         with self._lock:
             self._update_estimates({"teats": teats if teats is not None else []})
+
+    def post_teat_estimates(self, robot_mm: ArrayLike | None, sigma_mm: Any = None) -> None:
+        """`set_teat_estimates` on the scene's own thread, newest first: the caller (a selection request,
+        the live tracker) does not wait for the viser messages, and a newer estimate replaces one not yet
+        drawn."""
+        if self._server is not None:
+            self._later.submit(self.set_teat_estimates, robot_mm, sigma_mm)
 
     # --- drawing --------------------------------------------------------------------------------
 

@@ -13,6 +13,7 @@ import logging
 import threading
 import time
 from collections import deque
+from contextlib import nullcontext
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
@@ -26,6 +27,7 @@ from server.events import EventBus, jsonable
 from server.executor.latch import EstopLatch
 from server.recording import Recorder
 from server.settings import Settings
+from server.timing import Phases
 from server.storage.cows import CowRecords
 from server.storage.database import Database
 
@@ -178,9 +180,19 @@ class Services:
     # -- selection --------------------------------------------------------------------------------
 
     def select(self, frame_id: int, left: list[list[float] | None], right: list[list[float] | None], *, snap: bool,
-               sigma_px: float | None, actor: str | None) -> dict[str, Any]:
+               sigma_px: float | None, actor: str | None, phases: Phases | None = None) -> dict[str, Any]:
         """A None in place of a pixel: that teat is not visible in that image (a NaN row for the
-        estimation, which places it from the cow's stored pattern)."""
+        estimation, which places it from the cow's stored pattern). `phases` collects the time of
+        each step for the response's Server-Timing header."""
+        phases = phases or Phases()
+        started = time.perf_counter()
+        with self.live.held() if self.live is not None else nullcontext():
+            body = self._select(frame_id, left, right, snap=snap, sigma_px=sigma_px, actor=actor, phases=phases)
+        phases.ms["select"] = (time.perf_counter() - started) * 1e3
+        return body
+
+    def _select(self, frame_id: int, left: list[list[float] | None], right: list[list[float] | None], *,
+                snap: bool, sigma_px: float | None, actor: str | None, phases: Phases) -> dict[str, Any]:
         from server.estimation import selection_to_json
         from server.selection_compute import compute_selection, image_windows
 
@@ -205,20 +217,23 @@ class Services:
         with self._lock:
             tag = self.cow_tag
         if tag is not None:
-            record = self.cows.get(tag)
+            with phases("pattern"):
+                record = self.cows.get(tag)
             cow_pattern = None if record is None else record.pattern
         kwargs = dict(snap_radius_px=self.settings.snap_radius_px, method=self.settings.selection_method,
                       sigma_px=sigma_px or self.settings.sigma_px, cow_pattern=cow_pattern,
                       clearance_mm=self.settings.clearance_mm, frame_id=pair.frame_id)
         try:
-            result, used, snaps = compute_selection(self.lab.rig, self.lab.effector, raw, windows, **kwargs)
+            with phases("estimate"):
+                result, used, snaps = compute_selection(self.lab.rig, self.lab.effector, raw, windows, **kwargs)
         except ValueError as error:
             text = str(error)
             field_name, _, message = text.partition(": ")
             # The estimation's core names its inputs pixels_left / pixels_right: this API's are left / right.
             field_name = field_name.replace("pixels_left", "left").replace("pixels_right", "right")
             raise BadInput(field_name if message else "selection", message or text) from None
-        body = selection_to_json(result)
+        with phases("json"):
+            body = selection_to_json(result)
         body["cow"] = tag
         body["snap"] = bool(snap)
         body["pixels"] = {
@@ -226,22 +241,28 @@ class Services:
             for side in SIDES
         }
         body["timestamp_s"] = pair.left.timestamp_s
-        body = jsonable(body)
-        body["selection_id"] = self.recorder.record("selection", body, frame_id=pair.frame_id, actor=actor, plain=True)
-        body["tracked"] = self._track(result, tag, pair.left.timestamp_s)
+        with phases("json"):
+            body = jsonable(body)
+        with phases("record"):
+            body["selection_id"] = self.recorder.record("selection", body, frame_id=pair.frame_id, actor=actor,
+                                                        plain=True)
+        with phases("track"):
+            body["tracked"] = self._track(result, tag, pair.left.timestamp_s)
         if self.live is not None:
             try:  # from now on the tips are measured again in every new pair (server/live_tracking.py)
-                self.live.follow(result.tips_robot_mm, [t.covariance_robot_mm2 for t in result.teats],
-                                 float(pair.left.timestamp_s), pair.frame_id, tag)
+                with phases("follow"):
+                    self.live.follow(result.tips_robot_mm, [t.covariance_robot_mm2 for t in result.teats],
+                                     float(pair.left.timestamp_s), pair.frame_id, tag)
             except ValueError as error:
                 self.live.stop_following(f"cannot track this selection: {error}")
         with self._lock:
             self.selection, self.selection_result = body, result
-        self.bus.publish("selection", body, plain=True)
+        with phases("publish"):
+            self.bus.publish("selection", body, plain=True)
         if self.scene3d is not None:
-            try:
-                self.scene3d.set_teat_estimates(np.asarray([t.robot_mm for t in result.teats]),
-                                                [t.covariance_robot_mm2 for t in result.teats])
+            try:  # drawn on the scene's own thread: the request does not wait for viser
+                self.scene3d.post_teat_estimates(np.asarray([t.robot_mm for t in result.teats]),
+                                                 [t.covariance_robot_mm2 for t in result.teats])
             except Exception:  # noqa: BLE001 - the 3D view must never break a selection
                 log.exception("scene3d could not draw the estimates")
         return body
@@ -251,8 +272,8 @@ class Services:
         if self.scene3d is None or not tracking.get("following") or tracking.get("tips_mm") is None:
             return
         try:
-            self.scene3d.set_teat_estimates(np.asarray(tracking["tips_mm"], float),
-                                            [np.asarray(s, float) for s in tracking["sigma_mm"]])
+            self.scene3d.post_teat_estimates(np.asarray(tracking["tips_mm"], float),
+                                             [np.asarray(s, float) for s in tracking["sigma_mm"]])
         except Exception:  # noqa: BLE001 - the 3D view must never stop the tracker
             log.exception("scene3d could not draw the tracked tips")
 

@@ -47,9 +47,9 @@ def nis_bounds(dim_z: int, window: int, *, confidence: float = 0.95) -> tuple[fl
     return _chi2_window_bounds(int(dim_z) * int(window), int(window), c)
 
 
-@functools.lru_cache(maxsize=256)
+@functools.lru_cache(maxsize=4096)
 def _chi2_window_bounds(dof: int, window: int, confidence: float) -> tuple[float, float]:
-    # scipy's ppf costs ~1 ms a call and every new filter asks for the same few (a selection builds two)
+    # scipy's ppf costs ~0.2–1 ms a call, and every filter asks for the same few (dof, window) pairs again and again
     tail = (1 - confidence) / 2
     return float(chi2.ppf(tail, dof) / window), float(chi2.ppf(1 - tail, dof) / window)
 
@@ -96,8 +96,7 @@ class NisMonitor:
             return NisStatus("warming_up", float("nan"), float("nan"), float("nan"), float("nan"), 0)
         total = sum(v for v, _ in self._values)
         dof = sum(d for _, d in self._values)
-        tail = (1 - self.confidence) / 2
-        lower, upper = chi2.ppf(tail, dof) / n, chi2.ppf(1 - tail, dof) / n
+        lower, upper = _chi2_window_bounds(dof, n, self.confidence)  # cached: a live tracker asks every frame
         mean = total / n
         if n < self.window:
             verdict = "warming_up"

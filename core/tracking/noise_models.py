@@ -161,7 +161,11 @@ def block_diagonal_measurement_cov(point_covs_mm2: ArrayLike) -> NDArray[np.floa
 
 
 def _check_covariance(name: str, matrix: NDArray[np.float64], *, positive_definite: bool = False) -> None:
-    if not np.allclose(matrix, matrix.T, rtol=1e-9, atol=1e-12 * max(1.0, float(np.max(np.abs(matrix))))):
+    magnitude = np.abs(matrix)
+    # np.allclose(matrix, matrix.T, rtol=1e-9, atol=...) written out: allclose's generality costs ~70 µs a call,
+    # and a live tracker checks four blocks a frame
+    atol = 1e-12 * max(1.0, float(magnitude.max()))
+    if not bool((np.abs(matrix - matrix.T) <= atol + 1e-9 * magnitude.T).all()):
         raise ValueError(f"{name}: a covariance must be symmetric")
     smallest = float(np.min(np.linalg.eigvalsh(0.5 * (matrix + matrix.T))))
     scale = max(1e-300, float(np.max(np.abs(matrix))))

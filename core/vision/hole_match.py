@@ -77,8 +77,8 @@ def match_hole(image: ArrayLike, predicted_px: ArrayLike, *, expected_radius_px:
     right, bottom = min(width, u0 + half + 1), min(height, v0 + half + 1)
     raw = img[top:bottom, left:right].astype(np.float32)
     window = cv2.GaussianBlur(raw, (3, 3), 0.7)
-    dark = float(np.percentile(window, 0.2))  # a small hole is ~1 % of the window
-    typical = float(np.percentile(window, 60))
+    # a small hole is ~1 % of the window (one call for both: the sort is the cost)
+    dark, typical = (float(q) for q in np.percentile(window, [0.2, 60]))
     contrast = (typical - dark) / max(typical, 1.0)
     if contrast < MIN_CONTRAST:
         return _not_found(predicted, "no dark hole near the prediction (too little contrast)")

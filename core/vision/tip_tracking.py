@@ -90,36 +90,52 @@ def measure_tips(rig: StereoRig, left_image: ArrayLike, right_image: ArrayLike, 
     pixels, depth_mm = _project(rig, predicted)
     T = np.asarray(rig.T_robot_camera, dtype=np.float64)
     R = T[:3, :3]
-    out: list[TipMeasurement] = []
     nan3, nan33 = np.full(3, np.nan), np.full((3, 3), np.nan)
+    fc_mean = float(np.mean(rig.left.fc))
+    out: list[TipMeasurement | None] = [None] * TEATS
+    found: list[tuple[int, dict[str, NDArray[np.float64]], dict[str, HoleMatch]]] = []
     for i in range(TEATS):
         predicted_px = {side: pixels[side][i].copy() for side in ("left", "right")}
         if not depth_mm[i] > 1.0 or not np.isfinite(pixels["right"][i]).all():
-            out.append(TipMeasurement(i + 1, False, nan3, nan33, predicted_px, {}, reason="behind a camera"))
+            out[i] = TipMeasurement(i + 1, False, nan3, nan33, predicted_px, {}, reason="behind a camera")
             continue
-        radius_px = 0.5 * hole_diameter_mm * float(np.mean(rig.left.fc)) / float(depth_mm[i])
+        radius_px = 0.5 * hole_diameter_mm * fc_mean / float(depth_mm[i])
         matches = {side: match_hole(images[side], pixels[side][i], expected_radius_px=radius_px,
                                     search_radius_px=float(radii[i])) for side in ("left", "right")}
         missing = [f"{side}: {m.reason}" for side, m in matches.items() if not m.found]
         if missing:
-            out.append(TipMeasurement(i + 1, False, nan3, nan33, predicted_px, matches, reason="; ".join(missing)))
+            out[i] = TipMeasurement(i + 1, False, nan3, nan33, predicted_px, matches, reason="; ".join(missing))
             continue
+        found.append((i, predicted_px, matches))
+    # The tips matched in both images, triangulated together (one call: per call the undistortion and
+    # the projections cost more than per point); a batch refused for one pair is redone tip by tip, so
+    # each tip gets its own answer.
+    if found:
+        lefts = np.array([m["left"].pixel for _, _, m in found])
+        rights = np.array([m["right"].pixel for _, _, m in found])
         try:
-            tri = triangulate(rig, matches["left"].pixel[None, :], matches["right"].pixel[None, :], method="dlt",
-                              sigma_px=sigma_px)
-        except ValueError as error:
-            out.append(TipMeasurement(i + 1, False, nan3, nan33, predicted_px, matches, reason=str(error)))
-            continue
-        residual = float(np.max(tri.residual_px[0]))
-        if residual > max_residual_px:
-            out.append(TipMeasurement(i + 1, False, nan3, nan33, predicted_px, matches, residual,
-                                      f"the two images disagree: reprojection residual {residual:.2f} px "
-                                      f"> {max_residual_px:g} px"))
-            continue
-        robot = transform_points(T, tri.points_mm)[0]
-        covariance = R @ tri.covariance_mm2[0] @ R.T
-        out.append(TipMeasurement(i + 1, True, robot, covariance, predicted_px, matches, residual))
-    return out
+            batch = [triangulate(rig, lefts, rights, method="dlt", sigma_px=sigma_px)]
+        except ValueError:
+            batch = None
+        for k, (i, predicted_px, matches) in enumerate(found):
+            if batch is not None:
+                tri, row = batch[0], k
+            else:
+                try:
+                    tri, row = triangulate(rig, lefts[k:k + 1], rights[k:k + 1], method="dlt", sigma_px=sigma_px), 0
+                except ValueError as error:
+                    out[i] = TipMeasurement(i + 1, False, nan3, nan33, predicted_px, matches, reason=str(error))
+                    continue
+            residual = float(np.max(tri.residual_px[row]))
+            if residual > max_residual_px:
+                out[i] = TipMeasurement(i + 1, False, nan3, nan33, predicted_px, matches, residual,
+                                        f"the two images disagree: reprojection residual {residual:.2f} px "
+                                        f"> {max_residual_px:g} px")
+                continue
+            robot = transform_points(T, tri.points_mm[row:row + 1])[0]
+            covariance = R @ tri.covariance_mm2[row] @ R.T
+            out[i] = TipMeasurement(i + 1, True, robot, covariance, predicted_px, matches, residual)
+    return out  # type: ignore[return-value] - every tip has its answer by now
 
 
 @dataclass

@@ -45,7 +45,7 @@ import numpy as np
 
 from server.bench.console_probe import (RawHttp, Served, StreamCounter, clean_environment, dump_toml, free_port,
                                         load_average, mothership_command, percentile_ms, read_mjpeg,
-                                        server_time_s, thread_cpu_s, tree_cpu_s)
+                                        server_phases_ms, server_time_s, thread_cpu_s, tree_cpu_s)
 from server.bench.registry import BenchContext, Benchmark, Figure
 
 BENCH = "console"
@@ -501,6 +501,7 @@ async def _selection_p99(console: Console, plan: Plan, base: dict[str, Any], loa
             raise RuntimeError(f"projections: HTTP {status} {body[:200]!r}")
         truth = httpx.Response(200, content=body).json()
         results: dict[bool, tuple[list[float], list[float], int, bytes]] = {}
+        steps_ms: dict[str, list[float]] = {}  # snap off: each step's own time (Server-Timing)
         try:
             for snap in (False, True):
                 selection = {"frame_id": frame_id, "left": _finite_pixels(truth["left"]),
@@ -514,6 +515,9 @@ async def _selection_p99(console: Console, plan: Plan, base: dict[str, Any], loa
                         bad, last_error = bad + 1, answer[:300]
                     latencies.append(elapsed)
                     server_side.append(server_time_s(headers))
+                    if not snap:
+                        for step, ms in server_phases_ms(headers).items():
+                            steps_ms.setdefault(step, []).append(ms)
                 results[snap] = (latencies, server_side, bad, last_error)
         finally:
             await http.request("POST", "/api/v1/cameras/freeze", {"frozen": False})
@@ -524,6 +528,8 @@ async def _selection_p99(console: Console, plan: Plan, base: dict[str, Any], loa
                    "the frozen pair with its true tip pixels, 4 MJPEG streams on",
                    {**base, "frame_id": frame_id, "median_ms": round(percentile_ms(latencies, 50), 3),
                     "server_timing_p99_ms": round(percentile_ms(server_side, 99), 3),
+                    "steps_ms_median_p99": {step: [round(float(np.median(ms)), 3), round(float(np.percentile(ms, 99)), 3)]
+                                            for step, ms in steps_ms.items()},
                     "snap_p99_ms": round(percentile_ms(snapped, 99), 3), "snap_samples": len(snapped),
                     "snap_non_200": results[True][2], "non_200": bad,
                     "last_error": last_error.decode(errors="replace"), "load_average_at_start": load},

@@ -195,6 +195,18 @@ def server_time_s(headers: dict[str, str]) -> float:
         return float("nan")
 
 
+def server_phases_ms(headers: dict[str, str]) -> dict[str, float]:
+    """Every `name;dur=ms` of the Server-Timing header (`app` and the steps an endpoint timed)."""
+    phases: dict[str, float] = {}
+    for entry in headers.get("server-timing", "").split(","):
+        name, _, rest = entry.strip().partition(";dur=")
+        try:
+            phases[name] = float(rest.split(";")[0])
+        except ValueError:
+            continue
+    return phases
+
+
 @dataclass
 class StreamCounter:
     cam: str

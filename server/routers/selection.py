@@ -29,6 +29,7 @@ from starlette.concurrency import run_in_threadpool
 from server.auth import Operator, Viewer
 from server.routers.deps import ServicesDep
 from server.services import BadInput
+from server.timing import Phases
 
 router = APIRouter(tags=["selection"])
 
@@ -96,9 +97,14 @@ async def select(body: Selection, principal: Operator, services: ServicesDep) ->
         sigma_px = float(math.sqrt(np.linalg.eigvalsh(np.asarray(body.covariance_px2)).max()))
         if sigma_px > 100:
             raise BadInput("covariance_px2", "σ above 100 px is not a click")
-    result = await run_in_threadpool(services.select, body.frame_id, body.left, body.right, snap=body.snap,
-                                     sigma_px=sigma_px, actor=principal.name)
-    return JSONResponse(result)  # already plain JSON types: skip FastAPI's encoder walk
+    phases = Phases()
+    with phases("thread"):  # the hop to a worker thread and back, and select itself
+        result = await run_in_threadpool(services.select, body.frame_id, body.left, body.right, snap=body.snap,
+                                         sigma_px=sigma_px, actor=principal.name, phases=phases)
+    with phases("encode"):  # already plain JSON types: skip FastAPI's encoder walk
+        response = JSONResponse(result)
+    response.headers["server-timing"] = phases.header()  # the steps' times, beside the middleware's `app`
+    return response
 
 
 @router.get("/teats")

@@ -105,3 +105,28 @@ def test_a_tip_hidden_while_the_udder_moves_is_found_again_where_the_udder_carri
     assert not outputs[39].measured[3] and outputs[39].age_s[3] == pytest.approx(2.0, abs=1e-9)
     assert outputs[40].measured.all(), outputs[40].lost_reasons
     np.testing.assert_allclose(outputs[-1].tips_mm, path[-1], atol=0.3)
+
+
+def test_a_pair_the_triangulation_refuses_loses_only_its_own_tip(monkeypatch):
+    """The found tips are triangulated in one batch; when the batch is refused for one pair, each tip
+    is redone alone, so the refused one says why and the other three are measured as before."""
+    import core.vision.tip_tracking as tip_tracking  # noqa: PLC0415
+
+    left, right = render_pair(RIG, TIPS_CAMERA_MM)
+    expected = measure_tips(RIG, left, right, TIPS_CAMERA_MM)
+    bad_pixel = expected[2].matches["left"].pixel
+    real = tip_tracking.triangulate
+
+    def refusing(rig, pixels_left, pixels_right, **kwargs):
+        if any(np.allclose(p, bad_pixel) for p in np.atleast_2d(pixels_left)):
+            raise ValueError("pixels_left/pixels_right: the rays of pair 0 meet behind the cameras")
+        return real(rig, pixels_left, pixels_right, **kwargs)
+
+    monkeypatch.setattr(tip_tracking, "triangulate", refusing)
+    measured = measure_tips(RIG, left, right, TIPS_CAMERA_MM)
+    assert [m.found for m in measured] == [True, True, False, True]
+    assert "behind the cameras" in measured[2].reason
+    for got, want in zip(measured, expected):
+        if got.found:
+            np.testing.assert_allclose(got.robot_mm, want.robot_mm, atol=1e-9)
+            np.testing.assert_allclose(got.covariance_robot_mm2, want.covariance_robot_mm2, rtol=1e-9, atol=1e-12)
