@@ -172,26 +172,37 @@ class CameraModel:
         target = np.column_stack([x_d, y_d])
         if not np.any(self.kc):
             return target
-        k1, k2, p1, p2, k3 = self.kc
-        estimate = target.copy()
+        k1, k2, p1, p2, k3 = (float(k) for k in self.kc)
+        x, y = x_d.copy(), y_d.copy()
         for _ in range(5):  # a few fixed-point steps: a good start for Newton
-            x, y = estimate[:, 0], estimate[:, 1]
             r2 = x * x + y * y
             radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
             dx = 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
             dy = p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
-            estimate = np.column_stack([(x_d - dx) / radial, (y_d - dy) / radial])
+            x, y = (x_d - dx) / radial, (y_d - dy) / radial
+        # Newton on x and y as separate arrays, the 2×2 Jacobian (that of `_distort`) inverted in closed
+        # form: the same steps as a batched solve, without its per-call cost (every triangulation and
+        # every tracked pair undistorts)
         for _ in range(_UNDISTORT_MAX_ITER):
-            distorted, J = self._distort(estimate, with_jacobian=True)
-            error = distorted - target
-            step = np.linalg.solve(J, error[:, :, None])[:, :, 0]
-            estimate = estimate - step
-            if not np.all(np.isfinite(estimate)):
+            xx, yy, xy = x * x, y * y, x * y
+            r2 = xx + yy
+            radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+            error_x = radial * x + 2.0 * p1 * xy + p2 * (r2 + 2.0 * xx) - x_d
+            error_y = radial * y + p1 * (r2 + 2.0 * yy) + 2.0 * p2 * xy - y_d
+            d_radial = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)
+            j_xx = radial + 2.0 * xx * d_radial + 2.0 * p1 * y + 6.0 * p2 * x
+            j_xy = 2.0 * xy * d_radial + 2.0 * p1 * x + 2.0 * p2 * y   # = j_yx
+            j_yy = radial + 2.0 * yy * d_radial + 6.0 * p1 * y + 2.0 * p2 * x
+            det = j_xx * j_yy - j_xy * j_xy
+            step_x = (j_yy * error_x - j_xy * error_y) / det
+            step_y = (j_xx * error_y - j_xy * error_x) / det
+            x, y = x - step_x, y - step_y
+            if not (np.isfinite(x).all() and np.isfinite(y).all()):
                 raise ValueError("pixels: undistortion diverged; the pixels lie far outside the "
                                  "region where the distortion model is invertible")
-            if np.max(np.abs(step), initial=0.0) < _UNDISTORT_TOL:
+            if max(np.abs(step_x).max(initial=0.0), np.abs(step_y).max(initial=0.0)) < _UNDISTORT_TOL:
                 break
-        return estimate
+        return np.column_stack([x, y])
 
     # --- helpers for callers ----------------------------------------------------------------
 

@@ -247,6 +247,11 @@ class CameraHub:
                 self._new_frame.wait(remaining)
         return self.latest()
 
+    def newest_grabbed_id(self) -> int | None:
+        """The id of the newest pair grabbed (frozen or not), None before the first."""
+        with self._lock:
+            return next(reversed(self._buffer)) if self._buffer else None
+
     def newest_after(self, after_id: int | None, timeout_s: float) -> FramePair | None:
         """The newest grabbed pair (frozen or not) once one newer than `after_id` is in; None on timeout
         or stop. For the live tracker: it follows the cameras even while the operator's feeds are frozen."""

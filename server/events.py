@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["EventBus", "Subscription", "jsonable"]
+__all__ = ["EventBus", "Subscription", "as_plain", "jsonable"]
 
 
 def jsonable(value: Any) -> Any:
@@ -43,6 +43,16 @@ def jsonable(value: Any) -> Any:
     if value is None or isinstance(value, (str, int, bool)):
         return value
     return str(value)
+
+
+def as_plain(value: Any) -> Any:
+    """`jsonable(value)`, without its walk when `value` is already plain, finite JSON: the C encoder
+    checks that at a fraction of the walk's cost (a selection's body: ~0.2 ms against ~1 ms)."""
+    try:
+        json.dumps(value, allow_nan=False)
+    except (TypeError, ValueError):  # numpy scalars or arrays, enums, NaN or inf: convert them
+        return jsonable(value)
+    return value
 
 
 class Subscription:

@@ -90,8 +90,14 @@ class LiveTracking:
         """Start (again) from a selection: its tips (4, 3), covariances (4, 3, 3), its pair's instant and id."""
         tracker = StereoTipTracker(self.rig(), search_radius_px=self.search_radius_px, lost_limit_s=self.lost_limit_s)
         tracker.start(tips_robot_mm, covariances_mm2, time_s)
+        # The pairs grabbed after the selection, not one already in the buffer: the tracker measures
+        # each new pair once, so selections made faster than the camera rate (an automation client)
+        # cost one step per pair rather than one per selection, and the first estimate is at most a
+        # frame period later.
+        newest = self.hub.newest_grabbed_id()
+        after_id = int(frame_id) if newest is None else max(int(frame_id), int(newest))
         with self._lock:
-            self._tracker, self._after_id, self._cow = tracker, int(frame_id), cow
+            self._tracker, self._after_id, self._cow = tracker, after_id, cow
             self._generation += 1
             self._stopped_reason, self._last, self._error = None, None, None
             self._last_good = None

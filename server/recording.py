@@ -51,12 +51,14 @@ class Recorder:
                actor: str | None = None, plain: bool = False) -> int:
         """plain=True: `data` is already plain JSON types (skip the conversion walk)."""
         text = json.dumps(data if plain else jsonable(data), allow_nan=False)
-        with self.db.transaction() as conn:
-            cursor = conn.execute(
-                "INSERT INTO session_records (session_id, at, kind, frame_id, job_id, actor, data_json)"
-                " VALUES (?, ?, ?, ?, ?, ?, ?)",
-                (self.session_id, _now(), kind, frame_id, None if job_id is None else str(job_id), actor, text),
-            )
+        # One statement in autocommit mode is its own transaction (committed when execute returns): no
+        # BEGIN/COMMIT round trips, each of which lets the request's thread lose the interpreter to
+        # the tracker and the renderer on a busy 2-core machine.
+        cursor = self.db.connection().execute(
+            "INSERT INTO session_records (session_id, at, kind, frame_id, job_id, actor, data_json)"
+            " VALUES (?, ?, ?, ?, ?, ?, ?)",
+            (self.session_id, _now(), kind, frame_id, None if job_id is None else str(job_id), actor, text),
+        )
         with self._lock:
             self.count += 1
         return int(cursor.lastrowid)

@@ -51,6 +51,26 @@ class HoleMatch:
     reason: str = ""
 
 
+def _percentiles(values: NDArray[np.floating], *q_percent: float) -> tuple[float, ...]:
+    """np.percentile(values, q) for each q (its default linear method), from one np.partition: the same
+    numbers (to float rounding) at a fraction of the cost — np.percentile's generality costs ~0.2 ms
+    a call, several times the partition, and the tracker asks eight windows a pair."""
+    flat = values.ravel()
+    n = flat.size
+    spots = []
+    for q in q_percent:
+        virtual = (q / 100.0) * (n - 1)
+        below = min(int(math.floor(virtual)), n - 1)
+        spots.append((below, min(below + 1, n - 1), virtual - below))
+    ordered = np.partition(flat, sorted({k for below, above, _ in spots for k in (below, above)}))
+    out = []
+    for below, above, gamma in spots:
+        a, b = float(ordered[below]), float(ordered[above])
+        # numpy's _lerp: from the nearer end, so a run of equal values gives exactly that value
+        out.append(a + (b - a) * gamma if gamma < 0.5 else b - (b - a) * (1.0 - gamma))
+    return tuple(out)
+
+
 def _not_found(predicted: NDArray[np.float64], reason: str, candidates: int = 0) -> HoleMatch:
     return HoleMatch(predicted.copy(), False, 0.0, 0.0, candidates, reason)
 
@@ -77,8 +97,7 @@ def match_hole(image: ArrayLike, predicted_px: ArrayLike, *, expected_radius_px:
     right, bottom = min(width, u0 + half + 1), min(height, v0 + half + 1)
     raw = img[top:bottom, left:right].astype(np.float32)
     window = cv2.GaussianBlur(raw, (3, 3), 0.7)
-    # a small hole is ~1 % of the window (one call for both: the sort is the cost)
-    dark, typical = (float(q) for q in np.percentile(window, [0.2, 60]))
+    dark, typical = _percentiles(window, 0.2, 60.0)  # a small hole is ~1 % of the window
     contrast = (typical - dark) / max(typical, 1.0)
     if contrast < MIN_CONTRAST:
         return _not_found(predicted, "no dark hole near the prediction (too little contrast)")
@@ -127,7 +146,7 @@ def match_hole(image: ArrayLike, predicted_px: ArrayLike, *, expected_radius_px:
     # typical brightness may be the background, darker than the face, which would cut the rim.
     region = cv2.dilate(blob, np.ones((5, 5), np.uint8)).astype(bool)
     ring = cv2.dilate(blob, np.ones((9, 9), np.uint8)).astype(bool) & ~region
-    face = float(np.median(raw[ring])) if ring.any() else typical
+    face = _percentiles(raw[ring], 50.0)[0] if ring.any() else typical
     yy, xx = np.nonzero(region)
     weights = (face - raw[region].astype(np.float64)).clip(min=0.0) + 1e-9
     refined = np.array([np.sum((xx + left) * weights), np.sum((yy + top) * weights)]) / weights.sum()

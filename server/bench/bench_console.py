@@ -85,9 +85,9 @@ class Plan:
 def _plan(quick: bool) -> Plan:
     if quick:
         return Plan(settle_s=2.0, rest_s=8.0, stream_s=6.0, state_calls=100, state_gap_s=0.05,
-                    selection_calls=20, render_frames=6, replay_pairs=3)
+                    selection_calls=40, render_frames=6, replay_pairs=3)
     return Plan(settle_s=3.0, rest_s=20.0, stream_s=15.0, state_calls=200, state_gap_s=0.05,
-                selection_calls=40, render_frames=20, replay_pairs=8)
+                selection_calls=200, render_frames=20, replay_pairs=8)
 
 
 def _figure(name: str, value: float, samples: int, what: str, extra: dict[str, Any], *,

@@ -69,3 +69,17 @@ def test_bad_arguments_are_refused_naming_them():
         match_hole(np.zeros((0,)), (1, 1), expected_radius_px=3.0, search_radius_px=10)
     outside = match_hole(image, (500, 60), expected_radius_px=3.0, search_radius_px=10)
     assert not outside.found and "outside" in outside.reason
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(1, 4000), st.integers(0, 2**31 - 1), st.sampled_from([np.uint8, np.float32]))
+def test_the_fast_percentiles_are_numpys(size, seed, dtype):
+    """hole_match's percentiles (one partition) give np.percentile's numbers, ties and tiny windows included."""
+    from core.vision.hole_match import _percentiles  # noqa: PLC0415
+
+    rng = np.random.default_rng(seed)
+    values = rng.integers(0, 256, size).astype(dtype)
+    if dtype is np.float32:
+        values = values + rng.random(size).astype(np.float32)
+    for q in ((0.2, 60.0), (50.0,), (0.0, 100.0)):
+        np.testing.assert_allclose(_percentiles(values, *q), np.percentile(values, q), rtol=1e-6, atol=1e-4)
