@@ -6,6 +6,7 @@ deep inside numpy never reaches a user.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -48,7 +49,7 @@ def as_finite_scalar(name: str, value: float, *, positive: bool = False) -> floa
         number = float(value)
     except (TypeError, ValueError) as error:
         raise ValueError(f"{name}: expected a number, got {value!r}") from error
-    if not np.isfinite(number):
+    if not math.isfinite(number):  # a Python float: math's test, not numpy's ufunc dispatch
         raise ValueError(f"{name}: must be finite, got {number}")
     if positive and number <= 0:
         raise ValueError(f"{name}: must be > 0, got {number}")

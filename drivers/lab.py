@@ -73,12 +73,15 @@ class Lab:
     linear: LinearAxes
     servos: tuple[ServoAxis, ServoAxis, ServoAxis, ServoAxis]
     stereo: Any  # .left, .right (Camera) and read_pair() -> (Frame, Frame)
-    rig: StereoRig
+    rig: StereoRig | None  # None only when built with require_calibration=False (see calibration_error)
     effector: EffectorConstants
     motion_table: dict[str, Any]
     world: Any = None
     twins: dict[str, Any] = field(default_factory=dict)
     endpoints: list[TwinEndpoint | InProcessEndpoint] = field(default_factory=list)
+    # Why `rig` is None (build_lab(require_calibration=False) with a missing or unreadable file):
+    # the console then runs without an active calibration until one is made and activated.
+    calibration_error: str | None = None
 
     @property
     def cameras(self) -> dict[str, Camera]:
@@ -128,14 +131,28 @@ def load_lab_config(path: str | os.PathLike[str] | None = None) -> dict[str, Any
 
 
 def build_lab(config: Mapping[str, Any] | str | os.PathLike[str] | None = None, *,
-              clock: Clock | None = None, seed: int | None = None) -> Lab:
-    """Build (not connect) the lab described by `config` (a table or a TOML path)."""
+              clock: Clock | None = None, seed: int | None = None, open_ports: bool = True,
+              require_calibration: bool = True) -> Lab:
+    """Build (not connect) the lab described by `config` (a table or a TOML path).
+
+    The console builds with `open_ports=False` (each serial port is opened by the device's connect(),
+    so an unplugged device is a device to reconnect, not a failed build) and `require_calibration=False`
+    (a missing or unreadable calibration file leaves `rig` None and says why in `calibration_error`:
+    the console must start so that its calibration page can make the file)."""
     table = dict(config) if isinstance(config, Mapping) else load_lab_config(config)
     mode = table.get("mode", "sim")
     devices = _table(table, "devices", "devices")
     effector = EffectorConstants.from_mapping(load_toml(_table(table, "effector", "effector").get("file", "effector.toml")))
     motion_table = load_toml(_table(table, "motion", "motion").get("file", "motion.toml"))
-    rig = load_stereo_rig(_table(table, "calibration", "calibration").get("file", "calibration/sim_lab.yaml"))
+    calibration_file = _table(table, "calibration", "calibration").get("file", "calibration/sim_lab.yaml")
+    rig: StereoRig | None = None
+    calibration_error: str | None = None
+    try:
+        rig = load_stereo_rig(calibration_file)
+    except ConfigError as error:  # names the file and what is wrong with it
+        if require_calibration:
+            raise
+        calibration_error = f"calibration.file: {error}"
 
     endpoints: list[TwinEndpoint | InProcessEndpoint] = []
     twins: dict[str, Any] = {}
@@ -173,12 +190,13 @@ def build_lab(config: Mapping[str, Any] | str | os.PathLike[str] | None = None, 
             return values
 
         robot_table = port_for("robot", _table(devices, "robot", "devices.robot"))
-        robot = config_from_table("robot", robot_table, where="devices.robot").build(clock=link_clock)
+        robot = config_from_table("robot", robot_table, where="devices.robot").build(clock=link_clock,
+                                                                                     open_port=open_ports)
         linear = config_from_table("linear", port_for("linear", _table(devices, "linear", "devices.linear")),
-                                   where="devices.linear").build(clock=link_clock)
+                                   where="devices.linear").build(clock=link_clock, open_port=open_ports)
         servos = tuple(
             config_from_table("servo", port_for(key, _table(devices, key, f"devices.{key}")),
-                              where=f"devices.{key}").build(clock=link_clock)
+                              where=f"devices.{key}").build(clock=link_clock, open_port=open_ports)
             for key in SERVO_KEYS
         )
         stereo = _build_cameras(devices, world, clock)
@@ -195,7 +213,7 @@ def build_lab(config: Mapping[str, Any] | str | os.PathLike[str] | None = None, 
         raise ConfigError("devices.robot: this robot driver does not carry the digital I/O the lab needs")
     return Lab(mode=mode, config=dict(table), clock=clock, robot=robot, io=io, linear=linear,
                servos=servos, stereo=stereo, rig=rig, effector=effector, motion_table=motion_table,
-               world=world, twins=twins, endpoints=endpoints)
+               world=world, twins=twins, endpoints=endpoints, calibration_error=calibration_error)
 
 
 def _build_sim_world(sim: Mapping[str, Any], *, clock: Clock, seed: int, effector: EffectorConstants):

@@ -8,6 +8,7 @@ and tears them down in reverse order. Routers live in server/routers/, one per a
 
 from __future__ import annotations
 
+import gc
 import logging
 from contextlib import asynccontextmanager
 from importlib import metadata
@@ -79,6 +80,16 @@ def _bring_up(services: Services) -> None:
     threading.Thread(target=work, name="bring-up", daemon=True).start()
 
 
+def _say_what_is_missing(lab: Any, devices: Any) -> None:
+    """One line per thing the console starts without (no traceback: these are states, not crashes)."""
+    if getattr(lab, "calibration_error", None):
+        print(f"mothership: no active calibration: {lab.calibration_error}; Apply is refused until one is made "
+              "and activated on the calibration page", flush=True)
+    for status in devices.not_connected():
+        print(f"mothership: device {status.name} disconnected: {status.error}; fix: {status.fix} "
+              "(retried in the background; the dashboard's Reconnect tries now)", flush=True)
+
+
 def _message(errors: list[dict[str, Any]]) -> str:
     parts = []
     for error in errors:
@@ -90,7 +101,8 @@ def _message(errors: list[dict[str, Any]]) -> str:
     return "; ".join(parts)
 
 
-def create_app(settings: Settings | None = None, *, lab: Any = None, executor: Any = "auto") -> FastAPI:
+def create_app(settings: Settings | None = None, *, lab: Any = None, executor: Any = "auto",
+               freeze_gc: bool = False) -> FastAPI:
     """The console app. `lab`: an already built lab (connected here if needed; its owner closes
     it). `executor`: "auto" builds server.executor.JobExecutor if present; None disables it; or give one."""
     settings = settings or Settings()
@@ -102,13 +114,18 @@ def create_app(settings: Settings | None = None, *, lab: Any = None, executor: A
         if the_lab is None:
             from drivers.lab import build_lab  # noqa: PLC0415
 
-            the_lab = build_lab(settings.config)
+            # Ports opened by each device's connect() and a missing calibration tolerated: the console
+            # starts with whatever is missing and says what (issue 19); a malformed config still fails here.
+            the_lab = build_lab(settings.config, open_ports=False, require_calibration=False)
         settings.data_dir.mkdir(parents=True, exist_ok=True)
         db = open_database(settings.data_dir / "mothership.sqlite")
         services: Services | None = None
         try:
-            if not all(getattr(d, "is_connected", True) for d in the_lab.devices):
-                the_lab.connect()
+            from server.devices import DeviceSupervisor  # noqa: PLC0415
+
+            devices = DeviceSupervisor(the_lab)
+            devices.connect_all()  # never raises: a device that does not open is shown disconnected, and retried
+            _say_what_is_missing(the_lab, devices)
             tokens = TokenStore(db)
             admin_path = ensure_admin_token(tokens, settings.data_dir)
             if admin_path is not None:
@@ -120,6 +137,11 @@ def create_app(settings: Settings | None = None, *, lab: Any = None, executor: A
             services = Services(settings=settings, lab=the_lab, db=db, tokens=tokens, cows=CowRecords(db),
                                 recorder=recorder, hub=hub, bus=bus, admin_token_path=admin_path, version=_version())
             hub.on_fault = services.fault
+            from server.device_watch import bring_up_when_connected, on_device_change  # noqa: PLC0415
+
+            services.devices = devices
+            devices.busy = lambda: bool(services.executor is not None and services.executor.state().get("busy"))
+            devices.on_change = lambda name, old, status: on_device_change(services, name, old, status)
             from server.calibration_service import calibration_service  # noqa: PLC0415 - issue 7: restore the
             calibration_service(services)  # active calibration and its stale flag before anything moves
             if executor == "auto":
@@ -138,14 +160,24 @@ def create_app(settings: Settings | None = None, *, lab: Any = None, executor: A
                                          on_update=services.draw_tracked_tips)
             services.monitor = StateMonitor(services)
             if services.executor is not None and settings.bring_up:
-                _bring_up(services)
+                bring_up_when_connected(services)  # at once, or when the last motion device connects
             hub.start()
+            devices.start()
             services.live.start()
             services.monitor.start()
             app.state.services = services
+            if freeze_gc:
+                # What start-up built (the world, the renderer's caches, viser, the drivers) lives as long as
+                # the process: moved out of the cyclic collector's sight, a full collection no longer walks
+                # ~150k objects (a 100+ ms pause of every thread, measured in selection latencies). Only for
+                # a process that serves one app: frozen objects are never collected (refcounting still frees).
+                gc.collect()
+                gc.freeze()
             yield
         finally:
             if services is not None:
+                if services.devices is not None:
+                    services.devices.stop()
                 if services.monitor is not None:
                     services.monitor.stop()
                 services.hub.stop()
@@ -211,9 +243,9 @@ def create_app(settings: Settings | None = None, *, lab: Any = None, executor: A
 
     for module in (health, auth, cameras, selection, epipolar, jobs, estop, state, cows, sim, sessions, ws):
         app.include_router(module.router, prefix=API_PREFIX)
-    from server.routers import calibration, experiments  # noqa: PLC0415 - issue 7/8 pages (engineer K2)
+    from server.routers import calibration, devices, experiments  # noqa: PLC0415 - issue 7/8 pages, issue 19
 
-    for module in (calibration, experiments):
+    for module in (calibration, experiments, devices):
         app.include_router(module.router, prefix=API_PREFIX)
 
     from drivers.config_files import web_dir  # noqa: PLC0415

@@ -160,6 +160,7 @@ class CalibrationService:
         if state.kept_T_robot_camera is not None:
             rig = rig.with_T_robot_camera(state.kept_T_robot_camera)
         self.services.lab.rig = rig
+        self.services.lab.calibration_error = None  # the console's own active calibration replaces the config's
         self.active_name = state.name
         self._set_stale(state.stale, "restored at start", persist=False)
 
@@ -176,7 +177,17 @@ class CalibrationService:
 
     def image_size(self) -> tuple[int, int]:
         rig = self.services.lab.rig
-        return int(rig.left.width_px), int(rig.left.height_px)
+        if rig is not None:
+            return int(rig.left.width_px), int(rig.left.height_px)
+        # No calibration yet (the console started without one, issue 19): the cameras say their size.
+        latest = self.services.hub.peek_latest()
+        if latest is not None:
+            return latest.left.resolution
+        try:
+            return tuple(int(x) for x in self.services.lab.stereo.left.resolution)  # type: ignore[return-value]
+        except Exception as error:  # noqa: BLE001 - a camera that is not open does not know its size
+            raise BadInput("cameras", f"no calibration and no frame from the cameras yet ({error}): connect the "
+                                      "cameras, then try again") from None
 
     def detect(self, cam: str) -> dict[str, Any]:
         self.services.camera(cam)
@@ -398,7 +409,8 @@ class CalibrationService:
     def save_run(self, run_id: int, name: str, actor: str, overwrite: bool = False) -> dict[str, Any]:
         result = self.run_calibration(run_id)
         self._check_name(name)
-        rig = result.rig.with_T_robot_camera(self.services.lab.rig.T_robot_camera)
+        active = self.services.lab.rig
+        rig = result.rig.with_T_robot_camera(None if active is None else active.T_robot_camera)
         path = self._save_named(name, rig, f"stereo calibration run {run_id}, rms {result.rms_px:.4f} px, "
                                            f"saved by {actor}; T_robot_camera copied from the active calibration "
                                            "(re-fit it after activating)", overwrite)
@@ -461,12 +473,19 @@ class CalibrationService:
     # -- activation and the stale rule ----------------------------------------------------------
 
     def status(self) -> dict[str, Any]:
-        return {"active": self.active_name, "stale": self.stale, "stale_message": STALE_MESSAGE if self.stale else None,
+        rig = self.services.lab.rig
+        try:
+            size: list[int] | None = list(self.image_size())
+        except BadInput:
+            size = None  # no calibration and no camera frame yet: the page still loads
+        return {"active": None if rig is None else self.active_name, "stale": self.stale,
+                "stale_message": STALE_MESSAGE if self.stale else None,
+                "calibration_error": getattr(self.services.lab, "calibration_error", None),
                 "restore_error": self.restore_error, "folder": str(self.user_dir),
                 "board": self.board.pattern_text, "square_mm": self.board.square_mm,
-                "image_size_px": list(self.image_size()), "captures": len(self._captures), "sim": self.services.is_sim,
-                "T_robot_camera": None if self.services.lab.rig.T_robot_camera is None
-                else np.round(self.services.lab.rig.T_robot_camera, 4).tolist()}
+                "image_size_px": size, "captures": len(self._captures), "sim": self.services.is_sim,
+                "T_robot_camera": None if rig is None or rig.T_robot_camera is None
+                else np.round(rig.T_robot_camera, 4).tolist()}
 
     def _set_stale(self, stale: bool, reason: str, *, persist: bool = True, actor: str | None = None,
                    kept_T_robot_camera: Any = None) -> None:
@@ -485,8 +504,9 @@ class CalibrationService:
         old = self.services.lab.rig
         # Keep the old T_robot_camera in the rig so selections still compute, but mark it stale:
         # it was fitted against another camera frame.
-        keep_T = old.T_robot_camera if old.T_robot_camera is not None else rig.T_robot_camera
+        keep_T = old.T_robot_camera if old is not None and old.T_robot_camera is not None else rig.T_robot_camera
         self.services.lab.rig = rig.with_T_robot_camera(keep_T)
+        self.services.lab.calibration_error = None
         self.previous_T_robot_camera = keep_T
         self.active_name = name
         self.restore_error = None
@@ -495,7 +515,7 @@ class CalibrationService:
         return self.status()
 
     def keep_transform(self, actor: str) -> dict[str, Any]:
-        if self.services.lab.rig.T_robot_camera is None:
+        if self.services.lab.rig is None or self.services.lab.rig.T_robot_camera is None:
             raise BadInput("keep", "there is no camera→robot transform to keep: run the re-fit")
         self._set_stale(False, f"old T_robot_camera kept by {actor}", actor=actor,
                         kept_T_robot_camera=self.services.lab.rig.T_robot_camera)
@@ -572,6 +592,14 @@ class CalibrationService:
             raise BadInput("points", "a point cloud needs at least 6 robot positions")
         marker = self.marker_flange_mm()
         rig = lab.rig
+        if rig is None:
+            raise BadInput("calibration", "no active stereo calibration: make one (capture, run, save) and activate "
+                                          "it before the camera→robot procedure")
+        supervisor = getattr(self.services, "devices", None)
+        robot = None if supervisor is None else supervisor.status("robot")
+        if robot is not None and robot.state != "connected":
+            raise Busy(f"the camera→robot procedure needs the robot, which is {robot.state} ({robot.port}): "
+                       f"{robot.error}; reconnect it first")
         if click is not None:
             try:
                 check_click(click, self.image_size(), "click")

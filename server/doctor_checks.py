@@ -327,18 +327,11 @@ def _hello(driver: Any, progress: Progress, what: str) -> tuple[str, str, str | 
 
 
 def _release(driver: Any) -> None:
-    """Disconnect, and close the port even when connect() failed halfway (some drivers leave it open)."""
+    """Disconnect and close the driver's port, connected or not: the doctor built it, so it closes it."""
     try:
-        driver.disconnect()
+        driver.close()
     except Exception:  # noqa: BLE001 - releasing must always finish
         pass
-    for name in ("port", "_port"):  # drivers receive their port; the doctor built it, so it closes it
-        port = getattr(driver, name, None)
-        if port is not None and hasattr(port, "close"):
-            try:
-                port.close()
-            except Exception:  # noqa: BLE001
-                pass
 
 
 def _fix_missing_port(device: SerialDevice, ports_present: Sequence[dict[str, Any]]) -> str:

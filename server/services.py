@@ -23,7 +23,7 @@ import numpy as np
 
 from server.auth import TokenStore
 from server.camera_hub import SIDES, CameraHub, FrameNotBufferedError
-from server.events import EventBus, jsonable
+from server.events import EventBus, as_plain, jsonable
 from server.executor.latch import EstopLatch
 from server.recording import Recorder
 from server.settings import Settings
@@ -70,6 +70,7 @@ class Services:
     executor: Any = None
     scene3d: Any = None
     monitor: StateMonitor | None = None
+    devices: Any = None                       # server.devices.DeviceSupervisor: each device's state and reconnects
     admin_token_path: Path | None = None
     version: str = "0"
     bringup: dict[str, Any] = field(default_factory=lambda: {"state": "not needed"})
@@ -155,8 +156,17 @@ class Services:
         except FrameNotBufferedError as error:
             raise BadInput("frame_id", str(error).removeprefix("frame_id: ")) from None
 
+    def rig(self) -> Any:
+        """The active calibration, or BadInput saying there is none (the console started without one)."""
+        rig = self.lab.rig
+        if rig is None:
+            raise BadInput("calibration", f"no active calibration ({getattr(self.lab, 'calibration_error', None)}): "
+                                          "make one on the calibration page and activate it first")
+        return rig
+
     def camera_size(self, cam: str) -> tuple[int, int]:
-        model = self.lab.rig.left if cam == "left" else self.lab.rig.right
+        rig = self.rig()
+        model = rig.left if cam == "left" else rig.right
         return int(model.width_px), int(model.height_px)
 
     def check_pixel(self, field_name: str, cam: str, u: float, v: float) -> None:
@@ -171,10 +181,11 @@ class Services:
         self.camera(cam)
         self.check_pixel("u", cam, u, v)
         pixel = np.array([u, v], dtype=np.float64)
+        rig = self.rig()
         if cam == "left":
-            points, other = self.lab.rig.epipolar_line_right(pixel), "right"
+            points, other = rig.epipolar_line_right(pixel), "right"
         else:
-            points, other = self.lab.rig.epipolar_line_left(pixel), "left"
+            points, other = rig.epipolar_line_left(pixel), "left"
         return {"cam": cam, "other": other, "pixel": [u, v], "points": np.round(points, 2).tolist()}
 
     # -- selection --------------------------------------------------------------------------------
@@ -242,7 +253,7 @@ class Services:
         }
         body["timestamp_s"] = pair.left.timestamp_s
         with phases("json"):
-            body = jsonable(body)
+            body = as_plain(body)
         with phases("record"):
             body["selection_id"] = self.recorder.record("selection", body, frame_id=pair.frame_id, actor=actor,
                                                         plain=True)
@@ -404,12 +415,21 @@ class StateMonitor:
         job = self.snapshot().get("job")
         return bool(job and job.get("running"))
 
-    def _sample_loop(self) -> None:
+    def rates_hz(self, running: bool | None = None) -> tuple[float, float]:
+        """(device sampling, WebSocket state) rates for what is happening: a job running polls the devices
+        and publishes at job_state_hz; at rest the devices are read at state_hz and the state is sent at
+        idle_state_hz (and at once on a change: `nudge`)."""
         settings = self.services.settings
+        running = self._running() if running is None else running
+        if running:
+            return settings.job_state_hz, settings.job_state_hz
+        return settings.state_hz, settings.idle_state_hz
+
+    def _sample_loop(self) -> None:
         while not self._stop.is_set():
             started = time.monotonic()
             self._sample_devices()
-            rate = settings.job_state_hz if self._running() else settings.state_hz
+            rate, _ = self.rates_hz()
             self._stop.wait(max(0.0, 1.0 / rate - (time.monotonic() - started)))
 
     def _publish_loop(self) -> None:
@@ -420,7 +440,7 @@ class StateMonitor:
             started = time.monotonic()
             snapshot = self.compose()
             running = bool(snapshot.get("job") and snapshot["job"].get("running"))
-            period = 1.0 / (settings.job_state_hz if running else settings.idle_state_hz)
+            period = 1.0 / self.rates_hz(running)[1]
             if started - last_published >= period * 0.9 or self._wake.is_set():
                 self._wake.clear()
                 self.services.bus.publish("state", snapshot, keep=False, plain=True)
@@ -443,6 +463,12 @@ class StateMonitor:
         self._sample_devices()
         return self.compose()
 
+    def _seen(self, device: str, error: BaseException | None) -> None:
+        """Tell the device supervisor (server/devices.py) how a read went: it keeps each device's state."""
+        supervisor = self.services.devices
+        if supervisor is not None:
+            supervisor.observe(device, error)
+
     def _sample_devices(self) -> None:
         started = time.perf_counter()
         lab = self.services.lab
@@ -452,18 +478,30 @@ class StateMonitor:
             T = np.asarray(lab.robot.pose(), dtype=np.float64)
             robot = {"T_robot_flange": np.round(T, 4).tolist(), "xyz_mm": np.round(T[:3, 3], 3).tolist(),
                      "moving": bool(lab.robot.is_moving)}
+            self._seen("robot", None)
         except Exception as error:  # noqa: BLE001 - a silent device is reported, not fatal
             robot = {"error": str(error)}
+            self._seen("robot", error)
         state["robot"] = robot
         effector: dict[str, Any] = {}
         try:
             effector["linear_mm"] = np.round(np.asarray(lab.linear.positions_mm(), dtype=float), 3).tolist()
+            self._seen("linear", None)
         except Exception as error:  # noqa: BLE001
             effector["linear_error"] = str(error)
-        try:
-            effector["servo_rad"] = [round(float(servo.angle_rad()), 5) for servo in lab.servos]
-        except Exception as error:  # noqa: BLE001
-            effector["servo_error"] = str(error)
+            self._seen("linear", error)
+        angles, servo_errors = [], []
+        for index, servo in enumerate(lab.servos):  # each on its own: one silent servo names itself
+            try:
+                angles.append(round(float(servo.angle_rad()), 5))
+                self._seen(f"servo_{index + 1}", None)
+            except Exception as error:  # noqa: BLE001
+                servo_errors.append(str(error))
+                self._seen(f"servo_{index + 1}", error)
+        if servo_errors:
+            effector["servo_error"] = servo_errors[0]
+        else:
+            effector["servo_rad"] = angles
         if "linear_mm" in effector and "servo_rad" in effector:
             try:
                 from core.effector import joints_from_actuators
@@ -525,12 +563,23 @@ class StateMonitor:
             except Exception as error:  # noqa: BLE001
                 state["executor"] = {"error": str(error)}
         state["job"] = job
+        sample_hz, publish_hz = self.rates_hz(bool(job and job.get("running")))
+        state["monitor"] = {"sample_hz": sample_hz, "publish_hz": publish_hz, "device_samples": self.samples,
+                            "published": self.published}
         state["faults"] = list(s.faults)[-10:]
         state["estop"] = s.estop_state(executor_state)
         state["cow"] = s.cow_tag
         state["tracker"] = s.tracker.as_json() if s.tracker is not None else None
         state["tracking"] = s.live.as_json() if s.live is not None else None
         state["bringup"] = {k: v for k, v in s.bringup.items() if k != "result"}
+        if s.devices is not None:
+            state["devices"] = s.devices.as_json()
+        state["calibration"] = {"active": lab.rig is not None, "error": getattr(lab, "calibration_error", None),
+                                "T_robot_camera": lab.rig is not None and lab.rig.T_robot_camera is not None,
+                                "stale": bool(getattr(s, "calibration_stale", False))}
+        from server.readiness import apply_blockers  # noqa: PLC0415
+
+        state["apply_blockers"] = [reason.as_json() for reason in apply_blockers(s)]
         frozen = s.hub.frozen
         latest = s.hub.peek_latest()  # the state sample must not keep the cameras busy
         state["cameras"] = {"frozen": frozen is not None, "frozen_frame_id": None if frozen is None else frozen.frame_id,

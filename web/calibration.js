@@ -38,7 +38,11 @@ function say(id, text, kind = "") {
 async function loadStatus() {
   const status = await api("GET", "/calibration");
   cal.status = status;
-  document.getElementById("active").textContent = `active: ${status.active}`;
+  // No active calibration (the console started without its file, issue 19): this page is how one is made.
+  const active = document.getElementById("active");
+  active.textContent = status.active == null ? "active: none — capture, run, save, then activate one" : `active: ${status.active}`;
+  active.className = `pill${status.active == null ? " bad" : ""}`;
+  active.title = status.calibration_error || "";
   document.getElementById("board").textContent = `board ${status.board} inner corners, ${status.square_mm} mm squares`;
   document.getElementById("stale-banner").hidden = !status.stale;
   document.getElementById("sim-tools").hidden = !status.sim;

@@ -134,6 +134,7 @@ function renderTopbar() {
     el("span", { id: "mode", class: "pill" }, "…"),
     el("span", { id: "role", class: "pill" }),
     el("span", { id: "ws-status", class: "pill off" }, "events: offline"),
+    el("a", { id: "devices", class: "pill", href: "dashboard.html#devices-panel", title: "devices and calibration" }, "devices: …"),
     ...(page.extra ? [el("span", page.extra)] : []),
     el("span", { class: "spacer" }),
     el("span", { id: "estop-status", class: "estop-status", role: "status" }),
@@ -169,7 +170,31 @@ async function fillTopbar() {
     me = await api("GET", "/auth/me");
     document.getElementById("role").textContent = `role: ${me.role}`;
   } catch (e) { if (e.status === 401) return null; }
+  watchDevices();
   return { health, me };
+}
+
+// The devices pill of the top bar (issue 19): every device connected, or which are not (and no
+// calibration), with the port, the error and the fix in its tooltip. `s` is a GET /state snapshot;
+// fillTopbar polls it, and pages with the event socket call this on each state message too.
+function showDevices(s) {
+  const pill = document.getElementById("devices");
+  if (!pill || !s || !s.devices) return;
+  const down = Object.entries(s.devices).filter(([, d]) => d.state !== "connected");
+  const noCalibration = Boolean(s.calibration && s.calibration.active === false);
+  const parts = down.map(([name, d]) => `${name} ${d.state}`);
+  if (noCalibration) parts.push("no calibration");
+  pill.textContent = parts.length ? parts.join(" · ") : "devices: connected";
+  pill.className = `pill ${parts.length ? "bad" : "good"}`;
+  const lines = down.map(([name, d]) => `${name} (${d.port}): ${d.error || d.state}${d.fix ? ` — fix: ${d.fix}` : ""}`);
+  if (noCalibration) lines.push(`no active calibration: ${s.calibration.error || "make one on the calibration page"}`);
+  pill.title = lines.join("\n") || "every device answers";
+}
+
+function watchDevices(period_ms = 3000) {
+  const look = async () => { try { showDevices(await api("GET", "/state")); } catch (e) { /* shown by the other pills */ } };
+  look();
+  return setInterval(look, period_ms);
 }
 
 // The E-stop bar every page shows: E-STOP (any signed-in role) and Reset after an E-stop.

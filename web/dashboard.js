@@ -208,6 +208,7 @@ function renderState(s) {
   const list = document.getElementById("live");
   list.replaceChildren(...rows.flatMap(([k, v]) => [el("dt", { text: k }), el("dd", { text: v })]));
   estopBar.show(Boolean(estop.latched));
+  renderDevices(s);
 
   if (robot.xyz_mm && robot.xyz_mm.length === 3) {
     const t = Date.now() / 1000;
@@ -216,6 +217,52 @@ function renderState(s) {
   }
   const tracker = s.tracker || (s.executor && s.executor.tracker);
   if (tracker && Array.isArray(tracker.tips_mm)) addTrace(tracker.tips_mm, "tracker");
+}
+
+// --- devices (issue 19): each one's state, Reconnect, Home axes, and what stops Apply ----------
+
+function renderDevices(s) {
+  showDevices(s);
+  const body = document.querySelector("#devices-table tbody");
+  if (!body || !s.devices) return;
+  const operator = ["", "operator", "admin"].includes(sessionRole());
+  body.replaceChildren(...Object.entries(s.devices).map(([name, d]) => {
+    const button = el("button", { type: "button", class: "reconnect", "data-device": name,
+      title: `Close and open ${name} now (operator role); disconnected devices are also retried by themselves` }, "Reconnect");
+    button.hidden = !operator;
+    const retry = d.state === "disconnected" && Number.isFinite(d.retry_in_s) ? ` (next try in ${fmt(d.retry_in_s, 0)} s)` : "";
+    return el("tr", {},
+      el("td", { text: name }),
+      el("td", { class: d.state === "connected" ? "good" : "bad", text: d.state + retry }),
+      el("td", { text: d.port || "—" }),
+      el("td", { text: d.since ? new Date(d.since).toLocaleTimeString() : "—" }),
+      el("td", { text: d.error ? `${d.error}${d.fix ? ` — fix: ${d.fix}` : ""}` : "" }),
+      el("td", {}, button));
+  }));
+  const bringup = s.bringup || {};
+  const calibration = s.calibration || {};
+  const blockers = Array.isArray(s.apply_blockers) ? s.apply_blockers : [];
+  const rows = [
+    ["axes", `${bringup.state || "?"}${bringup.error ? ` — ${bringup.error}` : ""}`],
+    ["calibration", calibration.active === false ? `none — ${calibration.error || ""}` : calibration.stale ? "stale camera→robot transform" : "active"],
+    ["Apply", blockers.length ? `refused: ${blockers.map((b) => b.message).join(" | ")}` : "ready"],
+  ];
+  document.getElementById("readiness").replaceChildren(...rows.flatMap(([k, v]) => [el("dt", { text: k }), el("dd", { text: v })]));
+}
+
+async function devicesAction(path, label) {
+  const status = document.getElementById("devices-status");
+  status.textContent = `${label}…`;
+  status.className = "status";
+  try {
+    await api("POST", path);
+    status.textContent = `${label}: ok`;
+    status.className = "status good";
+  } catch (e) {
+    status.textContent = `${label}: ${e.message}`;
+    status.className = "status bad";
+  }
+  try { renderState(await api("GET", "/state")); } catch (e) { /* the socket brings it */ }
 }
 
 // --- the event log ---------------------------------------------------------------------------
@@ -231,6 +278,7 @@ function summarise(type, data) {
       .filter((x) => x !== undefined && x !== null && x !== "").join(" · ");
   }
   if (type === "fault") return `${data.source || ""}: ${data.message || JSON.stringify(data)}`;
+  if (type === "device") return `${data.name}: ${data.was} → ${data.state}${data.error ? ` · ${data.error}` : ""}`;
   if (type === "estop") return `E-STOP by ${data.source || "?"}${data.errors && data.errors.length ? ` · errors: ${data.errors.join("; ")}` : ""}`;
   const text = JSON.stringify(data);
   return text.length > 240 ? `${text.slice(0, 240)}…` : text;
@@ -274,6 +322,12 @@ function onEvent(message) {
 
 async function start() {
   document.getElementById("jobs-refresh").addEventListener("click", loadJobs);
+  document.getElementById("devices-table").addEventListener("click", (event) => {
+    const name = event.target && event.target.dataset && event.target.dataset.device;
+    if (name) devicesAction(`/devices/${encodeURIComponent(name)}/reconnect`, `reconnect ${name}`);
+  });
+  document.getElementById("home-axes").addEventListener("click", () => devicesAction("/bringup", "home axes"));
+  document.getElementById("home-axes").hidden = !["", "operator", "admin"].includes(sessionRole());
   document.getElementById("trace-axis").addEventListener("change", redrawTracker);
   createPlots();
   if (!(await fillTopbar())) return;

@@ -721,7 +721,17 @@ function renderApply() {
   const button = document.getElementById("apply");
   button.hidden = !isOperator();
   button.disabled = !selectionUsable() || jobRunning() || estopLatched() || bringingUp();
-  button.title = bringingUp() ? "the lab is still being brought up (homing)" : "";
+  const blockers = applyBlockers();
+  button.title = blockers.length ? `Apply is refused now: ${blockers.join("; ")}` : bringingUp() ? "the lab is still being brought up (homing)" : "";
+  const list = document.getElementById("apply-blockers");
+  if (list) list.replaceChildren(...blockers.map((text) => el("li", { text })));
+}
+
+// What the server would refuse Apply for now (server/readiness.py, in /state): no calibration, a
+// stale transform, a device not connected, axes not homed — each in words with what to do.
+function applyBlockers() {
+  const s = state.lastState;
+  return s && Array.isArray(s.apply_blockers) ? s.apply_blockers.map((b) => b.message) : [];
 }
 
 // The server refuses Apply (409) while it homes the devices after start-up or a reset.
@@ -907,6 +917,7 @@ function onState(s) {
   if (!s || typeof s !== "object") return;
   state.lastState = s;
   estop.show(estopLatched());
+  showDevices(s);
   const faults = s.faults || [];
   document.getElementById("faults").textContent = Array.isArray(faults) && faults.length
     ? `faults: ${faults.map((f) => (typeof f === "string" ? f : f.message || f.device || JSON.stringify(f))).join("; ")}` : "";

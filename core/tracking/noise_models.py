@@ -153,11 +153,23 @@ def block_diagonal_measurement_cov(point_covs_mm2: ArrayLike) -> NDArray[np.floa
     if covs.shape == (3, 3):
         covs = np.broadcast_to(covs, (TEAT_COUNT, 3, 3))
     covs = as_array("point_covs_mm2", covs, (TEAT_COUNT, 3, 3))
+    if not _all_positive_definite(covs):  # the usual case checked at once; a failure is named block by block
+        for i, block in enumerate(covs):
+            _check_covariance(f"point_covs_mm2[{i}]", block, positive_definite=True)
     out = np.zeros((MEASUREMENT_DIM, MEASUREMENT_DIM))
     for i, block in enumerate(covs):
-        _check_covariance(f"point_covs_mm2[{i}]", block, positive_definite=True)
         out[3 * i : 3 * i + 3, 3 * i : 3 * i + 3] = block
     return out
+
+
+def _all_positive_definite(blocks: NDArray[np.float64]) -> bool:
+    """True when every (3, 3) block passes `_check_covariance(..., positive_definite=True)`: the same
+    tests, on the stack at once (a live tracker checks four blocks a frame)."""
+    magnitude = np.abs(blocks)
+    transposed = np.swapaxes(blocks, 1, 2)
+    atol = 1e-12 * np.maximum(1.0, magnitude.max(axis=(1, 2)))
+    symmetric = (np.abs(blocks - transposed) <= atol[:, None, None] + 1e-9 * np.swapaxes(magnitude, 1, 2)).all()
+    return bool(symmetric) and bool((np.linalg.eigvalsh(0.5 * (blocks + transposed)).min(axis=1) > 0).all())
 
 
 def _check_covariance(name: str, matrix: NDArray[np.float64], *, positive_definite: bool = False) -> None:

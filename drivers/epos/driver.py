@@ -151,6 +151,14 @@ class EposServo(ServoAxis):
         # Leave the drive as it is: an enabled axis keeps holding the arm where it is.
         self._port.close()
 
+    def close(self) -> None:
+        """Disconnect, and close the port even if connect() never succeeded (the port comes opened, e.g.
+        from EposServoConfig.build). connect() opens it again."""
+        try:
+            self.disconnect()
+        finally:
+            self._port.close()
+
     # -- commands --------------------------------------------------------------------------
 
     @property
@@ -469,10 +477,11 @@ class EposServoConfig:
         """Quadcounts per output-shaft turn: encoder CPT × 4 × gear ratio."""
         return self.encoder_cpt * 4 * self.gear_ratio
 
-    def build(self, *, clock: Clock | None = None) -> EposServo:
+    def build(self, *, clock: Clock | None = None, open_port: bool = True) -> EposServo:
+        """open_port=False: the port is opened by connect() (the console starts with a device unplugged)."""
         try:
             port = serial.serial_for_url(self.port, baudrate=self.baudrate, timeout=self.timeout_s,
-                                         write_timeout=self.timeout_s)
+                                         write_timeout=self.timeout_s, do_not_open=not open_port)
         except (serial.SerialException, ValueError) as error:
             raise DeviceError(self.name, f"cannot open port {self.port!r}: {error}; check the port name and "
                               "that no other program holds it") from error

@@ -92,9 +92,13 @@ class GrblLinearAxes(LinearAxes):
                 self._port.open()
         except (serial.SerialException, OSError) as error:
             raise LinkLostError(self.name, f"cannot open port {self._port.name!r}: {error}; check the path and the cable") from error
-        self._buffer.clear()
-        self._state = "Unknown"
-        self._query_status()   # proves someone grbl-like answers; raises a timeout naming the port
+        try:
+            self._buffer.clear()
+            self._state = "Unknown"
+            self._query_status()   # proves someone grbl-like answers; raises a timeout naming the port
+        except BaseException:
+            self._disconnect()     # a failed hello leaves no open port behind; connect() opens it again
+            raise
 
     def _disconnect(self) -> None:
         try:
@@ -102,6 +106,14 @@ class GrblLinearAxes(LinearAxes):
         except (serial.SerialException, OSError):
             pass
         self._state = "Unknown"
+
+    def close(self) -> None:
+        """Disconnect, and close the port even if connect() never succeeded (the port comes opened, e.g.
+        from GrblLinearConfig.build). connect() opens it again."""
+        try:
+            self.disconnect()
+        finally:
+            self._disconnect()
 
     # -- the LinearAxes API ------------------------------------------------------------------
 
@@ -380,9 +392,11 @@ class GrblLinearConfig:
     home_timeout_s: float = 60.0
     retries: int = 2
 
-    def build(self, *, clock: Clock | None = None) -> GrblLinearAxes:
+    def build(self, *, clock: Clock | None = None, open_port: bool = True) -> GrblLinearAxes:
+        """open_port=False: the port is opened by connect() (the console starts with a device unplugged)."""
         try:
-            port = serial.serial_for_url(self.port, baudrate=self.baudrate, timeout=self.status_timeout_s)
+            port = serial.serial_for_url(self.port, baudrate=self.baudrate, timeout=self.status_timeout_s,
+                                         do_not_open=not open_port)
         except (serial.SerialException, OSError, ValueError) as error:
             raise LinkLostError(self.name, f"cannot open port {self.port!r}: {error}; check devices.linear.port") from error
         return GrblLinearAxes(port, name=self.name, travel_min_mm=self.travel_min_mm, travel_max_mm=self.travel_max_mm,

@@ -21,6 +21,7 @@ counted in `stray_lines` and dropped.
 from __future__ import annotations
 
 import collections
+import contextlib
 import math
 import threading
 import time
@@ -115,23 +116,33 @@ class RobotLineDriver(RobotArm, DigitalIO):
     def _connect(self) -> None:
         if not self.port.is_open:
             self.port.open()
-        in_process = str(getattr(self.port, "portstr", "") or "").startswith("inproc://")
-        self.port.timeout = INPROC_READ_POLL_S if in_process else READ_POLL_S
-        self.port.reset_input_buffer()
-        self._link_error = None
-        self._reader_stop.clear()
-        self._reader = self.clock.start_thread(self._read_loop, name=f"{self.name}-reader")
-        self._connected = True  # requests below need it; Device.connect sets it again
         try:
+            in_process = str(getattr(self.port, "portstr", "") or "").startswith("inproc://")
+            self.port.timeout = INPROC_READ_POLL_S if in_process else READ_POLL_S
+            self.port.reset_input_buffer()
+            self._link_error = None
+            self._reader_stop.clear()
+            self._reader = self.clock.start_thread(self._read_loop, name=f"{self.name}-reader")
+            self._connected = True  # requests below need it; Device.connect sets it again
             self.refresh_status()
         except BaseException:
             self._connected = False
             self._stop_reader()
+            with contextlib.suppress(serial.SerialException, OSError):
+                self.port.close()  # a failed hello leaves no open port behind; connect() opens it again
             raise
 
     def _disconnect(self) -> None:
         self._stop_reader()
         self.port.close()
+
+    def close(self) -> None:
+        """Disconnect, and close the port even if connect() never succeeded (the port comes opened, e.g.
+        from RobotLineConfig.build). connect() opens it again."""
+        try:
+            self.disconnect()
+        finally:
+            self.port.close()
 
     def _stop_reader(self) -> None:
         self._reader_stop.set()
@@ -615,8 +626,9 @@ class RobotLineConfig:
     def channels(self) -> IOChannels:
         return IOChannels(outputs=dict(self.outputs), inputs=dict(self.inputs))
 
-    def build(self, *, clock: Clock | None = None) -> RobotLineDriver:
-        port = serial.serial_for_url(self.port, baudrate=self.baudrate, timeout=READ_POLL_S)
+    def build(self, *, clock: Clock | None = None, open_port: bool = True) -> RobotLineDriver:
+        """open_port=False: the port is opened by connect() (the console starts with a device unplugged)."""
+        port = serial.serial_for_url(self.port, baudrate=self.baudrate, timeout=READ_POLL_S, do_not_open=not open_port)
         return RobotLineDriver(port, name=self.name, workspace=self.workspace(), speeds=self.speed_limits(),
                                channels=self.channels(), timeout_s=self.timeout_s, retries=self.retries,
                                heartbeat_s=self.heartbeat_s, clock=clock)

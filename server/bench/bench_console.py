@@ -414,13 +414,18 @@ async def _default_console(console: Console, plan: Plan, rate: float, load: list
 
     await asyncio.sleep(plan.settle_s)
     _log(f"rest: {plan.rest_s:g} s, no client")
+    before = console.state().get("monitor") or {}
     rest = await _sampled(Window(console.pid), plan.rest_s)
     state = console.state()
+    after = state.get("monitor") or {}
+    polls = {"device_samples_per_s": round((after.get("device_samples", 0) - before.get("device_samples", 0))
+                                           / max(rest["seconds"], 1e-9), 2),
+             "sample_hz_setting": after.get("sample_hz"), "publish_hz_setting": after.get("publish_hz")}
     figures.append(_figure("idle_cpu_cores", rest["cores"], len(rest["cores_per_s"]),
                            "CPU of the serve process tree at rest: no client connected, no job, after bring-up",
                            {**base, "window_s": round(rest["seconds"], 2), "cores_per_s": rest["cores_per_s"],
                             "threads_cores": rest["threads_cores"],
-                            "cameras_at_rest": state.get("cameras"),
+                            "cameras_at_rest": state.get("cameras"), "device_polling_at_rest": polls,
                             "load_average_at_start": load}))
 
     counters, streams = _streams(console)

@@ -62,7 +62,19 @@ def run(args: argparse.Namespace) -> int:
 
     settings = Settings(data_dir=args.data_dir, config=args.config, host=args.host, port=args.port,
                         viser_port=args.viser_port or None, allow_remote=args.allow_remote)
-    app = create_app(settings)
+    from drivers.lab import build_lab  # noqa: PLC0415
+
+    # Built here, before the server starts, so a malformed config is one line naming the key (exit 2,
+    # a ConfigError) rather than a failed start-up; nothing is opened yet. A missing device or
+    # calibration file is not an error: the console starts and shows it (issue 19).
+    lab = build_lab(args.config, open_ports=False, require_calibration=False)
+    try:
+        return _serve(args, create_app(settings, lab=lab, freeze_gc=True), uvicorn)
+    finally:
+        lab.close()
+
+
+def _serve(args: argparse.Namespace, app, uvicorn) -> int:
     shown = "127.0.0.1" if args.host in ("0.0.0.0", "::") else args.host
     print(f"mothership: console at http://{shown}:{args.port}/  (API docs: /docs)", flush=True)
     token_file = args.data_dir / "admin-token"

@@ -1,4 +1,5 @@
-"""POST /api/v1/apply → a job id (409 busy or E-stop latched, 422 no valid plan);
+"""POST /api/v1/apply → a job id (409 busy, E-stop latched, or what is missing — server/readiness.py: no
+calibration, a device not connected, axes not homed — each in `reasons`; 422 stale transform, no valid plan);
 GET /api/v1/jobs, GET /api/v1/jobs/{id} (steps, timings, per-cup outcome). The executor
 (server/executor) runs the plan; this router only hands it the latest selection."""
 
@@ -7,6 +8,7 @@ from __future__ import annotations
 from typing import Any
 
 from fastapi import APIRouter, HTTPException
+from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field
 
 from server.auth import Operator, Viewer
@@ -39,8 +41,12 @@ def _as_dict(job: Any) -> dict:
 @router.post("/apply", status_code=202)
 def apply(principal: Operator, services: ServicesDep, body: Apply | None = None) -> dict:
     executor = _executor(services)
-    if getattr(services, "calibration_stale", False):  # a new stereo calibration was activated (issue 7)
-        raise HTTPException(422, "camera→robot transform is stale: run the re-fit")
+    from server.readiness import apply_blockers, refusal  # noqa: PLC0415
+
+    blockers = apply_blockers(services)  # no calibration, stale transform, a device not connected, not homed
+    if blockers:
+        status, content = refusal(blockers)
+        return JSONResponse(status_code=status, content=content)
     result, selection = services.selection_result, services.selection
     if result is None or selection is None:
         raise BadInput("selection", "no selection yet: POST /api/v1/selection first")
@@ -49,8 +55,6 @@ def apply(principal: Operator, services: ServicesDep, body: Apply | None = None)
                                        f"({selection.get('selection_id')}); select again")
     if services.estop_state().get("latched"):
         raise HTTPException(409, "E-stop is latched: POST /api/v1/reset first")
-    if services.bringup.get("state") == "running":
-        raise HTTPException(409, "the lab is still being brought up (homing); try again in a few seconds")
     if not selection.get("usable", False):
         reasons = list((selection.get("placement") or {}).get("reasons") or [])
         verdict = selection.get("misidentification") or {}

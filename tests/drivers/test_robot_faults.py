@@ -41,6 +41,22 @@ def test_no_answer_times_out_within_bounds_and_names_the_device():
         rig.driver.ping()  # the link is usable again
 
 
+def test_a_failed_hello_leaves_no_open_port_and_close_closes_it_unconnected():
+    with robot_rig(connect=False, timeout_s=0.1, retries=1) as rig:
+        port = rig.driver.port
+        assert port.is_open  # opened by serial_for_url, as RobotLineConfig.build does
+        rig.driver.close()  # never connected: the doctor's way to release it
+        assert not port.is_open
+        rig.twin.inject_no_answer(2)  # STATUS and its one retry
+        with pytest.raises(DeviceTimeoutError, match=r"^robot: no answer to STATUS after 2 attempts"):
+            rig.driver.connect()
+        assert not rig.driver.is_connected and not port.is_open
+        rig.driver.connect()  # the controller answers again: the port opens again
+        assert port.is_open and rig.driver.refresh_status() == "IDLE"
+        rig.driver.close()
+        assert not rig.driver.is_connected and not port.is_open
+
+
 def test_garbage_once_is_retried_and_garbage_always_is_a_protocol_error():
     with robot_rig(retries=1) as rig:
         rig.twin.inject_garbage(1)

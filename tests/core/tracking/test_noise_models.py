@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from core.tracking import (
@@ -76,3 +76,27 @@ def test_measurement_cov_from_errors_and_block_diagonal():
 def test_bad_inputs_raise_naming_the_argument(call, name):
     with pytest.raises(ValueError, match=name):
         call()
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 3), st.sampled_from(["asymmetric", "singular", "negative"]), st.integers(0, 2**31 - 1))
+def test_a_bad_block_of_the_measurement_covariance_is_named(bad, kind, seed):
+    """The four blocks are checked together; a bad one is still named by its index, good ones pass."""
+    from core.tracking.noise_models import block_diagonal_measurement_cov  # noqa: PLC0415
+
+    rng = np.random.default_rng(seed)
+    blocks = []
+    for _ in range(4):
+        a = rng.normal(size=(3, 3))
+        blocks.append(a @ a.T + 0.1 * np.eye(3))
+    good = block_diagonal_measurement_cov(np.array(blocks))
+    for i in range(4):
+        np.testing.assert_array_equal(good[3 * i:3 * i + 3, 3 * i:3 * i + 3], blocks[i])
+    if kind == "asymmetric":
+        blocks[bad][0, 1] += 1e-3
+    elif kind == "singular":
+        blocks[bad] = np.diag([1.0, 1.0, 0.0])
+    else:
+        blocks[bad] = -blocks[bad]
+    with pytest.raises(ValueError, match=rf"point_covs_mm2\[{bad}\]"):
+        block_diagonal_measurement_cov(np.array(blocks))

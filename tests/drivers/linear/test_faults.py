@@ -40,6 +40,25 @@ def test_silent_controller_times_out_with_bounded_retries(rig):
     assert rig.driver.status().state in ("Run", "Idle")     # the truth comes back with the first answer
 
 
+def test_a_failed_hello_leaves_no_open_port_and_close_closes_it_unconnected():
+    rig = open_rig(connect=False)
+    try:
+        assert rig.port.is_open  # opened by serial_for_url, as GrblLinearConfig.build does
+        rig.driver.close()  # never connected: the doctor's way to release it
+        assert not rig.port.is_open
+        rig.twin.inject_fault("no_answer", count=None)
+        with pytest.raises(DeviceTimeoutError, match=r"linear-test: no status report .*check the port"):
+            rig.driver.connect()
+        assert not rig.driver.is_connected and not rig.port.is_open
+        rig.twin.clear_faults()
+        rig.driver.connect()  # the controller answers again: the port opens again
+        assert rig.port.is_open and rig.driver.state != "Unknown"
+        rig.driver.close()
+        assert not rig.driver.is_connected and not rig.port.is_open
+    finally:
+        rig.close()
+
+
 def test_garbage_answer_is_retried_then_a_protocol_error(rig):
     rig.twin.inject_fault("garbage", count=1)
     assert rig.driver.status().state == "Idle"              # one garbled report, retried

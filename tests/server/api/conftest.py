@@ -50,12 +50,19 @@ def start_console(tmp_path_factory, **overrides) -> tuple[Console, TestClient]:
 
 
 @pytest.fixture(scope="module")
-def console(tmp_path_factory):
-    console, client = start_console(tmp_path_factory)
+def console(request, tmp_path_factory):
+    """The module's console; a module sets `CONSOLE_SETTINGS = {...}` (start_console's overrides, e.g.
+    camera_min_period_s or viser_port) to start it otherwise."""
+    console, client = start_console(tmp_path_factory, **getattr(request.module, "CONSOLE_SETTINGS", {}))
     try:
         yield console
     finally:
         client.__exit__(None, None, None)
+
+
+def call(console, method: str, path: str, role: str | None = "operator", body=None):
+    """One request to the console as `role` (None: no token), `body` sent as JSON."""
+    return console.client.request(method, path, headers=console.headers(role), json=body)
 
 
 def wait_run(console, path: str, timeout_s: float = 60.0) -> dict:

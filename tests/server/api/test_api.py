@@ -187,6 +187,13 @@ def test_selection_of_the_true_tips_is_within_a_millimetre_and_recorded(console)
         "SELECT kind, frame_id, data_json FROM session_records WHERE id = ?", (result["selection_id"],)).fetchone()
     assert row["kind"] == "selection" and row["frame_id"] == body["frame_id"]
     assert json.loads(row["data_json"])["teats"][0]["robot_mm"] == result["teats"][0]["robot_mm"]
+    # the response says where its time went: the app's, then each step's (server/timing.py)
+    from server.bench.console_probe import server_phases_ms  # noqa: PLC0415
+
+    phases = server_phases_ms({"server-timing": answer.headers["server-timing"]})
+    assert answer.headers["server-timing"].startswith("app;dur=")
+    assert {"app", "thread", "select", "estimate", "record", "track", "follow", "encode"} <= set(phases), phases
+    assert phases["app"] >= phases["thread"] >= phases["select"] >= phases["estimate"] > 0
 
 
 def test_snap_refines_a_click_near_the_hole(console):
@@ -458,6 +465,10 @@ def test_apply_runs_a_job_with_live_state_and_estop_stops_the_next(console):
     return_cups_to_stand(console.services.lab)
     assert request(console, "POST", "/api/v1/cows/DAISY-3/arrive", "operator").status_code == 200
     assert request(console, "POST", "/api/v1/selection", "operator", true_selection(console)).status_code == 200
+    settings = console.services.settings
+    at_rest = request(console, "GET", "/api/v1/state", "viewer").json()["monitor"]
+    # at rest the devices are read at state_hz and the state sent at idle_state_hz; a job raises both
+    assert (at_rest["sample_hz"], at_rest["publish_hz"]) == (settings.state_hz, settings.idle_state_hz)
     with console.client.websocket_connect("/api/v1/ws", headers=console.headers("viewer")) as ws:
         ws.receive_json()
         started = request(console, "POST", "/api/v1/apply", "operator")
@@ -470,6 +481,8 @@ def test_apply_runs_a_job_with_live_state_and_estop_stops_the_next(console):
             message = ws.receive_json()
             if message["type"] == "state" and (message["data"].get("job") or {}).get("running"):
                 state_times.append(message["t"])
+                rates = message["data"]["monitor"]
+                assert (rates["sample_hz"], rates["publish_hz"]) == (settings.job_state_hz, settings.job_state_hz)
             elif message["type"] == "job":
                 job_events.append(message["data"].get("type"))
         assert len(state_times) >= 2 and (state_times[-1] - state_times[0]) / (len(state_times) - 1) <= 0.12

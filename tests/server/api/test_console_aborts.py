@@ -14,27 +14,15 @@ from core.planning.envelope import envelope_violations, legs_envelope
 from core.planning.limits import MotionLimits
 from core.placement import plan_placement
 from server.executor import return_cups_to_stand
-from tests.server.api.conftest import start_console
+from tests.server.api.conftest import call
 from tests.waiting import wait_for
 
 FINAL = ("done", "aborted", "fault", "estopped")
-
-
-@pytest.fixture(scope="module")
-def console(tmp_path_factory):
-    console, client = start_console(tmp_path_factory, camera_min_period_s=0.2)
-    try:
-        yield console
-    finally:
-        client.__exit__(None, None, None)
-
-
-def _call(console, method, path, role="operator", body=None):
-    return console.client.request(method, path, headers=console.headers(role), json=body)
+CONSOLE_SETTINGS = {"camera_min_period_s": 0.2}
 
 
 def _job(console, job_id: str) -> dict:
-    return _call(console, "GET", f"/api/v1/jobs/{job_id}", "viewer").json()
+    return call(console, "GET", f"/api/v1/jobs/{job_id}", "viewer").json()
 
 
 def _select_on_a_new_pair(console, tag: str, seed: int) -> dict:
@@ -43,22 +31,22 @@ def _select_on_a_new_pair(console, tag: str, seed: int) -> dict:
     before = console.frame_id()
     frame_id = wait_for(lambda: console.frame_id() > before + 1 and console.frame_id(), timeout_s=30.0,
                         what="a pair rendered after the scene was set", poll_s=0.05)
-    truth = _call(console, "GET", f"/api/v1/sim/projections?frame_id={frame_id}", "viewer").json()
+    truth = call(console, "GET", f"/api/v1/sim/projections?frame_id={frame_id}", "viewer").json()
     rng = np.random.default_rng(seed)
     body = {"frame_id": truth["frame_id"], "snap": False,
             "left": (np.array(truth["left"]) + rng.normal(0.0, 0.5, (4, 2))).tolist(),
             "right": (np.array(truth["right"]) + rng.normal(0.0, 0.5, (4, 2))).tolist()}
-    selected = _call(console, "POST", "/api/v1/selection", body=body)
+    selected = call(console, "POST", "/api/v1/selection", body=body)
     assert selected.status_code == 200, selected.text
     selection = selected.json()
-    wait_for(lambda: (t := _call(console, "GET", "/api/v1/state", "viewer").json()["tracking"])
+    wait_for(lambda: (t := call(console, "GET", "/api/v1/state", "viewer").json()["tracking"])
              and t.get("cow") == tag and t.get("following") and t.get("time_s", -1.0) > selection["timestamp_s"]
              and all(t.get("measured", [])), timeout_s=60.0, what="the tracker following all four tips", poll_s=0.1)
     return selection
 
 
 def _apply(console) -> str:
-    started = _call(console, "POST", "/api/v1/apply")
+    started = call(console, "POST", "/api/v1/apply")
     assert started.status_code == 202, started.text
     assert started.json()["teats_tracked"] is True
     return started.json()["job_id"]
@@ -123,14 +111,14 @@ def _assert_every_cup_accounted_for(job: dict) -> None:
     "re-attach retries at offsets, and the job ends 'done' with '0 of 4 cups on' instead of aborting"))
 def test_the_teats_jumping_15_mm_mid_rise_abort_the_job_which_retracts_clear_of_the_legs(console):
     return_cups_to_stand(console.services.lab)
-    assert _call(console, "POST", "/api/v1/cows/JUMP-1/arrive").status_code == 200
-    tips = np.array(_call(console, "GET", "/api/v1/sim/truth", "viewer").json()["tips_mm"])
-    assert _call(console, "PUT", "/api/v1/sim/teats", body={"tips_mm": tips.tolist()}).status_code == 200  # the rig
+    assert call(console, "POST", "/api/v1/cows/JUMP-1/arrive").status_code == 200
+    tips = np.array(call(console, "GET", "/api/v1/sim/truth", "viewer").json()["tips_mm"])
+    assert call(console, "PUT", "/api/v1/sim/teats", body={"tips_mm": tips.tolist()}).status_code == 200  # the rig
     _select_on_a_new_pair(console, "JUMP-1", seed=11)
     job_id = _apply(console)
     _wait_rise(console, job_id)
     sampler = EffectorSampler(console.services.lab)
-    jumped = _call(console, "PUT", "/api/v1/sim/teats", body={"tips_mm": (tips + [15.0, 0.0, 0.0]).tolist()})
+    jumped = call(console, "PUT", "/api/v1/sim/teats", body={"tips_mm": (tips + [15.0, 0.0, 0.0]).tolist()})
     assert jumped.status_code == 200, jumped.text
     try:
         job = wait_for(lambda: (j := _job(console, job_id))["state"] in FINAL and j, timeout_s=120.0,
@@ -149,15 +137,15 @@ def test_the_teats_jumping_15_mm_mid_rise_abort_the_job_which_retracts_clear_of_
 
 def test_the_cow_moving_mid_rise_aborts_the_job_on_the_cow_movement_input(console):
     return_cups_to_stand(console.services.lab)
-    assert _call(console, "POST", "/api/v1/sim/cow", body={"seed": 21}).status_code == 200
-    assert _call(console, "POST", "/api/v1/cows/STEP-21/arrive").status_code == 200
-    refused = _call(console, "POST", "/api/v1/sim/cow/movement", body={"displacement_mm": [0, 0, 500]})
+    assert call(console, "POST", "/api/v1/sim/cow", body={"seed": 21}).status_code == 200
+    assert call(console, "POST", "/api/v1/cows/STEP-21/arrive").status_code == 200
+    refused = call(console, "POST", "/api/v1/sim/cow/movement", body={"displacement_mm": [0, 0, 500]})
     assert refused.status_code == 422 and "displacement_mm" in refused.text
     _select_on_a_new_pair(console, "STEP-21", seed=21)
     job_id = _apply(console)
     _wait_rise(console, job_id)
     # a small step (under the teat-movement threshold): what stops the job is the sensor, not the tracker
-    moved = _call(console, "POST", "/api/v1/sim/cow/movement",
+    moved = call(console, "POST", "/api/v1/sim/cow/movement",
                   body={"kind": "step", "displacement_mm": [3.0, 0.0, 0.0], "duration_s": 0.5})
     assert moved.status_code == 200, moved.text
     job = wait_for(lambda: (j := _job(console, job_id))["state"] in FINAL and j, timeout_s=120.0,
@@ -169,7 +157,7 @@ def test_the_cow_moving_mid_rise_aborts_the_job_on_the_cow_movement_input(consol
 
 
 def test_a_movement_needs_a_cow_in_the_stall(console):
-    tips = _call(console, "GET", "/api/v1/sim/truth", "viewer").json()["tips_mm"]
-    assert _call(console, "PUT", "/api/v1/sim/teats", body={"tips_mm": tips}).status_code == 200  # the rig
-    refused = _call(console, "POST", "/api/v1/sim/cow/movement", body={"displacement_mm": [3, 0, 0]})
+    tips = call(console, "GET", "/api/v1/sim/truth", "viewer").json()["tips_mm"]
+    assert call(console, "PUT", "/api/v1/sim/teats", body={"tips_mm": tips}).status_code == 200  # the rig
+    refused = call(console, "POST", "/api/v1/sim/cow/movement", body={"displacement_mm": [3, 0, 0]})
     assert refused.status_code == 409 and "no cow in the stall" in refused.text

@@ -5,28 +5,16 @@ the world's truth (`/api/v1/sim/*`) only scores."""
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from server.executor import return_cups_to_stand
-from tests.server.api.conftest import start_console
+from tests.server.api.conftest import call
 from tests.waiting import wait_for
 
-
-@pytest.fixture(scope="module")
-def console(tmp_path_factory):
-    console, client = start_console(tmp_path_factory, camera_min_period_s=0.2, viser_port=0)  # a real 3D view
-    try:
-        yield console
-    finally:
-        client.__exit__(None, None, None)
-
-
-def _call(console, method, path, role="operator", body=None):
-    return console.client.request(method, path, headers=console.headers(role), json=body)
+CONSOLE_SETTINGS = {"camera_min_period_s": 0.2, "viser_port": 0}  # a real 3D view
 
 
 def _tracking(console) -> dict:
-    return _call(console, "GET", "/api/v1/state", "viewer").json()["tracking"]
+    return call(console, "GET", "/api/v1/state", "viewer").json()["tracking"]
 
 
 def _tracking_of(console, selection: dict, what: str) -> dict:
@@ -37,17 +25,17 @@ def _tracking_of(console, selection: dict, what: str) -> dict:
 
 
 def _select_true_tips(console, seed: int, tag: str) -> dict:
-    assert _call(console, "POST", "/api/v1/sim/cow", body={"seed": seed}).status_code == 200
-    assert _call(console, "POST", f"/api/v1/cows/{tag}/arrive").status_code == 200
+    assert call(console, "POST", "/api/v1/sim/cow", body={"seed": seed}).status_code == 200
+    assert call(console, "POST", f"/api/v1/cows/{tag}/arrive").status_code == 200
     before = console.frame_id()  # rendered, perhaps, before she came in: click on a pair of her
     frame_id = wait_for(lambda: console.frame_id() > before + 1 and console.frame_id(), timeout_s=30.0,
                         what="a pair rendered after the cow came in", poll_s=0.05)
-    truth = _call(console, "GET", f"/api/v1/sim/projections?frame_id={frame_id}", "viewer").json()
+    truth = call(console, "GET", f"/api/v1/sim/projections?frame_id={frame_id}", "viewer").json()
     rng = np.random.default_rng(seed)  # a careful operator: 0.5 px from the true holes
     body = {"frame_id": truth["frame_id"], "snap": False,
             "left": (np.array(truth["left"]) + rng.normal(0.0, 0.5, (4, 2))).tolist(),
             "right": (np.array(truth["right"]) + rng.normal(0.0, 0.5, (4, 2))).tolist()}
-    selected = _call(console, "POST", "/api/v1/selection", body=body)
+    selected = call(console, "POST", "/api/v1/selection", body=body)
     assert selected.status_code == 200, selected.text
     return selected.json()
 
@@ -58,7 +46,7 @@ def test_after_a_selection_every_new_pair_is_measured_on_the_holes(console):
     later = wait_for(lambda: (t := _tracking(console)) and t.get("pairs", 0) >= 3 and t.get("rate_hz") and t,
                      timeout_s=30.0, what="three tracked pairs and a rate", poll_s=0.1)
     assert first["following"] and first["cow"] == "TRACK-3" and first["stopped"] is None
-    truth = _call(console, "GET", f"/api/v1/sim/projections?frame_id={first['frame_id']}", "viewer").json()
+    truth = call(console, "GET", f"/api/v1/sim/projections?frame_id={first['frame_id']}", "viewer").json()
     error_px = np.concatenate([np.linalg.norm(np.array(first["pixels"][side]) - np.array(truth[side]), axis=1)
                                for side in ("left", "right")])
     # On the holes themselves, not on the 0.5 px clicks: ~0.03 px, except where the render put a glint
@@ -88,7 +76,7 @@ def test_the_3d_view_draws_the_tracked_tips(console):
 
 def test_a_new_cow_stops_the_tracking_until_her_teats_are_selected(console):
     _tracking_of(console, _select_true_tips(console, 4, "TRACK-4"), "tracking")
-    assert _call(console, "POST", "/api/v1/cows/TRACK-5/arrive").status_code == 200
+    assert call(console, "POST", "/api/v1/cows/TRACK-5/arrive").status_code == 200
     stopped = wait_for(lambda: (t := _tracking(console)) and not t["following"] and t, timeout_s=10.0,
                        what="the state to say the tracking stopped", poll_s=0.1)  # /state is sampled
     assert "TRACK-5 arrived" in stopped["stopped"]
@@ -100,11 +88,11 @@ def test_apply_on_a_swaying_cow_follows_the_tracked_teats_and_accounts_for_every
     effector hides the tips from the cameras during the rise; see the issue's closing note)."""
     return_cups_to_stand(console.services.lab)
     _tracking_of(console, _select_true_tips(console, 6, "TRACK-6"), "all four tips tracked")
-    started = _call(console, "POST", "/api/v1/apply")
+    started = call(console, "POST", "/api/v1/apply")
     assert started.status_code == 202, started.text
     assert started.json()["teats_tracked"] is True
     job_id = started.json()["job_id"]
-    job = wait_for(lambda: (j := _call(console, "GET", f"/api/v1/jobs/{job_id}", "viewer").json()).get("state")
+    job = wait_for(lambda: (j := call(console, "GET", f"/api/v1/jobs/{job_id}", "viewer").json()).get("state")
                    in ("done", "aborted", "fault") and j, timeout_s=180.0, what="the job's end", poll_s=0.2)
     assert job["state"] == "done", job.get("reason")
     outcome, cups = job["outcome"], job["cups"]
