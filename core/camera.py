@@ -23,7 +23,9 @@ points filters them first with `in_front(points_cam)`.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -34,6 +36,7 @@ from core.validation import as_array, as_finite_scalar, as_points
 # normalized units (1e-15 ≈ 3e-12 px at fc ≈ 2600 px), or after this many iterations.
 _UNDISTORT_TOL = 1e-15
 _UNDISTORT_MAX_ITER = 50
+_SCALAR_UNDISTORT_MAX_POINTS = 8  # up to this many points, undistorted on Python floats
 
 
 @dataclass(frozen=True, eq=False)
@@ -172,36 +175,13 @@ class CameraModel:
         target = np.column_stack([x_d, y_d])
         if not np.any(self.kc):
             return target
-        k1, k2, p1, p2, k3 = (float(k) for k in self.kc)
-        x, y = x_d.copy(), y_d.copy()
-        for _ in range(5):  # a few fixed-point steps: a good start for Newton
-            r2 = x * x + y * y
-            radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-            dx = 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
-            dy = p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
-            x, y = (x_d - dx) / radial, (y_d - dy) / radial
-        # Newton on x and y as separate arrays, the 2×2 Jacobian (that of `_distort`) inverted in closed
-        # form: the same steps as a batched solve, without its per-call cost (every triangulation and
-        # every tracked pair undistorts)
-        for _ in range(_UNDISTORT_MAX_ITER):
-            xx, yy, xy = x * x, y * y, x * y
-            r2 = xx + yy
-            radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-            error_x = radial * x + 2.0 * p1 * xy + p2 * (r2 + 2.0 * xx) - x_d
-            error_y = radial * y + p1 * (r2 + 2.0 * yy) + 2.0 * p2 * xy - y_d
-            d_radial = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)
-            j_xx = radial + 2.0 * xx * d_radial + 2.0 * p1 * y + 6.0 * p2 * x
-            j_xy = 2.0 * xy * d_radial + 2.0 * p1 * x + 2.0 * p2 * y   # = j_yx
-            j_yy = radial + 2.0 * yy * d_radial + 6.0 * p1 * y + 2.0 * p2 * x
-            det = j_xx * j_yy - j_xy * j_xy
-            step_x = (j_yy * error_x - j_xy * error_y) / det
-            step_y = (j_xx * error_y - j_xy * error_x) / det
-            x, y = x - step_x, y - step_y
-            if not (np.isfinite(x).all() and np.isfinite(y).all()):
-                raise ValueError("pixels: undistortion diverged; the pixels lie far outside the "
-                                 "region where the distortion model is invertible")
-            if max(np.abs(step_x).max(initial=0.0), np.abs(step_y).max(initial=0.0)) < _UNDISTORT_TOL:
-                break
+        kc = tuple(float(k) for k in self.kc)
+        if len(px) <= _SCALAR_UNDISTORT_MAX_POINTS:
+            # A few points (a selection's four, one tracked tip): the same iteration on Python floats, a
+            # point at a time, is several times faster than numpy's per-call cost on 4-element arrays
+            points = [_invert_distortion(u, v, kc) for u, v in zip(x_d.tolist(), y_d.tolist())]
+            return np.array(points, dtype=np.float64).reshape(-1, 2)
+        x, y = _invert_distortion(x_d, y_d, kc)
         return np.column_stack([x, y])
 
     # --- helpers for callers ----------------------------------------------------------------
@@ -252,6 +232,48 @@ class CameraModel:
         J[:, 1, 0] = 2.0 * xy * d_radial + 2.0 * p1 * x + 2.0 * p2 * y
         J[:, 1, 1] = radial + 2.0 * yy * d_radial + 6.0 * p1 * y + 2.0 * p2 * x
         return distorted, J
+
+
+def _invert_distortion(x_d: Any, y_d: Any, kc: tuple[float, float, float, float, float]) -> tuple[Any, Any]:
+    """Undistorted normalized (x, y) of distorted (x_d, y_d): floats, or arrays of points iterated together.
+
+    Bouguet's fixed-point start (x = (x_d − tangential)/radial, as comp_distortion_oulu.m), then Newton
+    steps with the 2×2 Jacobian of `CameraModel._distort` inverted in closed form, until a step is below
+    _UNDISTORT_TOL (~1e-12 px even in the corners, where the fixed point alone converges slowly)."""
+    k1, k2, p1, p2, k3 = kc
+    x, y = x_d, y_d
+    for _ in range(5):  # a few fixed-point steps: a good start for Newton
+        r2 = x * x + y * y
+        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        dx = 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+        dy = p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+        x, y = (x_d - dx) / radial, (y_d - dy) / radial
+    scalar = not isinstance(x, np.ndarray)
+    for _ in range(_UNDISTORT_MAX_ITER):
+        xx, yy, xy = x * x, y * y, x * y
+        r2 = xx + yy
+        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        error_x = radial * x + 2.0 * p1 * xy + p2 * (r2 + 2.0 * xx) - x_d
+        error_y = radial * y + p1 * (r2 + 2.0 * yy) + 2.0 * p2 * xy - y_d
+        d_radial = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)
+        j_xx = radial + 2.0 * xx * d_radial + 2.0 * p1 * y + 6.0 * p2 * x
+        j_xy = 2.0 * xy * d_radial + 2.0 * p1 * x + 2.0 * p2 * y   # = j_yx
+        j_yy = radial + 2.0 * yy * d_radial + 6.0 * p1 * y + 2.0 * p2 * x
+        det = j_xx * j_yy - j_xy * j_xy
+        step_x = (j_yy * error_x - j_xy * error_y) / det
+        step_y = (j_xx * error_y - j_xy * error_x) / det
+        x, y = x - step_x, y - step_y
+        if scalar:
+            finite, largest = math.isfinite(x) and math.isfinite(y), max(abs(step_x), abs(step_y))
+        else:
+            finite = bool(np.isfinite(x).all() and np.isfinite(y).all())
+            largest = max(np.abs(step_x).max(initial=0.0), np.abs(step_y).max(initial=0.0))
+        if not finite:
+            raise ValueError("pixels: undistortion diverged; the pixels lie far outside the "
+                             "region where the distortion model is invertible")
+        if largest < _UNDISTORT_TOL:
+            break
+    return x, y
 
 
 def _frozen(array: NDArray[np.float64]) -> NDArray[np.float64]:

@@ -17,6 +17,7 @@ click σ) are refused as a misidentification would be.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -217,14 +218,15 @@ def verdict_to_json(verdict: MisidVerdict | None) -> dict[str, Any]:
 
 def placement_to_json(placement: Placement) -> dict[str, Any]:
     arms = []
+    targets, positions = _list(placement.cup_targets_mm), _list(placement.cup_positions_mm)  # one rounding each
     for index, solution in enumerate(placement.arm_solutions):
         arms.append({
             "arm": index + 1,
             "reachable": bool(solution.reachable),
             "linear_mm": round(float(solution.x_L_mm), 3),
             "theta_deg": round(float(np.degrees(solution.theta_rad)), 3),
-            "cup_target_mm": _list(placement.cup_targets_mm[index]),
-            "cup_position_mm": _list(placement.cup_positions_mm[index]),
+            "cup_target_mm": targets[index],
+            "cup_position_mm": positions[index],
             "reasons": list(solution.reasons),
         })
     return {
@@ -238,21 +240,24 @@ def placement_to_json(placement: Placement) -> dict[str, Any]:
 
 
 def selection_to_json(result: SelectionResult) -> dict[str, Any]:
+    # each quantity of the four teats rounded as one array (a rounding per value costs more than the rest)
+    camera = _list([t.camera_mm for t in result.teats])
+    robot = _list([t.robot_mm for t in result.teats])
+    sigma = _list([t.sigma_mm for t in result.teats], 4)
     return {
         "frame_id": result.frame_id,
         "method": result.method,
         "sigma_px": result.sigma_px,
         "teats": [
-            {"id": t.teat, "camera_mm": _list(t.camera_mm), "robot_mm": _list(t.robot_mm),
-             "sigma_mm": _list(t.sigma_mm, 4),
-             "residual_px": [None if not np.isfinite(r) else round(float(r), 4) for r in t.residual_px],
+            {"id": t.teat, "camera_mm": camera[i], "robot_mm": robot[i], "sigma_mm": sigma[i],
+             "residual_px": [None if not math.isfinite(r) else round(r, 4) for r in t.residual_px.tolist()],
              "source": t.source}
-            for t in result.teats
+            for i, t in enumerate(result.teats)
         ],
         "tips_robot_mm": _list(result.tips_robot_mm),
         "misidentification": verdict_to_json(result.misid),
         "placement": placement_to_json(result.placement),
         "usable": result.usable,
-        "reprojected_px": {side: [None if not np.all(np.isfinite(p)) else _list(p, 3) for p in pixels]
+        "reprojected_px": {side: [None if not all(math.isfinite(x) for x in p) else p for p in _list(pixels, 3)]
                            for side, pixels in result.reprojected_px.items()},
     }

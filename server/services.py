@@ -361,7 +361,8 @@ class StateMonitor:
 
     - the sampler reads the drivers (robot pose, linear axes, servos, I/O: serial round trips) as
       often as `state_hz` allows — under load one sample can take longer than a tick;
-    - the publisher composes a snapshot every 1/`job_state_hz` s from the latest device sample plus
+    - the publisher composes a snapshot (every 1/`job_state_hz` s while a job runs, at the device
+      sampling rate at rest, and at once on `nudge`) from the latest device sample plus
       what is known in memory (the executor's job and latch, the cups, faults, cameras), keeps it for
       GET /state (no request waits on a device) and sends it on the WebSocket at `job_state_hz`
       (≥ 10 Hz) while a job runs and at `idle_state_hz` otherwise. `devices_age_s` says how old the
@@ -451,10 +452,13 @@ class StateMonitor:
                         self.services.scene3d.update(snapshot)  # the sample just taken: no second device read
                     except Exception:  # noqa: BLE001
                         log.exception("scene3d update failed")
-            # absolute ticks: a slow compose delays one message, not the whole rate
-            next_tick += 1.0 / settings.job_state_hz
+            # At rest compose as often as the devices are read (nothing newer to show between; each
+            # snapshot is a few hundred objects for the collector), while a job runs at its rate. Absolute
+            # ticks: a slow compose delays one message, not the whole rate.
+            tick_s = 1.0 / (settings.job_state_hz if running else max(self.rates_hz(False)))
+            next_tick += tick_s
             now = time.monotonic()
-            if next_tick < now - 1.0 / settings.job_state_hz:
+            if next_tick < now - tick_s:
                 next_tick = now  # far behind (a stall): start again from now
             self._wake.wait(max(0.0, next_tick - now))
 

@@ -149,3 +149,14 @@ def test_camera_is_immutable_and_compares_by_value():
         LEFT.fc[0] = 1.0
     with pytest.raises(AttributeError):
         LEFT.alpha_c = 1.0  # type: ignore[misc]
+
+
+@given(st.lists(st.tuples(st.floats(0, 1391), st.floats(0, 1039)), min_size=9, max_size=40), st.sampled_from([LEFT, RIGHT]))
+def test_a_few_points_undistort_as_many_do(pixels, camera):
+    """Up to eight points go through the float path, more through numpy's: the same answer (to the last
+    bits: a converged point may take one more Newton step in one of them), and both invert the distortion."""
+    pixels = np.asarray(pixels)
+    together = camera.undistort_pixels(pixels)
+    in_fours = np.concatenate([camera.undistort_pixels(pixels[i:i + 4]) for i in range(0, len(pixels), 4)])
+    np.testing.assert_allclose(in_fours, together, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(camera.normalized_to_pixels(in_fours), pixels, rtol=0, atol=1e-8)
