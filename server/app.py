@@ -56,7 +56,6 @@ def _bring_up(services: Services) -> None:
     """Home the axes and go to neutral (server.executor.prepare_lab) in the background, so the
     console answers at once; apply is refused (409) until this is done."""
     import threading  # noqa: PLC0415
-    import time  # noqa: PLC0415
 
     def work() -> None:
         from server.executor import prepare_lab  # noqa: PLC0415
@@ -68,7 +67,7 @@ def _bring_up(services: Services) -> None:
             except Exception as failure:  # noqa: BLE001 - reported as a fault, the console keeps running
                 error = failure
                 services.bringup = {"state": "running", "attempt": attempt, "error": f"{type(failure).__name__}: {failure}"}
-                time.sleep(1.0)
+                services.lab.clock.sleep_s(1.0)  # the lab's clock decides when to retry (ARCHITECTURE.md, "Time")
                 continue
             services.bringup = {"state": "done", "attempts": attempt, "result": done}
             services.recorder.record("bringup", done)
@@ -87,7 +86,7 @@ def _say_what_is_missing(lab: Any, devices: Any) -> None:
               "and activated on the calibration page", flush=True)
     for status in devices.not_connected():
         print(f"mothership: device {status.name} disconnected: {status.error}; fix: {status.fix} "
-              "(retried in the background; the dashboard's Reconnect tries now)", flush=True)
+              "(retried in the background; Reconnect on the setup page tries now)", flush=True)
 
 
 def _message(errors: list[dict[str, Any]]) -> str:
@@ -243,9 +242,9 @@ def create_app(settings: Settings | None = None, *, lab: Any = None, executor: A
 
     for module in (health, auth, cameras, selection, epipolar, jobs, estop, state, cows, sim, sessions, ws):
         app.include_router(module.router, prefix=API_PREFIX)
-    from server.routers import calibration, devices, experiments  # noqa: PLC0415 - issue 7/8 pages, issue 19
+    from server.routers import calibration, devices, experiments, setup  # noqa: PLC0415 - issue 7/8 pages, issue 19
 
-    for module in (calibration, experiments, devices):
+    for module in (calibration, experiments, devices, setup):
         app.include_router(module.router, prefix=API_PREFIX)
 
     from drivers.config_files import web_dir  # noqa: PLC0415

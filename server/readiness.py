@@ -50,7 +50,7 @@ def apply_blockers(services: Any) -> list[Blocker]:
         for status in devices.not_connected():
             reasons.append(Blocker("device_disconnected",
                                    f"device {status.name} is disconnected ({status.port}): {status.error}; "
-                                   f"fix: {status.fix}; then Reconnect (dashboard) or POST /api/v1/devices/"
+                                   f"fix: {status.fix}; then Reconnect (setup page, dashboard) or POST /api/v1/devices/"
                                    f"{status.name}/reconnect"))
     bringup = getattr(services, "bringup", {}) or {}
     state = bringup.get("state")
@@ -60,7 +60,7 @@ def apply_blockers(services: Any) -> list[Blocker]:
         reasons.append(Blocker("not_homed", f"axes not homed: {bringup.get('error') or 'bring-up is waiting'}"))
     elif state in ("failed", "needed"):
         reasons.append(Blocker("not_homed", f"axes not homed: {bringup.get('error') or state}; home them with "
-                                            "Home axes (dashboard) or POST /api/v1/bringup"))
+                                            "Home axes (setup page, dashboard) or POST /api/v1/bringup"))
     return reasons
 
 

@@ -1,4 +1,4 @@
-// Shared by every page (operator, dashboard, calibration, experiments, sign-in): REST calls, the
+// Shared by every page (operator, dashboard, setup, calibration, experiments, sign-in): REST calls, the
 // event WebSocket, the top bar with the E-stop. Plain browser JavaScript, no build step.
 // The session is an HttpOnly cookie set by POST /api/v1/auth/signin, so every same-origin
 // request (fetch and WebSocket) carries it; this code never sees the token after sign-in.
@@ -109,7 +109,7 @@ function el(tag, attributes = {}, ...children) {
 }
 
 // --- the top bar ------------------------------------------------------------------------------
-// A page asks for it with <header class="topbar" data-page="operator|dashboard|calibration|experiments">
+// A page asks for it with <header class="topbar" data-page="operator|dashboard|setup|calibration|experiments">
 // </header> before its scripts; this file fills it in as it loads, so the page's own script finds
 // #estop, #reset, #estop-status, #mode, #role, #ws-status and #signout already there.
 
@@ -119,6 +119,7 @@ const TOPBAR_PAGES = {
     reset: "Clear the E-stop latch once the cause is cleared", estop: "Stop every motion now (Esc)",
   },
   dashboard: { href: "dashboard.html", link: "Dashboard", brand: "Mothership · monitoring" },
+  setup: { href: "setup.html", link: "Setup", brand: "Mothership · bring-up" },
   calibration: { href: "calibration.html", link: "Calibration", brand: "Mothership · calibration", extra: { id: "active", class: "pill" } },
   experiments: { href: "experiments.html", link: "Experiments", brand: "Mothership · experiments" },
 };
@@ -134,7 +135,7 @@ function renderTopbar() {
     el("span", { id: "mode", class: "pill" }, "…"),
     el("span", { id: "role", class: "pill" }),
     el("span", { id: "ws-status", class: "pill off" }, "events: offline"),
-    el("a", { id: "devices", class: "pill", href: "dashboard.html#devices-panel", title: "devices and calibration" }, "devices: …"),
+    el("a", { id: "devices", class: "pill", href: "setup.html", title: "devices and calibration" }, "devices: …"),
     ...(page.extra ? [el("span", page.extra)] : []),
     el("span", { class: "spacer" }),
     el("span", { id: "estop-status", class: "estop-status", role: "status" }),

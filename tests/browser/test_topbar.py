@@ -1,6 +1,6 @@
 """The top bar every page shows (web/common.js builds it from <header class="topbar" data-page=...>),
 in a real browser against the real console: the same ids, titles and links on the operator page, the
-dashboard, the calibration and the experiments pages, and E-STOP latching the server from each of
+dashboard, the setup (bring-up), the calibration and the experiments pages, and E-STOP latching the server from each of
 them — also when the events WebSocket cannot connect at all.
 """
 
@@ -20,13 +20,14 @@ PAGES = {
     "index.html": ("Mothership", "#faults.faults", "Stop every motion now (Esc)",
                    "Clear the E-stop latch once the cause is cleared"),
     "dashboard.html": ("Mothership · monitoring", None, "Stop every motion now", "Clear the E-stop latch (operator role)"),
+    "setup.html": ("Mothership · bring-up", None, "Stop every motion now", "Clear the E-stop latch (operator role)"),
     "calibration.html": ("Mothership · calibration", "#active.pill", "Stop every motion now",
                          "Clear the E-stop latch (operator role)"),
     "experiments.html": ("Mothership · experiments", None, "Stop every motion now",
                          "Clear the E-stop latch (operator role)"),
 }
 BAR_IDS = ["mode", "role", "ws-status", "estop-status", "reset", "estop", "signout"]
-NAV = ["index.html", "dashboard.html", "calibration.html", "experiments.html"]
+NAV = ["index.html", "dashboard.html", "setup.html", "calibration.html", "experiments.html"]
 
 # A WebSocket that never connects: every attempt closes at once as a dropped connection would.
 NO_SOCKET = """
