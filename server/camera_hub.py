@@ -311,11 +311,11 @@ class CameraHub:
         self._waiters.add(key)
         try:
             while not self._stop.is_set():
-                pair = self.latest()  # (wants frames: a stream is watching)
+                pair = self._to_show()
                 if pair is not None and pair.frame_id != after_id:
                     return pair
                 event.clear()
-                pair = self.latest()
+                pair = self._to_show()
                 if pair is not None and pair.frame_id != after_id:
                     return pair
                 try:
@@ -325,6 +325,13 @@ class CameraHub:
             return None
         finally:
             self._waiters.discard(key)
+
+    def _to_show(self) -> FramePair | None:
+        """What a stream shows: the frozen pair (which asks for no new frames: a stream of a frozen feed
+        consumes none), else the newest, wanting frames while a stream watches."""
+        with self._lock:
+            frozen = self._frozen
+        return frozen if frozen is not None else self.latest()
 
     def encode_jpeg(self, pair: FramePair, side: str) -> bytes:
         return pair.encoded(side, "jpg", quality=self.jpeg_quality)

@@ -43,6 +43,10 @@ WAIT_FOR_PAIR_S = 0.5       # wall seconds the loop waits for a new pair before 
 HOLD_MAX_S = 1.0            # wall seconds a held tracker waits at most (a stuck request never stops it for good)
 
 
+class _Superseded(Exception):
+    """A selection restarted the tracker while it measured a pair: that pair is given up."""
+
+
 class LiveTracking:
     """See the module docstring. `rig()` gives the calibrated rig in use (it may be re-calibrated)."""
 
@@ -107,9 +111,10 @@ class LiveTracking:
 
     @contextmanager
     def held(self) -> Iterator[None]:
-        """No new pair is started while this is held (a step under way finishes). A selection holds it:
-        it restarts the tracker anyway, and on a 2-core machine a pair's measurement would compete with
-        the operator's request for the interpreter. Never longer than HOLD_MAX_S per pair."""
+        """While this is held the tracker pauses between a pair's tips (within one hole match, ~1 ms). A
+        selection holds it from its request's arrival: it restarts the tracker anyway (the pair under way
+        is then given up), and on a 2-core machine a pair's measurement would compete with the operator's
+        request for the interpreter. Never longer than HOLD_MAX_S at a time."""
         with self._lock:
             self._held += 1
         try:
@@ -176,6 +181,15 @@ class LiveTracking:
 
     # -- the loop ----------------------------------------------------------------------------------
 
+    def _checkpoint(self, generation: int) -> None:
+        """Between a pair's tips (and before it): wait while a selection holds the tracker, and give the
+        pair up when a selection restarted it (its measurement would be of the old selection)."""
+        with self._lock:
+            if self._held:
+                self._released.wait_for(lambda: not self._held, HOLD_MAX_S)
+            if generation != self._generation:
+                raise _Superseded
+
     def _run(self) -> None:
         while not self._stop.is_set():
             with self._lock:
@@ -187,13 +201,12 @@ class LiveTracking:
             pair = self.hub.newest_after(after_id, WAIT_FOR_PAIR_S)
             if pair is None:
                 continue
-            with self._lock:
-                if self._held:
-                    self._released.wait_for(lambda: not self._held, HOLD_MAX_S)
-                    if generation != self._generation:
-                        continue  # a selection came meanwhile: start again from it
             try:
-                out = tracker.step(pair.left.image, pair.right.image, float(pair.left.timestamp_s))
+                self._checkpoint(generation)
+                out = tracker.step(pair.left.image, pair.right.image, float(pair.left.timestamp_s),
+                                   checkpoint=lambda: self._checkpoint(generation))
+            except _Superseded:
+                continue  # a selection came meanwhile: start again from it
             except ValueError as error:  # e.g. a pair no newer than the last: skip it, say so
                 log.debug("live tracking skipped pair %s: %s", pair.frame_id, error)
                 with self._lock:

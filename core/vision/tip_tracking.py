@@ -23,6 +23,7 @@ should stop relying on it. No step looks at the world's truth: it takes images, 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -77,9 +78,11 @@ def _project(rig: StereoRig, points_robot_mm: NDArray[np.float64]
 
 def measure_tips(rig: StereoRig, left_image: ArrayLike, right_image: ArrayLike, predicted_robot_mm: ArrayLike, *,
                  search_radius_px: float | ArrayLike = 10.0, sigma_px: float = 0.3, max_residual_px: float = 1.5,
-                 hole_diameter_mm: float = HOLE_DIAMETER_MM) -> list[TipMeasurement]:
+                 hole_diameter_mm: float = HOLE_DIAMETER_MM,
+                 checkpoint: Callable[[], None] | None = None) -> list[TipMeasurement]:
     """Measure the four tips (rows of `predicted_robot_mm` (4, 3), robot frame) in one pair;
-    `search_radius_px`: one radius, or one per tip (4,)."""
+    `search_radius_px`: one radius, or one per tip (4,). `checkpoint`, if given, is called before each
+    tip: the caller may pause there, or raise to abandon the pair (nothing has changed yet)."""
     if rig.T_robot_camera is None:
         raise ValueError("rig: it has no T_robot_camera; run the camera→robot procedure first")
     predicted = as_array("predicted_robot_mm", predicted_robot_mm, (TEATS, 3))
@@ -95,6 +98,8 @@ def measure_tips(rig: StereoRig, left_image: ArrayLike, right_image: ArrayLike, 
     out: list[TipMeasurement | None] = [None] * TEATS
     found: list[tuple[int, dict[str, NDArray[np.float64]], dict[str, HoleMatch]]] = []
     for i in range(TEATS):
+        if checkpoint is not None:
+            checkpoint()
         predicted_px = {side: pixels[side][i].copy() for side in ("left", "right")}
         if not depth_mm[i] > 1.0 or not np.isfinite(pixels["right"][i]).all():
             out[i] = TipMeasurement(i + 1, False, nan3, nan33, predicted_px, {}, reason="behind a camera")
@@ -245,8 +250,10 @@ class StereoTipTracker:
                 out[i] = then[i] + np.mean(positions[seen] - then[seen], axis=0)
         return out
 
-    def step(self, left_image: ArrayLike, right_image: ArrayLike, time_s: float) -> TrackedTips:
-        """Measure the pair taken at `time_s` near the prediction and fold in what passes."""
+    def step(self, left_image: ArrayLike, right_image: ArrayLike, time_s: float, *,
+             checkpoint: Callable[[], None] | None = None) -> TrackedTips:
+        """Measure the pair taken at `time_s` near the prediction and fold in what passes.
+        `checkpoint`: see `measure_tips` (an exception it raises leaves the tracker as it was)."""
         if self._filter is None or self._start is None:
             raise ValueError("tracker: not started; make a selection first")
         t = as_finite_scalar("time_s", time_s)
@@ -258,7 +265,8 @@ class StereoTipTracker:
             predicted = self._carried(predicted, self.last.measured)
         measurements = measure_tips(self.rig, left_image, right_image, predicted,
                                     search_radius_px=self._search_radii(predicted, predicted_cov),
-                                    sigma_px=self.sigma_px, max_residual_px=self.max_residual_px)
+                                    sigma_px=self.sigma_px, max_residual_px=self.max_residual_px,
+                                    checkpoint=checkpoint)
         accepted = np.zeros(TEATS, dtype=bool)
         reasons = ["" for _ in range(TEATS)]
         nis_values: list[float | None] = [None] * TEATS

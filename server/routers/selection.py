@@ -18,6 +18,7 @@ in both images, fewer than two teats clicked in both.
 from __future__ import annotations
 
 import math
+from contextlib import nullcontext
 from typing import Annotated, Any
 
 import numpy as np
@@ -98,7 +99,8 @@ async def select(body: Selection, principal: Operator, services: ServicesDep) ->
         if sigma_px > 100:
             raise BadInput("covariance_px2", "σ above 100 px is not a click")
     phases = Phases()
-    with phases("thread"):  # the hop to a worker thread and back, and select itself
+    # the live tracker pauses from here, not only once a worker thread runs the selection (see held())
+    with services.live.held() if services.live is not None else nullcontext(), phases("thread"):
         result = await run_in_threadpool(services.select, body.frame_id, body.left, body.right, snap=body.snap,
                                          sigma_px=sigma_px, actor=principal.name, phases=phases)
     with phases("encode"):  # already plain JSON types: skip FastAPI's encoder walk

@@ -130,3 +130,29 @@ def test_a_pair_the_triangulation_refuses_loses_only_its_own_tip(monkeypatch):
         if got.found:
             np.testing.assert_allclose(got.robot_mm, want.robot_mm, atol=1e-9)
             np.testing.assert_allclose(got.covariance_robot_mm2, want.covariance_robot_mm2, rtol=1e-9, atol=1e-12)
+
+
+def test_a_checkpoint_is_offered_before_each_tip_and_raising_there_leaves_the_tracker_as_it_was():
+    left, right = render_pair(RIG, TIPS_CAMERA_MM)
+    calls = []
+    measure_tips(RIG, left, right, TIPS_CAMERA_MM, checkpoint=lambda: calls.append(1))
+    assert len(calls) == 4
+
+    class GiveUp(Exception):
+        pass
+
+    tracker = StereoTipTracker(RIG)
+    tracker.start(TIPS_CAMERA_MM, START_COV, 0.0)
+    first = tracker.step(left, right, 1 / 15)
+    seen = []
+
+    def give_up_at_the_third():
+        seen.append(1)
+        if len(seen) == 3:
+            raise GiveUp
+
+    with pytest.raises(GiveUp):
+        tracker.step(left, right, 2 / 15, checkpoint=give_up_at_the_third)
+    assert tracker.pairs == 1 and tracker.last is first  # nothing of the abandoned pair was kept
+    again = tracker.step(left, right, 2 / 15)  # the same instant is still new to it
+    assert again.measured.all() and tracker.pairs == 2

@@ -116,6 +116,38 @@ def test_with_nobody_wanting_frames_the_grabber_rests_until_someone_does():
         hub.stop()
 
 
+def test_streams_of_frozen_feeds_let_the_grabber_rest_and_unfreezing_wakes_it():
+    import asyncio  # noqa: PLC0415
+
+    stereo = CountingPair()
+    # longer than next_pair's 1 s wait, as the console's 2 s: a stream that asked on each wait would keep it busy
+    hub = CameraHub(stereo, idle_after_s=1.5, min_period_s=0.01)
+    hub.start()
+
+    async def watch(frozen_id: int) -> None:
+        """Two streams of the frozen feeds, waiting for a pair other than the one they showed: until
+        the grabber rests (their 1 s waits ask for no new frame), then an unfreeze brings new pairs."""
+        waiting = [asyncio.create_task(hub.next_pair(frozen_id)) for _ in range(2)]
+        deadline = asyncio.get_running_loop().time() + 10.0
+        while not hub.idle:
+            assert asyncio.get_running_loop().time() < deadline, "the grabber never rested under frozen streams"
+            await asyncio.sleep(0.05)
+        resting = stereo.reads
+        hub.freeze(False)
+        shown = await asyncio.wait_for(asyncio.gather(*waiting), 10.0)
+        assert all(p.frame_id != frozen_id for p in shown)
+        while stereo.reads < resting + 3:  # grabbing again: the streams want frames
+            assert asyncio.get_running_loop().time() < deadline + 10.0, "grabbing did not resume"
+            await asyncio.sleep(0.05)
+
+    try:
+        assert hub.wait_for_frame(10.0) is not None
+        frozen = hub.freeze(True)
+        asyncio.run(watch(frozen.frame_id))
+    finally:
+        hub.stop()
+
+
 def test_without_an_idle_limit_the_grabber_never_rests():
     stereo = CountingPair()
     hub = CameraHub(stereo, min_period_s=0.01)
