@@ -132,13 +132,14 @@ def load_lab_config(path: str | os.PathLike[str] | None = None) -> dict[str, Any
 
 def build_lab(config: Mapping[str, Any] | str | os.PathLike[str] | None = None, *,
               clock: Clock | None = None, seed: int | None = None, open_ports: bool = True,
-              require_calibration: bool = True) -> Lab:
+              require_calibration: bool = True, sim_render_process: bool = False) -> Lab:
     """Build (not connect) the lab described by `config` (a table or a TOML path).
 
     The console builds with `open_ports=False` (each serial port is opened by the device's connect(),
     so an unplugged device is a device to reconnect, not a failed build) and `require_calibration=False`
     (a missing or unreadable calibration file leaves `rig` None and says why in `calibration_error`:
-    the console must start so that its calibration page can make the file)."""
+    the console must start so that its calibration page can make the file). `sim_render_process`: the
+    simulated cameras render in a child process (drivers/sim/render/worker.py), as `mothership serve` asks."""
     table = dict(config) if isinstance(config, Mapping) else load_lab_config(config)
     mode = table.get("mode", "sim")
     devices = _table(table, "devices", "devices")
@@ -199,7 +200,7 @@ def build_lab(config: Mapping[str, Any] | str | os.PathLike[str] | None = None, 
                               where=f"devices.{key}").build(clock=link_clock, open_port=open_ports)
             for key in SERVO_KEYS
         )
-        stereo = _build_cameras(devices, world, clock)
+        stereo = _build_cameras(devices, world, clock, sim_render_process=sim_render_process)
         unknown_devices = sorted(set(devices) - {"robot", "linear", "cameras", *SERVO_KEYS, *CAMERA_KEYS})
         if unknown_devices:
             raise ConfigError(f"devices: unknown device(s) {unknown_devices}")
@@ -260,7 +261,8 @@ def twin_of_port(key: str, port: Any, mode: str, twin_names: Any) -> str | None:
     return twin
 
 
-def _build_cameras(devices: Mapping[str, Any], world: Any, clock: Clock | None = None) -> Any:
+def _build_cameras(devices: Mapping[str, Any], world: Any, clock: Clock | None = None, *,
+                   sim_render_process: bool = False) -> Any:
     """`[devices.cameras]` (a pair: "sim" or "replay") or `[devices.camera_left]` + `[devices.camera_right]`."""
     if "cameras" in devices:
         if any(key in devices for key in CAMERA_KEYS):
@@ -271,7 +273,7 @@ def _build_cameras(devices: Mapping[str, Any], world: Any, clock: Clock | None =
         if table.get("type") == "sim":
             if world is None:
                 raise ConfigError("devices.cameras.type = 'sim' needs mode = 'sim' (there is no simulated world)")
-            return config.build(world=world)
+            return config.build(world=world, render_process=True) if sim_render_process else config.build(world=world)
         # a pair paced by time (a replay) takes the lab's clock, as the serial devices take theirs
         takes_clock = clock is not None and "clock" in inspect.signature(config.build).parameters
         pair = config.build(clock=clock) if takes_clock else config.build()

@@ -27,6 +27,7 @@ from drivers.registry import register_device
 from drivers.sim.clock import SimClock
 from drivers.sim.render.effects import Effects
 from drivers.sim.render.renderer import CameraRenderer, Scene
+from drivers.sim.render.worker import RenderWorker
 from drivers.sim.world import World
 
 SIDES = ("left", "right")
@@ -36,7 +37,9 @@ class SimStereoPair:
     """The left and right simulated cameras of one world, sharing frame ids (see module docstring)."""
 
     def __init__(self, world: World, *, effects: Effects | None = None, fps: float = 0.0, seed: int = 0,
-                 names: tuple[str, str] = ("left", "right")) -> None:
+                 names: tuple[str, str] = ("left", "right"), render_process: bool = False) -> None:
+        """render_process: render in a child process (drivers/sim/render/worker.py), as `mothership serve`
+        does; the images are the same as rendered here."""
         if fps < 0:
             raise ValueError(f"fps: must be ≥ 0 (0 = no pacing), got {fps}")
         self.world = world
@@ -51,6 +54,9 @@ class SimStereoPair:
         self._latest: tuple[int, float] = (0, -math.inf)
         self._delivered = {side: 0 for side in SIDES}
         self._floor_views: tuple | None = None  # (mount, rig, T_left_robot, T_right_robot)
+        self.render_process = bool(render_process)
+        self._worker: RenderWorker | None = None
+        self._connected_sides: set[str] = set()
 
     @property
     def clock(self) -> SimClock:
@@ -61,6 +67,29 @@ class SimStereoPair:
             if side not in self._renderers:
                 self._renderers[side] = CameraRenderer(self.world.camera_model(side))
             return self._renderers[side]
+
+    def _camera_connected(self, side: str) -> None:
+        if not self.render_process:
+            self.renderer(side)  # precompute the ray map and the background now, not mid-stream
+            return
+        with self._lock:
+            self._connected_sides.add(side)
+            if self._worker is None:
+                self._worker = RenderWorker({s: self.world.camera_model(s) for s in SIDES})
+
+    def _camera_disconnected(self, side: str) -> None:
+        with self._lock:
+            self._connected_sides.discard(side)
+            worker = self._worker if not self._connected_sides else None
+            if worker is not None:
+                self._worker = None
+        if worker is not None:
+            worker.close()
+
+    def _job(self, side: str, frame_id: int, t_s: float, scene: Scene, effects: Effects | None) -> tuple:
+        """One frame's inputs for the render process (the same as a render here takes)."""
+        return (side, self._camera_from_robot(side, t_s), scene, effects or self.effects,
+                (self.seed, int(frame_id), SIDES.index(side)))
 
     def _next_instant(self, side: str) -> tuple[int, float]:
         wait_s = 0.0
@@ -87,14 +116,18 @@ class SimStereoPair:
         if already built (both cameras of a pair see the same one)."""
         if side not in SIDES:
             raise ValueError(f"side: expected 'left' or 'right', got {side!r}")
-        renderer = self.renderer(side)
         if scene is None:
             scene = self.world.scene(t_s, frame_id)
+        name = self.left.name if side == "left" else self.right.name
+        worker = self._worker
+        if worker is not None:
+            image = worker.render([self._job(side, frame_id, t_s, scene, effects)])[0]
+            return Frame(name, int(frame_id), float(t_s), image)
+        renderer = self.renderer(side)
         T_camera_robot = self._camera_from_robot(side, t_s)
         rng = np.random.default_rng([self.seed, int(frame_id), SIDES.index(side)])
         with self._render_locks[side]:  # a renderer's caches are not shared between threads
             image = renderer.render(T_camera_robot, scene, effects or self.effects, rng)
-        name = self.left.name if side == "left" else self.right.name
         return Frame(name, int(frame_id), float(t_s), image)
 
     def _camera_from_robot(self, side: str, t_s: float) -> np.ndarray:
@@ -121,6 +154,11 @@ class SimStereoPair:
         with self._lock:
             self._delivered["right"] = frame_id
         scene = self.world.scene(t, frame_id)  # one instant: built once for both cameras
+        worker = self._worker
+        if worker is not None:  # both in one request: the child renders them one after the other
+            images = worker.render([self._job(side, frame_id, t, scene, None) for side in SIDES])
+            return tuple(Frame(camera.name, int(frame_id), float(t), image)  # type: ignore[return-value]
+                         for camera, image in zip((self.left, self.right), images))
         result: dict[str, Frame] = {}
         worker = threading.Thread(target=lambda: result.__setitem__("right", self.render("right", frame_id, t,
                                                                                           scene=scene)))
@@ -144,10 +182,10 @@ class SimCamera(Camera):
         return model.width_px, model.height_px
 
     def _connect(self) -> None:
-        self.pair.renderer(self.side)  # precompute the ray map and the background now, not mid-stream
+        self.pair._camera_connected(self.side)
 
     def _disconnect(self) -> None:
-        pass
+        self.pair._camera_disconnected(self.side)
 
     def _read(self) -> Frame:
         frame_id, t = self.pair._next_instant(self.side)
@@ -171,12 +209,15 @@ class SimCameraConfig:
     blur_sigma_px: float = -1.0
     left_name: str = "left"
     right_name: str = "right"
+    # render in a child process (drivers/sim/render/worker.py): `mothership serve` asks for it, so the
+    # console process carries only what it will on hardware; tests and benches render in process
+    render_process: bool = False
 
     def __post_init__(self) -> None:
         if self.fps < 0:
             raise ConfigError(f"fps: must be ≥ 0, got {self.fps}")
 
-    def build(self, world: World | None = None) -> SimStereoPair:
+    def build(self, world: World | None = None, *, render_process: bool | None = None) -> SimStereoPair:
         from drivers.sim.clock import RealTimeClock
         from drivers.sim.world_config import build_world, load_world_table, render_effects
 
@@ -192,4 +233,5 @@ class SimCameraConfig:
         if overrides:
             effects = Effects(**{**effects.__dict__, **overrides})
         return SimStereoPair(world, effects=effects, fps=self.fps, seed=self.seed,
-                             names=(self.left_name, self.right_name))
+                             names=(self.left_name, self.right_name),
+                             render_process=self.render_process if render_process is None else render_process)

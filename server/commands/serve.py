@@ -67,7 +67,9 @@ def run(args: argparse.Namespace) -> int:
     # Built here, before the server starts, so a malformed config is one line naming the key (exit 2,
     # a ConfigError) rather than a failed start-up; nothing is opened yet. A missing device or
     # calibration file is not an error: the console starts and shows it (issue 19).
-    lab = build_lab(args.config, open_ports=False, require_calibration=False)
+    # In simulation the cameras render in a child process: the console's process then carries what it
+    # will on hardware, and the renderer does not compete with the operator's requests for the GIL.
+    lab = build_lab(args.config, open_ports=False, require_calibration=False, sim_render_process=True)
     try:
         return _serve(args, create_app(settings, lab=lab, freeze_gc=True), uvicorn)
     finally:
