@@ -9,12 +9,14 @@ with its own CameraRenderer per camera and writes the image into shared memory, 
 copies out. The image is the same as an in-process render: the renderer is the same code, the scene
 the same values, the noise seeded from the same (seed, frame id, side).
 
-The child ends when its parent does (its pipe closes) or on `close()`.
+The child ends when its parent does (its pipe closes) or on `close()`. The shared segments' names are
+removed as soon as both sides have mapped them, so no process death leaves one in /dev/shm.
 """
 
 from __future__ import annotations
 
 import multiprocessing
+import signal
 import threading
 from multiprocessing import shared_memory
 from typing import Any
@@ -58,6 +60,10 @@ class RenderWorker:
         if ready != "ready":
             self.close()
             raise RenderWorkerError(f"the render process failed to start: {ready}")
+        # Both processes have the segments mapped: their names can go now (the memory stays until both
+        # unmap), so nothing is left in /dev/shm however either process ends, even by SIGKILL.
+        for memory in self._memory.values():
+            memory.unlink()
 
     def render(self, jobs: list[tuple[str, Any, Any, Any, tuple[int, ...]]]) -> list[NDArray[np.uint8]]:
         """Images for jobs (side, T_camera_robot, scene, effects, noise seed), rendered in order."""
@@ -96,7 +102,7 @@ class RenderWorker:
             for memory in self._memory.values():
                 memory.close()
                 try:
-                    memory.unlink()
+                    memory.unlink()  # only if the child never started (else unlinked then)
                 except FileNotFoundError:
                     pass
             self._memory.clear()
@@ -104,6 +110,9 @@ class RenderWorker:
 
 def _serve(conn: Any, models: dict[str, Any], memory_names: dict[str, str]) -> None:
     """The child: one CameraRenderer per camera; each request a list of frames, answered in order."""
+    # Ctrl-C in a terminal reaches the whole process group: the console shuts down and closes the
+    # pipe, which ends this loop; the child itself must not die mid-frame with a traceback.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         from drivers.sim.render.renderer import CameraRenderer  # noqa: PLC0415 - imported in the child
 

@@ -62,3 +62,20 @@ def test_a_render_that_fails_in_the_child_is_raised_in_the_parent():
         assert image.shape[:2] == (1024, 1360)
     finally:
         worker.close()
+
+
+def test_ctrl_c_to_the_process_group_leaves_the_child_to_its_parent():
+    """SIGINT (a terminal's Ctrl-C reaches the child too) does not kill the child mid-frame with a
+    traceback: it keeps rendering until its parent closes it."""
+    import os  # noqa: PLC0415
+    import signal  # noqa: PLC0415
+
+    world = default_world()
+    worker = RenderWorker({"left": world.camera_model("left")})
+    try:
+        os.kill(worker._process.pid, signal.SIGINT)
+        image = worker.render([("left", np.eye(4), world.scene(0.0, 1), render_effects(load_world_table()), (0, 1, 0))])[0]
+        assert image.shape[:2] == (1024, 1360) and worker._process.is_alive()
+    finally:
+        worker.close()
+    assert worker._process.exitcode == 0
