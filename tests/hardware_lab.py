@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import random
 import signal
 import socket
 import subprocess
@@ -30,10 +31,27 @@ TWINS = {"robot": ("robot", 0), "linear": ("linear", 1), "servo_1": ("epos", 3),
          "servo_3": ("epos", 3), "servo_4": ("epos", 3)}
 
 
+def _ephemeral_low() -> int:
+    try:
+        return int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return 32768
+
+
 def free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind((HOST, 0))
-        return probe.getsockname()[1]
+    """A port a twin or a console will listen on later, picked below the kernel's ephemeral range. A
+    port from bind(0) is in that range, and between the pick and the twin's bind another test's
+    outgoing connection may take it as its local port (seen: "Address already in use" under xdist)."""
+    high = min(_ephemeral_low(), 32768)
+    for _ in range(500):
+        port = random.randrange(20000, high)
+        with socket.socket() as probe:
+            try:
+                probe.bind((HOST, port))
+            except OSError:
+                continue
+            return port
+    raise RuntimeError(f"no free port in 20000–{high}")
 
 
 def wait_for(what: str, check: Callable[[], Any], timeout_s: float = 60.0, poll_s: float = 0.2) -> Any:
