@@ -43,6 +43,7 @@ _SCALARS: tuple[tuple[str, str, str, float, bool], ...] = (
     ("application", "teat_watch_max_age_s", "teat_watch_max_age_s", 1.0, True),
     ("application", "reattach_attempts", "reattach_attempts", 1.0, False),
     ("application", "reattach_offset_mm", "reattach_offset_mm", 1.0, True),
+    ("application", "abort_when_cups_missed", "abort_when_cups_missed", 1.0, True),
     ("stand", "phi_deg", "stand_phi_rad", math.pi / 180.0, False),
     ("stand", "approach_below_mm", "stand_approach_below_mm", 1.0, True),
     ("stand", "lift_mm", "stand_lift_mm", 1.0, True),
@@ -99,6 +100,10 @@ class MotionLimits:
     `reattach_attempts`: how many more rises the executor makes for cups whose sensor says no teat
     went in (0: none), each missed cup re-aimed `reattach_offset_mm` further along the cameras'
     line of sight, alternately beyond and short of the click (core/planning/reattach.py).
+    `abort_when_cups_missed`: when at least this many cups missed together at the top of the first
+    rise, the job aborts instead of retrying: the udder is not where the plan put the cups (it moved
+    while the cups hid the tips from the cameras), and retrying offsets around a stale estimate
+    would only prod the teats.
     Stand: the flange pose at contact (cups on the pads, arms folded), approached from
     `stand_approach_below_mm` below and lifted `stand_lift_mm` out of the holders.
     `stand_lift_slow_mm` of the lift (the cups sliding out of their holders) are at the slow speed,
@@ -151,6 +156,7 @@ class MotionLimits:
     teat_watch_max_age_s: float = 5.0
     reattach_attempts: int = 2
     reattach_offset_mm: float = 3.0
+    abort_when_cups_missed: int = 3
     stand_contact_flange_xyz_mm: tuple[float, float, float] = (1250.0, 650.0, 250.0)
     stand_phi_rad: float = 0.0
     stand_approach_below_mm: float = 50.0
@@ -191,6 +197,10 @@ class MotionLimits:
         if not float(self.reattach_attempts).is_integer() or self.reattach_attempts > 10:
             raise ValueError(f"application.reattach_attempts: expected a whole number 0..10, got {self.reattach_attempts}")
         object.__setattr__(self, "reattach_attempts", int(self.reattach_attempts))
+        if not float(self.abort_when_cups_missed).is_integer() or not 1 <= self.abort_when_cups_missed <= 4:
+            raise ValueError(f"application.abort_when_cups_missed: expected a whole number 1..4 (4: only when "
+                             f"every cup missed), got {self.abort_when_cups_missed}")
+        object.__setattr__(self, "abort_when_cups_missed", int(self.abort_when_cups_missed))
         for section, key, name in _POINTS:
             value = getattr(self, name)
             try:

@@ -15,6 +15,12 @@ Only with the arms following the tracked teats on a static stall (`run.follower`
 prediction): on a rotary platform each retry would eat the workspace's abort reserve
 (core/planning/conveyor.py), which the plan did not budget, so there the plan releases as made.
 What happened is kept in `job.planned["reattach"]` and sent as "reattach" events.
+
+Before any of that, `abort_if_cups_missed_together`: when `[application] abort_when_cups_missed`
+cups or more missed together at the top of the first rise, the udder is not where the plan put
+them. No camera sees a tip once its cup is under it, so the sensors are the only witness: the job
+aborts (and retracts) instead of retrying offsets around a stale estimate. This holds on a rotary
+platform as on a static stall, with or without the arm follower.
 """
 
 from __future__ import annotations
@@ -26,7 +32,7 @@ from numpy.typing import NDArray
 
 from core.motion_profile import TrapezoidalProfile
 from core.planning.reattach import reattach_aim_offsets_mm, stereo_centre_robot_mm
-from server.executor.run_state import JobRun
+from server.executor.run_state import Aborted, JobRun
 
 if TYPE_CHECKING:
     from server.executor.context import ExecutorContext
@@ -38,6 +44,23 @@ def _stroke(ctx: ExecutorContext, run: JobRun, target: NDArray[np.float64], spee
     limits = ctx.limits
     duration = TrapezoidalProfile(limits.stroke_mm, speed_mm_s, limits.robot_acceleration_mm_s2).duration_s
     ctx.actions.robot_move(target, speed_mm_s, guard, run.cancel, ctx.waits.step_deadline(duration))
+
+
+def abort_if_cups_missed_together(ctx: ExecutorContext, run: JobRun) -> None:
+    """Raise Aborted when at least `abort_when_cups_missed` held cups have no teat inside (module
+    docstring); the reading is recorded in `run.job.planned["first_rise_engaged"]` either way."""
+    sensed = ctx.cups.engaged()
+    if sensed is None:
+        return
+    engaged = [bool(e) for e in sensed]
+    run.job.planned["first_rise_engaged"] = engaged
+    missed = [n + 1 for n, e in enumerate(engaged) if not e]
+    limit = ctx.limits.abort_when_cups_missed
+    if len(missed) >= limit:
+        raise Aborted(f"the teats are not where the plan put the cups: cups {', '.join(map(str, missed))} "
+                      f"({len(missed)} of 4, limit {limit}) missed together at the top of the rise — the udder "
+                      "moved while the cups hid the tips from the cameras, or its estimate was off; retracting "
+                      "instead of retrying")
 
 
 def reattach_missed_cups(ctx: ExecutorContext, run: JobRun, top: NDArray[np.float64], rise_speed_mm_s: float,
@@ -92,4 +115,4 @@ def reattach_missed_cups(ctx: ExecutorContext, run: JobRun, top: NDArray[np.floa
     return record
 
 
-__all__ = ["reattach_missed_cups"]
+__all__ = ["abort_if_cups_missed_together", "reattach_missed_cups"]

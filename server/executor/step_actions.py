@@ -23,7 +23,7 @@ from core.planning.plan import CheckAttachment, LinearMove, RobotMove, ServoMove
 from server.executor.actions import Cancelled
 from server.executor.context import ExecutorContext
 from server.executor.guard import TargetGuard
-from server.executor.reattach import reattach_missed_cups
+from server.executor.reattach import abort_if_cups_missed_together, reattach_missed_cups
 from server.executor.run_state import Failed, JobRun
 
 __all__ = ["StepActions"]
@@ -85,9 +85,14 @@ class StepActions:
         for k, pose in enumerate(a.path):
             ctx.actions.robot_move(np.array(pose), a.speed_mm_s, guard, run.cancel, deadline,
                                    on_start=(lambda k=k: on_segment(k - 1)) if k > 0 else None)
-        if rise and follower is not None:  # cups no teat went into: try again (reattach.py)
-            reattach_missed_cups(ctx, run, np.array(a.path[-1]), a.speed_mm_s, guard)
-        if rise and ctx.cups.ground_truth:
-            errors = ctx.cups.placement_errors()
-            run.job.placement_error_mm = errors
-            ctx.events.emit("placement_error", run, cups=errors)
+        if not rise:
+            return
+        try:
+            abort_if_cups_missed_together(ctx, run)  # most cups missed: the udder is elsewhere (reattach.py)
+            if follower is not None:  # cups no teat went into: try again (reattach.py)
+                reattach_missed_cups(ctx, run, np.array(a.path[-1]), a.speed_mm_s, guard)
+        finally:
+            if ctx.cups.ground_truth:  # scoring: where the cups ended, an abort's included
+                errors = ctx.cups.placement_errors()
+                run.job.placement_error_mm = errors
+                ctx.events.emit("placement_error", run, cups=errors)

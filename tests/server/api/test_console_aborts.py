@@ -105,10 +105,6 @@ def _assert_every_cup_accounted_for(job: dict) -> None:
     assert outcome["cups_on"] + len(outcome["missed"]) == 4
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "not yet (issue 15): the floor cameras lose every tip from late in the approach to the retract — the "
-    "effector comes between them and the teats — so a jump during the rise is not seen; the cups miss, the "
-    "re-attach retries at offsets, and the job ends 'done' with '0 of 4 cups on' instead of aborting"))
 def test_the_teats_jumping_15_mm_mid_rise_abort_the_job_which_retracts_clear_of_the_legs(console):
     return_cups_to_stand(console.services.lab)
     assert call(console, "POST", "/api/v1/cows/JUMP-1/arrive").status_code == 200
@@ -126,9 +122,13 @@ def test_the_teats_jumping_15_mm_mid_rise_abort_the_job_which_retracts_clear_of_
     finally:
         samples = sampler.stop()
     assert job["state"] == "aborted", (job["state"], job.get("reason"))
-    # the tracker either measured the jump (the teat-movement abort) or could no longer match the tips
-    # where it predicted them (lost too long): both stop the job because the teats are not where planned
-    assert "moved" in job["reason"] or "lost" in job["reason"] or "teat watch" in job["reason"], job["reason"]
+    # No camera sees a tip once its cup is under it (the floor pair loses them from the positioning on),
+    # so what catches a jump mid-rise is the cups' sensors: all four missed together at the top, and the
+    # job aborts instead of retrying around the stale estimate. A jump the tracker saw first would stop
+    # it on the teat-movement abort ("moved … from where the plan put its cup") — either is right.
+    assert "moved" in job["reason"], job["reason"]
+    assert "missed together" in job["reason"] or "from where the plan put its cup" in job["reason"], job["reason"]
+    assert job["outcome"]["cups_on"] == 0, job["outcome"]
     assert job["retracted"] is True, job
     assert samples, "no effector sample"
     assert _legs_band_excess_mm(console, job, samples) <= 0.0

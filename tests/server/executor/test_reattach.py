@@ -146,3 +146,30 @@ def test_the_cow_movement_input_during_a_retry_aborts_and_retracts(lab):
     finally:
         lab.twins["robot"].physics.set_input("cow_movement", False)
         executor.close()
+
+
+def test_most_cups_missing_together_abort_the_job_instead_of_retrying(lab):
+    """The whole udder 12 mm from where the job was told (no watch to follow her): every cup misses at
+    the top of the rise, and the job aborts and retracts rather than prodding at offsets."""
+    recorder = Recorder()
+    executor = JobExecutor(lab, on_event=recorder)
+    try:
+        lab.world.new_cow(COW)
+        return_cups_to_stand(lab)
+        tips = lab.world.true_tips_robot(lab.clock.now_s()) + [12.0, 0.0, 0.0]
+        job = executor.wait(executor.start_job(teats_robot_mm=tips, schedule="overlapped"), 90.0)
+    finally:
+        executor.close()
+    recorder.check_cups_always_accounted()
+    assert job["state"] == "aborted", (job["state"], job["reason"])
+    assert "missed together at the top of the rise" in job["reason"] and "cups 1, 2, 3, 4" in job["reason"], job["reason"]
+    assert job["planned"]["first_rise_engaged"] == [False] * 4
+    assert "reattach" not in job["planned"] and not recorder.of("reattach")
+    assert job["retracted"] is True
+    assert job["outcome"]["cups_on"] == 0 and [m["cup"] for m in job["outcome"]["missed"]] == [1, 2, 3, 4]
+
+
+def test_the_missed_together_limit_is_checked_at_the_boundary():
+    table = {"application": {"abort_when_cups_missed": 5}}
+    with pytest.raises(ValueError, match="application.abort_when_cups_missed"):
+        MotionLimits.from_mapping(table)
