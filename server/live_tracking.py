@@ -169,9 +169,12 @@ class LiveTracking:
                 "sigma_mm": np.round(last.sigma_mm, 4).tolist(),
                 "age_s": np.round(last.age_s, 3).tolist(),
                 "measured": [bool(v) for v in last.measured],
+                # how each measured tip was taken: "stereo", or "left"/"right" (one image's line of sight)
+                "views": [v or None for v in last.views],
                 "lost_reasons": [r[:160] for r in last.lost_reasons],
                 "pixels": {side: [None if not np.isfinite(m.matches[side].pixel).all() else
-                                  np.round(m.matches[side].pixel if m.found else m.predicted_px[side], 2).tolist()
+                                  np.round(m.matches[side].pixel if m.matches[side].found else m.predicted_px[side],
+                                           2).tolist()
                                   if side in m.matches else None for m in last.measurements]
                            for side in ("left", "right")},
             })

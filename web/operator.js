@@ -807,7 +807,10 @@ function stepsOf(job) {
       const took = Number.isFinite(record.ended_s) && Number.isFinite(record.started_s) ? record.ended_s - record.started_s : null;
       return Object.assign({}, step, record, { duration_s: took ?? step.duration_s });
     }
-    return Object.assign({}, step, { status: live[step.name] || "pending" });
+    // A job that has ended runs nothing: the step it was in when it stopped (no record: it never
+    // ended) was stopped, not still running.
+    const status = live[step.name] === "running" && isTerminal(job) ? "stopped" : live[step.name];
+    return Object.assign({}, step, { status: status || "pending" });
   });
 }
 

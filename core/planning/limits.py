@@ -100,10 +100,9 @@ class MotionLimits:
     `reattach_attempts`: how many more rises the executor makes for cups whose sensor says no teat
     went in (0: none), each missed cup re-aimed `reattach_offset_mm` further along the cameras'
     line of sight, alternately beyond and short of the click (core/planning/reattach.py).
-    `abort_when_cups_missed`: when at least this many cups missed together at the top of the first
-    rise, the job aborts instead of retrying: the udder is not where the plan put the cups (it moved
-    while the cups hid the tips from the cameras), and retrying offsets around a stale estimate
-    would only prod the teats.
+    `abort_when_cups_missed`: when at least this many cups are still missed at the top of the rise
+    after the retries, the job aborts and retracts instead of releasing them: the udder is not where
+    the plan put the cups (it moved while the cups hid the tips from the cameras).
     Stand: the flange pose at contact (cups on the pads, arms folded), approached from
     `stand_approach_below_mm` below and lifted `stand_lift_mm` out of the holders.
     `stand_lift_slow_mm` of the lift (the cups sliding out of their holders) are at the slow speed,

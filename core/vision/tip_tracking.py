@@ -13,6 +13,18 @@ Once a selection is made, each new stereo pair is measured near the prediction (
    a measurement the filter finds implausible is refused, not folded in;
 6. folded into the filter with only the tips that passed.
 
+A tip matched in ONE image only (the other camera's view blocked: as the effector comes under the
+udder each floor camera keeps two of the four tips, the other camera the other two) still measures
+two of its three coordinates: its pixel's line of sight. It is folded in as the point of that line
+nearest where the tip was when last seen in both images, with a covariance tight across the line
+(the pixel's σ at the tip's range) and `single_image_depth_sigma_mm` along it (`ray_constraint`):
+the filter takes the sideways position from the image and keeps the depth near the last stereo
+one. A loose depth (metres) would leave the filter's velocity along the line unobserved, and the
+depth drifts with it (1.5 mm in three seconds of sway in the tests); a sway moves a teat a few mm
+about its place, so the last stereo depth ± 5 mm is the better prior. This bridges the seconds
+the effector blocks one view; the stereo pair stays the measurement. The filter's start (its
+second measurement) still needs all four tips seen in both images.
+
 A tip not measured (hidden by a cup, the effector, a leg; refused) is reported as lost with its
 age, and predicted: the udder moves as one body, so while two or more other tips are measured it is
 carried by their mean displacement since it was last seen (better than extrapolating its own velocity through
@@ -37,9 +49,11 @@ from core.triangulation import triangulate
 from core.validation import as_array, as_finite_scalar
 from core.vision.hole_match import HoleMatch, match_hole
 
-__all__ = ["TipMeasurement", "TrackedTips", "StereoTipTracker", "measure_tips", "NIS_GATE_3DOF"]
+__all__ = ["TipMeasurement", "TrackedTips", "StereoTipTracker", "measure_tips", "ray_constraint", "NIS_GATE_3DOF"]
 
 NIS_GATE_3DOF = 16.27        # χ²₃ at 0.999: a true measurement is refused once in a thousand
+ALONG_RAY_SIGMA_MM = 1000.0  # ray_constraint's default: a single image says nothing of depth
+SINGLE_IMAGE_DEPTH_SIGMA_MM = 5.0  # the tracker's: the last stereo depth ± a sway's few mm (module docstring)
 HOLE_DIAMETER_MM = 2.0       # the dummy teats' tip hole (thesis §2.1.6)
 TEATS = 4
 MIN_TIPS_TO_CARRY = 2        # a lost tip is carried by the mean displacement of at least this many measured ones
@@ -58,6 +72,9 @@ class TipMeasurement:
     matches: dict[str, HoleMatch]
     residual_px: float = math.nan
     reason: str = ""
+    # "stereo" when found; "left"/"right" when only that image matched (then robot_mm is NaN and the
+    # tracker may fold in that image's line of sight, `ray_constraint`); "" when neither did
+    view: str = ""
 
 
 def _project(rig: StereoRig, points_robot_mm: NDArray[np.float64]
@@ -109,7 +126,9 @@ def measure_tips(rig: StereoRig, left_image: ArrayLike, right_image: ArrayLike, 
                                     search_radius_px=float(radii[i])) for side in ("left", "right")}
         missing = [f"{side}: {m.reason}" for side, m in matches.items() if not m.found]
         if missing:
-            out[i] = TipMeasurement(i + 1, False, nan3, nan33, predicted_px, matches, reason="; ".join(missing))
+            seen = [side for side, m in matches.items() if m.found]
+            out[i] = TipMeasurement(i + 1, False, nan3, nan33, predicted_px, matches, reason="; ".join(missing),
+                                    view=seen[0] if len(seen) == 1 else "")
             continue
         found.append((i, predicted_px, matches))
     # The tips matched in both images, triangulated together (one call: per call the undistortion and
@@ -139,8 +158,42 @@ def measure_tips(rig: StereoRig, left_image: ArrayLike, right_image: ArrayLike, 
                 continue
             robot = transform_points(T, tri.points_mm[row:row + 1])[0]
             covariance = R @ tri.covariance_mm2[row] @ R.T
-            out[i] = TipMeasurement(i + 1, True, robot, covariance, predicted_px, matches, residual)
+            out[i] = TipMeasurement(i + 1, True, robot, covariance, predicted_px, matches, residual, view="stereo")
     return out  # type: ignore[return-value] - every tip has its answer by now
+
+
+def ray_constraint(rig: StereoRig, side: str, pixel: ArrayLike, near_robot_mm: ArrayLike, *, sigma_px: float,
+                   along_sigma_mm: float = ALONG_RAY_SIGMA_MM) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """A tip seen in one image as a 3-D measurement: (point (3,), covariance (3, 3)), robot frame.
+
+    The point is the one of the pixel's line of sight nearest `near_robot_mm` (the prediction); the
+    covariance is `sigma_px` at that range across the line (both directions) and `along_sigma_mm`
+    along it. Folded into a Kalman filter it moves the estimate across the line only, to first order
+    the update of the pixel itself (the 2×3 projection Jacobian's rows span the across-line plane)."""
+    if side not in ("left", "right"):
+        raise ValueError(f"side: expected 'left' or 'right', got {side!r}")
+    if rig.T_robot_camera is None:
+        raise ValueError("rig: it has no T_robot_camera; run the camera→robot procedure first")
+    camera = rig.left if side == "left" else rig.right
+    xy = camera.undistort_pixels(as_array("pixel", pixel, (2,))[None, :])[0]
+    direction_cam = np.array([xy[0], xy[1], 1.0])
+    T_robot_left = np.asarray(rig.T_robot_camera, dtype=np.float64)
+    if side == "left":
+        T_robot_cam = T_robot_left
+    else:
+        T_robot_cam = T_robot_left @ np.asarray(rig.T_left_right, dtype=np.float64)
+    centre = T_robot_cam[:3, 3]
+    direction = T_robot_cam[:3, :3] @ direction_cam
+    direction /= np.linalg.norm(direction)
+    near = as_array("near_robot_mm", near_robot_mm, (3,))
+    range_mm = float((near - centre) @ direction)
+    if not range_mm > 1.0:
+        raise ValueError(f"near_robot_mm: {near.tolist()} is behind the {side} camera")
+    point = centre + range_mm * direction
+    across_mm = float(sigma_px) * range_mm / float(np.mean(camera.fc))
+    along = np.outer(direction, direction)
+    covariance = across_mm ** 2 * (np.eye(3) - along) + float(along_sigma_mm) ** 2 * along
+    return point, covariance
 
 
 @dataclass
@@ -158,6 +211,8 @@ class TrackedTips:
     nis: list[float | None]
     lost_reasons: list[str]
     measurements: list[TipMeasurement] = field(default_factory=list)
+    # per tip: "stereo", "left"/"right" (taken from that image's line of sight) or "" (not measured)
+    views: list[str] = field(default_factory=lambda: [""] * TEATS)
 
 
 class StereoTipTracker:
@@ -168,7 +223,8 @@ class StereoTipTracker:
 
     def __init__(self, rig: StereoRig, *, acceleration_mm_s2: float = 20.0, search_radius_px: float = 10.0,
                  sigma_px: float = 0.3, max_residual_px: float = 1.5, nis_gate: float = NIS_GATE_3DOF,
-                 lost_limit_s: float = 0.5, history_steps: int = 64, start_speed_mm_s: float = 15.0,
+                 nis_gate_single_image: float = NIS_GATE_3DOF, single_image: bool = True,
+                 single_image_depth_sigma_mm: float = SINGLE_IMAGE_DEPTH_SIGMA_MM, lost_limit_s: float = 0.5, history_steps: int = 64, start_speed_mm_s: float = 15.0,
                  max_search_radius_px: float = 40.0, max_extrapolation_s: float = 0.3) -> None:
         if rig.T_robot_camera is None:
             raise ValueError("rig: it has no T_robot_camera; run the camera→robot procedure first")
@@ -178,6 +234,10 @@ class StereoTipTracker:
         self.sigma_px = as_finite_scalar("sigma_px", sigma_px, positive=True)
         self.max_residual_px = as_finite_scalar("max_residual_px", max_residual_px, positive=True)
         self.nis_gate = as_finite_scalar("nis_gate", nis_gate, positive=True)
+        self.nis_gate_single_image = as_finite_scalar("nis_gate_single_image", nis_gate_single_image, positive=True)
+        self.single_image = bool(single_image)   # fold in tips seen in one image (module docstring)
+        self.single_image_depth_sigma_mm = as_finite_scalar("single_image_depth_sigma_mm",
+                                                            single_image_depth_sigma_mm, positive=True)
         self.max_extrapolation_s = as_finite_scalar("max_extrapolation_s", max_extrapolation_s, positive=True)
         self.max_search_radius_px = max(self.search_radius_px,
                                         as_finite_scalar("max_search_radius_px", max_search_radius_px, positive=True))
@@ -191,6 +251,7 @@ class StereoTipTracker:
         self._last_seen_s = np.full(TEATS, -math.inf)
         self._last_time_s = -math.inf
         self._estimate_when_seen: list[NDArray[np.float64] | None] = [None] * TEATS
+        self._stereo_seen_mm = np.full((TEATS, 3), np.nan)   # each tip's filtered place when last seen in both
         self.pairs = 0
         self.last: TrackedTips | None = None
 
@@ -209,6 +270,7 @@ class StereoTipTracker:
         self._last_seen_s = np.full(TEATS, t)
         self._last_time_s = t
         self._estimate_when_seen = [tips.copy() for _ in range(TEATS)]
+        self._stereo_seen_mm = tips.copy()
         self.pairs = 0
         self.last = None
 
@@ -268,24 +330,34 @@ class StereoTipTracker:
                                     sigma_px=self.sigma_px, max_residual_px=self.max_residual_px,
                                     checkpoint=checkpoint)
         accepted = np.zeros(TEATS, dtype=bool)
+        views = ["" for _ in range(TEATS)]
         reasons = ["" for _ in range(TEATS)]
         nis_values: list[float | None] = [None] * TEATS
         tips = predicted.copy()
         cov = np.array([np.eye(3) for _ in range(TEATS)])
+        initialising = not self._filter.initialised
         for i, m in enumerate(measurements):
-            if not m.found:
+            if m.found:
+                z, R, gate, view = m.robot_mm, m.covariance_robot_mm2, self.nis_gate, "stereo"
+            elif m.view in ("left", "right") and self.single_image and not initialising:
+                # one image saw it: its line of sight (module docstring)
+                z, R = ray_constraint(self.rig, m.view, m.matches[m.view].pixel, self._stereo_seen_mm[i],
+                                      sigma_px=self.sigma_px, along_sigma_mm=self.single_image_depth_sigma_mm)
+                gate, view = self.nis_gate_single_image, m.view
+            else:
                 reasons[i] = m.reason
                 continue
-            innovation = m.robot_mm - predicted[i]
-            S = predicted_cov[i] + m.covariance_robot_mm2
+            innovation = z - predicted[i]
+            S = predicted_cov[i] + R
             value = float(innovation @ np.linalg.solve(S, innovation))
             nis_values[i] = round(value, 3)
-            if value > self.nis_gate:
-                reasons[i] = f"refused: {np.linalg.norm(innovation):.1f} mm from the prediction (NIS {value:.1f})"
+            if value > gate:
+                seen = "" if view == "stereo" else f" (the {view} image only)"
+                reasons[i] = f"refused{seen}: {np.linalg.norm(innovation):.1f} mm from the prediction (NIS {value:.1f})"
                 continue
             accepted[i] = True
-            tips[i], cov[i] = m.robot_mm, m.covariance_robot_mm2
-        initialising = not self._filter.initialised
+            views[i] = view
+            tips[i], cov[i] = z, R
         if initialising and not accepted.all():
             pass  # the filter's second measurement must see all four: wait for a pair that does
         elif accepted.any():
@@ -301,10 +373,12 @@ class StereoTipTracker:
         for i in range(TEATS):
             if accepted[i]:
                 self._estimate_when_seen[i] = positions.copy()
+                if views[i] == "stereo":
+                    self._stereo_seen_mm[i] = positions[i]
         if accepted.sum() >= MIN_TIPS_TO_CARRY:
             positions = self._carried(positions, accepted)
         sigma = np.sqrt(np.maximum(np.diagonal(position_cov, axis1=1, axis2=2), 0.0))
         self.pairs += 1
         self.last = TrackedTips(t, positions.copy(), sigma, velocities.copy(), accepted,
-                                np.maximum(t - self._last_seen_s, 0.0), nis_values, reasons, measurements)
+                                np.maximum(t - self._last_seen_s, 0.0), nis_values, reasons, measurements, views)
         return self.last

@@ -16,11 +16,13 @@ prediction): on a rotary platform each retry would eat the workspace's abort res
 (core/planning/conveyor.py), which the plan did not budget, so there the plan releases as made.
 What happened is kept in `job.planned["reattach"]` and sent as "reattach" events.
 
-Before any of that, `abort_if_cups_missed_together`: when `[application] abort_when_cups_missed`
-cups or more missed together at the top of the first rise, the udder is not where the plan put
-them. No camera sees a tip once its cup is under it, so the sensors are the only witness: the job
-aborts (and retracts) instead of retrying offsets around a stale estimate. This holds on a rotary
-platform as on a static stall, with or without the arm follower.
+After that, `abort_if_cups_missed_together`: when `[application] abort_when_cups_missed` cups or
+more are still missed at the top (after the retries, or with none made), the udder is not where the
+plan put them. No camera sees a tip once its cup is under it, so the sensors are the only witness:
+the job aborts and retracts, the cups on their pads, rather than releasing them to fall and ending
+as a "done" with most cups off. This holds on a rotary platform as on a static stall, with or
+without the arm follower. (The retries come first: a common offset of 5–8 mm along the lines of
+sight, the sway during the blind rise, is what they recover in the console.)
 """
 
 from __future__ import annotations
@@ -46,21 +48,24 @@ def _stroke(ctx: ExecutorContext, run: JobRun, target: NDArray[np.float64], spee
     ctx.actions.robot_move(target, speed_mm_s, guard, run.cancel, ctx.waits.step_deadline(duration))
 
 
-def abort_if_cups_missed_together(ctx: ExecutorContext, run: JobRun) -> None:
-    """Raise Aborted when at least `abort_when_cups_missed` held cups have no teat inside (module
-    docstring); the reading is recorded in `run.job.planned["first_rise_engaged"]` either way."""
+def abort_if_cups_missed_together(ctx: ExecutorContext, run: JobRun, retried: dict[str, Any] | None) -> None:
+    """Raise Aborted when, at the top of the rise and after the re-attach attempts (`retried`: their
+    record, None when none were made), at least `abort_when_cups_missed` held cups have no teat inside
+    (module docstring). The reading is recorded in `run.job.planned["top_engaged"]` either way."""
     sensed = ctx.cups.engaged()
     if sensed is None:
         return
     engaged = [bool(e) for e in sensed]
-    run.job.planned["first_rise_engaged"] = engaged
+    run.job.planned["top_engaged"] = engaged
     missed = [n + 1 for n, e in enumerate(engaged) if not e]
     limit = ctx.limits.abort_when_cups_missed
     if len(missed) >= limit:
+        attempts = len((retried or {}).get("attempts") or [])
+        after = f" after {attempts} re-attach attempt(s)" if attempts else ""
         raise Aborted(f"the teats are not where the plan put the cups: cups {', '.join(map(str, missed))} "
-                      f"({len(missed)} of 4, limit {limit}) missed together at the top of the rise — the udder "
-                      "moved while the cups hid the tips from the cameras, or its estimate was off; retracting "
-                      "instead of retrying")
+                      f"({len(missed)} of 4, limit {limit}) missed together at the top of the rise{after} — the "
+                      "udder moved while the cups hid the tips from the cameras, or its estimate was off; "
+                      "retracting instead of releasing")
 
 
 def reattach_missed_cups(ctx: ExecutorContext, run: JobRun, top: NDArray[np.float64], rise_speed_mm_s: float,

@@ -88,9 +88,10 @@ class StepActions:
         if not rise:
             return
         try:
-            abort_if_cups_missed_together(ctx, run)  # most cups missed: the udder is elsewhere (reattach.py)
+            retried = None
             if follower is not None:  # cups no teat went into: try again (reattach.py)
-                reattach_missed_cups(ctx, run, np.array(a.path[-1]), a.speed_mm_s, guard)
+                retried = reattach_missed_cups(ctx, run, np.array(a.path[-1]), a.speed_mm_s, guard)
+            abort_if_cups_missed_together(ctx, run, retried)  # most still missed: the udder is elsewhere
         finally:
             if ctx.cups.ground_truth:  # scoring: where the cups ended, an abort's included
                 errors = ctx.cups.placement_errors()

@@ -8,7 +8,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from core.vision.tip_tracking import StereoTipTracker, measure_tips
+from core.frames import invert_transform, transform_points
+from core.vision.tip_tracking import StereoTipTracker, measure_tips, ray_constraint
 from tests.core.vision.synthetic_tips import TIPS_CAMERA_MM, projections, render_pair, rig_with_robot_on_left_camera
 
 RIG = rig_with_robot_on_left_camera()
@@ -55,7 +56,8 @@ def test_a_swaying_udder_is_followed_and_a_hidden_tip_is_predicted_then_lost_too
     sway = np.stack([3.0 * np.sin(2 * np.pi * times / 4.0), 2.0 * np.sin(2 * np.pi * times / 5.0),
                      np.zeros_like(times)], axis=1)
     path = [TIPS_CAMERA_MM + s for s in sway]
-    tracker = StereoTipTracker(RIG, lost_limit_s=0.5)
+    # stereo only: a tip the right image still sees is not taken from it (see the single-image test)
+    tracker = StereoTipTracker(RIG, lost_limit_s=0.5, single_image=False)
     tracker.start(TIPS_CAMERA_MM, START_COV, 0.0)
     hide = {k: {"left": [1]} for k in range(15, 30)}  # teat 2 hidden in the left image for a second
     outputs = _follow(tracker, path, hide=hide)
@@ -67,6 +69,71 @@ def test_a_swaying_udder_is_followed_and_a_hidden_tip_is_predicted_then_lost_too
     assert last.age_s[1] == pytest.approx(1.0, abs=1e-9) and tracker.lost_too_long(last.time_s) == [2]
     assert last.sigma_mm[1].max() > last.sigma_mm[0].max()  # predicted, its uncertainty grows
     assert np.linalg.norm(last.tips_mm[1] - path[-1][1]) < 0.5  # carried with the other three
+
+
+def _sway(n: int) -> list:
+    times = np.arange(1, n + 1) / 15
+    sway = np.stack([3.0 * np.sin(2 * np.pi * times / 4.0), 2.0 * np.sin(2 * np.pi * times / 5.0),
+                     np.zeros_like(times)], axis=1)
+    return [TIPS_CAMERA_MM + s for s in sway]
+
+
+def test_tips_each_seen_by_one_camera_are_followed_from_their_lines_of_sight():
+    """As the effector comes under the udder: the left camera keeps teats 1 and 2, the right 3 and 4.
+    Each tip is still measured (from its one image) and followed sideways; its depth is held."""
+    path = _sway(45)
+    tracker = StereoTipTracker(RIG, lost_limit_s=0.5)
+    tracker.start(TIPS_CAMERA_MM, START_COV, 0.0)
+    hide = {k: {"left": [2, 3], "right": [0, 1]} for k in range(15, 45)}
+    outputs = _follow(tracker, path, hide=hide)
+    for k in range(20, 45):
+        out = outputs[k]
+        assert out.measured.all() and np.all(out.age_s == 0.0), out.lost_reasons
+        assert out.views == ["left", "left", "right", "right"]
+        error = out.tips_mm - path[k]
+        # the sway (x, y here) is mostly across the lines of sight, so followed; its part along one (teat
+        # 3's from the right camera is 16° off the z axis: a quarter of the x sway) is not seen, and the
+        # depth is held near its last stereo one (module docstring): bounded, ~1.5 mm at the sway's peak
+        assert np.abs(error[:, :2]).max() < 0.6 and np.linalg.norm(error, axis=1).max() < 1.7, error
+    assert tracker.lost_too_long(outputs[-1].time_s) == []
+    # the same with only stereo: every tip lost after half a second
+    stereo_only = StereoTipTracker(RIG, lost_limit_s=0.5, single_image=False)
+    stereo_only.start(TIPS_CAMERA_MM, START_COV, 0.0)
+    lost = _follow(stereo_only, path, hide=hide)[-1]
+    assert not lost.measured.any() and stereo_only.lost_too_long(lost.time_s) == [1, 2, 3, 4]
+
+
+def test_a_single_image_jump_is_refused_by_its_own_gate():
+    tracker = StereoTipTracker(RIG, search_radius_px=30.0)
+    tracker.start(TIPS_CAMERA_MM, START_COV, 0.0)
+    _follow(tracker, [TIPS_CAMERA_MM] * 5)
+    jumped = TIPS_CAMERA_MM.copy()
+    jumped[0] += [6.0, 0.0, 0.0]
+    out = _follow(tracker, [jumped], t0=5 / 15, hide={0: {"right": [0]}})[0]
+    assert not out.measured[0] and "refused (the left image only)" in out.lost_reasons[0], out.lost_reasons[0]
+    np.testing.assert_allclose(out.tips_mm[0], TIPS_CAMERA_MM[0], atol=0.3)
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.sampled_from(["left", "right"]), st.integers(0, 3), st.lists(st.floats(-8.0, 8.0), min_size=3, max_size=3),
+       st.floats(0.1, 2.0))
+def test_a_line_of_sight_constraint_lies_on_the_pixel_ray_nearest_the_prediction(side, teat, miss, sigma_px):
+    tip = TIPS_CAMERA_MM[teat]
+    pixel = projections(RIG, TIPS_CAMERA_MM)[side][teat]
+    near = tip + np.asarray(miss)
+    point, cov = ray_constraint(RIG, side, pixel, near, sigma_px=sigma_px)
+    T_robot_cam = RIG.T_robot_camera if side == "left" else RIG.T_robot_camera @ RIG.T_left_right
+    camera = RIG.left if side == "left" else RIG.right
+    in_cam = transform_points(invert_transform(T_robot_cam), point[None])[0]
+    np.testing.assert_allclose(camera.project(in_cam[None])[0], pixel, atol=1e-6)  # on the pixel's ray
+    direction = (tip - T_robot_cam[:3, 3]) / np.linalg.norm(tip - T_robot_cam[:3, 3])
+    assert abs((near - point) @ direction) < 1e-6                                # nearest the prediction
+    values, vectors = np.linalg.eigh(cov)
+    across = sigma_px * np.linalg.norm(in_cam) / float(np.mean(camera.fc))
+    np.testing.assert_allclose(values[:2], across ** 2, rtol=0.02)                # tight across the ray
+    assert values[2] == pytest.approx(1000.0 ** 2) and abs(abs(vectors[:, 2] @ direction) - 1.0) < 1e-9
+    with pytest.raises(ValueError, match="side"):
+        ray_constraint(RIG, "middle", pixel, near, sigma_px=sigma_px)
 
 
 def test_a_jump_beyond_the_gate_is_refused_not_followed():

@@ -84,8 +84,8 @@ def test_a_new_cow_stops_the_tracking_until_her_teats_are_selected(console):
 
 def test_apply_on_a_swaying_cow_follows_the_tracked_teats_and_accounts_for_every_cup(console):
     """The executor reads the console's tracker and the arms follow it. Whether all four cups go on is
-    a figure, not asserted here: through the console 28 of 32 cups went on in an 8-cow run (the
-    effector hides the tips from the cameras during the rise; see the issue's closing note)."""
+    a figure, not asserted here (the effector hides the tips from the cameras from the positioning on;
+    the issue's closing notes give the console's attach figures)."""
     return_cups_to_stand(console.services.lab)
     _tracking_of(console, _select_true_tips(console, 6, "TRACK-6"), "all four tips tracked")
     started = call(console, "POST", "/api/v1/apply")
@@ -94,12 +94,15 @@ def test_apply_on_a_swaying_cow_follows_the_tracked_teats_and_accounts_for_every
     job_id = started.json()["job_id"]
     job = wait_for(lambda: (j := call(console, "GET", f"/api/v1/jobs/{job_id}", "viewer").json()).get("state")
                    in ("done", "aborted", "fault") and j, timeout_s=180.0, what="the job's end", poll_s=0.2)
-    assert job["state"] == "done", job.get("reason")
+    # most cups missing together abort the job (the udder moved while the cups hid the tips): an outcome,
+    # like cups left off a done job, that this test accounts for rather than asserts away
+    assert job["state"] == "done" or "missed together" in (job.get("reason") or ""), (job["state"], job.get("reason"))
     outcome, cups = job["outcome"], job["cups"]
     assert outcome["cups_on"] == sum(c["state"] == "attached" for c in cups) and outcome["cups"] == 4
     assert [m["cup"] for m in outcome["missed"]] == [c["cup"] for c in cups if c["state"] != "attached"]
     assert all(m["reason"] for m in outcome["missed"])
     assert (job["reason"] is None) == outcome["complete"]  # a cup left off is never a bare "done"
+    assert outcome["cups_on"] + len(outcome["missed"]) == 4
     watch = job["planned"]["teat_watch"]
     assert watch["ready"] and watch["reads"] >= 3, str(watch)  # the executor read the console's tracker
     assert job["planned"]["arm_follow_updates"] >= 1  # and the arms followed what it saw

@@ -148,9 +148,9 @@ def test_the_cow_movement_input_during_a_retry_aborts_and_retracts(lab):
         executor.close()
 
 
-def test_most_cups_missing_together_abort_the_job_instead_of_retrying(lab):
-    """The whole udder 12 mm from where the job was told (no watch to follow her): every cup misses at
-    the top of the rise, and the job aborts and retracts rather than prodding at offsets."""
+def test_most_cups_missing_together_abort_the_job_instead_of_releasing(lab):
+    """The whole udder 12 mm from where the job was told (no watch to follow her, so no retries): every
+    cup misses at the top of the rise, and the job aborts and retracts with the cups on their pads."""
     recorder = Recorder()
     executor = JobExecutor(lab, on_event=recorder)
     try:
@@ -163,7 +163,7 @@ def test_most_cups_missing_together_abort_the_job_instead_of_retrying(lab):
     recorder.check_cups_always_accounted()
     assert job["state"] == "aborted", (job["state"], job["reason"])
     assert "missed together at the top of the rise" in job["reason"] and "cups 1, 2, 3, 4" in job["reason"], job["reason"]
-    assert job["planned"]["first_rise_engaged"] == [False] * 4
+    assert job["planned"]["top_engaged"] == [False] * 4
     assert "reattach" not in job["planned"] and not recorder.of("reattach")
     assert job["retracted"] is True
     assert job["outcome"]["cups_on"] == 0 and [m["cup"] for m in job["outcome"]["missed"]] == [1, 2, 3, 4]
