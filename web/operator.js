@@ -847,7 +847,12 @@ function renderJob() {
   // Why it ended as it did, in words: an abort's reason, or the cups left off (job.outcome).
   const reason = document.getElementById("job-reason");
   const outcome = job.outcome && typeof job.outcome === "object" ? job.outcome : null;
-  const words = job.reason || (outcome && isTerminal(job) ? outcome.summary : "");
+  // An ended job says all of it: why it stopped, each cup left off with its reason (the outcome's
+  // summary), and, after an abort or fault, that the effector went back out from under the cow.
+  const parts = job.reason ? [job.reason] : [];
+  if (outcome && isTerminal(job) && outcome.summary && outcome.summary !== job.reason) parts.push(outcome.summary);
+  if (isTerminal(job) && job.state !== "done" && job.retracted === true) parts.push("the effector retracted");
+  const words = parts.join(" — ");
   reason.hidden = !words;
   reason.textContent = words ? `${isTerminal(job) ? "ended" : "now"}: ${words}` : "";
   reason.className = `status ${outcome && !outcome.complete ? "bad" : /abort|fault|stop/i.test(text) ? "bad" : ""}`;

@@ -85,6 +85,11 @@ def test_an_aborted_job_shows_its_reason_in_words_and_every_cups_state(browser, 
         expect(reason).to_contain_text("cow moved")
         expect(reason).to_contain_text("cow_movement")
         expect(reason).to_have_class("status bad")
+        # and what became of the cups and the effector: the outcome's summary (each cup left off, with
+        # its reason) and that it retracted
+        assert job["retracted"] is True, job
+        expect(reason).to_contain_text(job["outcome"]["summary"])
+        expect(reason).to_contain_text("the effector retracted")
         # the step it was in when the cow moved is shown stopped, not still running
         expect(page.locator("#job-steps li.step.running")).to_have_count(0, timeout=10000)
         stopped = page.locator("#job-steps li.step.stopped")
