@@ -48,11 +48,14 @@ class _Superseded(Exception):
 
 
 class LiveTracking:
-    """See the module docstring. `rig()` gives the calibrated rig in use (it may be re-calibrated)."""
+    """See the module docstring. `rig()` gives the calibrated rig in use (it may be re-calibrated).
+    `hub` None: no thread is started; the caller hands each pair to `measure` itself."""
 
     def __init__(self, hub: Any, rig: Callable[[], Any], clock: Any, *, search_radius_px: float = 10.0,
-                 lost_limit_s: float = 0.5, on_update: Callable[[dict[str, Any]], None] | None = None) -> None:
+                 lost_limit_s: float = 0.5, on_update: Callable[[dict[str, Any]], None] | None = None,
+                 carry: Callable[..., NDArray[np.float64]] | None = None) -> None:
         self.hub, self.rig, self.clock = hub, rig, clock
+        self.carry = carry   # a moving platform's motion (core/vision/tip_tracking.py), None: a standing stall
         self.search_radius_px = float(search_radius_px)
         self.lost_limit_s = float(lost_limit_s)
         self.on_update = on_update
@@ -92,13 +95,14 @@ class LiveTracking:
     def follow(self, tips_robot_mm: ArrayLike, covariances_mm2: ArrayLike, time_s: float, frame_id: int,
                cow: str | None) -> None:
         """Start (again) from a selection: its tips (4, 3), covariances (4, 3, 3), its pair's instant and id."""
-        tracker = StereoTipTracker(self.rig(), search_radius_px=self.search_radius_px, lost_limit_s=self.lost_limit_s)
+        tracker = StereoTipTracker(self.rig(), search_radius_px=self.search_radius_px, lost_limit_s=self.lost_limit_s,
+                                   carry=self.carry)
         tracker.start(tips_robot_mm, covariances_mm2, time_s)
         # The pairs grabbed after the selection, not one already in the buffer: the tracker measures
         # each new pair once, so selections made faster than the camera rate (an automation client)
         # cost one step per pair rather than one per selection, and the first estimate is at most a
         # frame period later.
-        newest = self.hub.newest_grabbed_id()
+        newest = None if self.hub is None else self.hub.newest_grabbed_id()
         after_id = int(frame_id) if newest is None else max(int(frame_id), int(newest))
         with self._lock:
             self._tracker, self._after_id, self._cow = tracker, after_id, cow
@@ -204,38 +208,54 @@ class LiveTracking:
             pair = self.hub.newest_after(after_id, WAIT_FOR_PAIR_S)
             if pair is None:
                 continue
-            try:
-                self._checkpoint(generation)
-                out = tracker.step(pair.left.image, pair.right.image, float(pair.left.timestamp_s),
-                                   checkpoint=lambda: self._checkpoint(generation))
-            except _Superseded:
-                continue  # a selection came meanwhile: start again from it
-            except ValueError as error:  # e.g. a pair no newer than the last: skip it, say so
-                log.debug("live tracking skipped pair %s: %s", pair.frame_id, error)
-                with self._lock:
-                    if generation == self._generation:
-                        self._after_id = pair.frame_id
-                continue
-            except Exception as error:  # noqa: BLE001 - a broken tracker is reported, the console keeps going
-                log.exception("live tracking failed")
-                with self._lock:
-                    if generation == self._generation:
-                        self._error = f"{type(error).__name__}: {error}"
-                        self._tracker = None
-                        self._stopped_reason = "tracker error"
-                continue
-            latency_s = max(0.0, self.clock.now_s() - float(pair.left.timestamp_s))
+            self._measure(pair, tracker, generation, checkpoint=lambda: self._checkpoint(generation))
+
+    def measure(self, pair: Any) -> TrackedTips | None:
+        """Measure one pair now, in the caller's thread (what the tracking thread does with each new
+        pair of the hub): for a caller that makes its own pairs on its own clock (a benchmark's
+        cameras rendered on the virtual clock, server/tracking_on_demand.py). None when nothing is
+        followed or the pair was skipped."""
+        with self._lock:
+            tracker, generation = self._tracker, self._generation
+        if tracker is None:
+            return None
+        return self._measure(pair, tracker, generation, checkpoint=None)
+
+    def _measure(self, pair: Any, tracker: StereoTipTracker, generation: int,
+                 checkpoint: Callable[[], None] | None) -> TrackedTips | None:
+        try:
+            if checkpoint is not None:
+                checkpoint()
+            out = tracker.step(pair.left.image, pair.right.image, float(pair.left.timestamp_s), checkpoint=checkpoint)
+        except _Superseded:
+            return None  # a selection came meanwhile: start again from it
+        except ValueError as error:  # e.g. a pair no newer than the last: skip it, say so
+            log.debug("live tracking skipped pair %s: %s", pair.frame_id, error)
             with self._lock:
-                if generation != self._generation:
-                    continue  # a new selection came meanwhile: this result is of the old one
-                self._after_id = pair.frame_id
-                self._last, self._last_frame_id = out, int(pair.frame_id)
-                if int(out.measured.sum()) >= MIN_TIPS_FOR_WATCH:
-                    self._last_good = out
-                self._latencies_s.append(latency_s)
-                self._pair_walls.append(time.monotonic())  # wall time: the rate shown, never a decision
-            if self.on_update is not None:
-                try:
-                    self.on_update(self.as_json())
-                except Exception:  # noqa: BLE001
-                    log.exception("live tracking update handler failed")
+                if generation == self._generation:
+                    self._after_id = pair.frame_id
+            return None
+        except Exception as error:  # noqa: BLE001 - a broken tracker is reported, the console keeps going
+            log.exception("live tracking failed")
+            with self._lock:
+                if generation == self._generation:
+                    self._error = f"{type(error).__name__}: {error}"
+                    self._tracker = None
+                    self._stopped_reason = "tracker error"
+            return None
+        latency_s = max(0.0, self.clock.now_s() - float(pair.left.timestamp_s))
+        with self._lock:
+            if generation != self._generation:
+                return None  # a new selection came meanwhile: this result is of the old one
+            self._after_id = pair.frame_id
+            self._last, self._last_frame_id = out, int(pair.frame_id)
+            if int(out.measured.sum()) >= MIN_TIPS_FOR_WATCH:
+                self._last_good = out
+            self._latencies_s.append(latency_s)
+            self._pair_walls.append(time.monotonic())  # wall time: the rate shown, never a decision
+        if self.on_update is not None:
+            try:
+                self.on_update(self.as_json())
+            except Exception:  # noqa: BLE001
+                log.exception("live tracking update handler failed")
+        return out

@@ -25,6 +25,13 @@ about its place, so the last stereo depth ± 5 mm is the better prior. This brid
 the effector blocks one view; the stereo pair stays the measurement. The filter's start (its
 second measurement) still needs all four tips seen in both images.
 
+On a moving platform (a rotary parlour) the udder is carried past the cameras at ~0.1 m/s: 7 mm
+between frames, beyond what a standing udder's prediction allows. Given `carry(points, from_s,
+to_s)` (the platform encoder's rigid motion, core/tracking/platform.py `RotaryPlatform.carry`) the
+filter works in the platform's frame as it was at the selection's instant, where only the cow's own
+sway moves the tips: each measurement is carried back to that instant, each prediction forward to
+its pair's. What the tracker reports stays in the robot frame at the pair's instant.
+
 A tip not measured (hidden by a cup, the effector, a leg; refused) is reported as lost with its
 age, and predicted: the udder moves as one body, so while two or more other tips are measured it is
 carried by their mean displacement since it was last seen (better than extrapolating its own velocity through
@@ -224,7 +231,9 @@ class StereoTipTracker:
     def __init__(self, rig: StereoRig, *, acceleration_mm_s2: float = 20.0, search_radius_px: float = 10.0,
                  sigma_px: float = 0.3, max_residual_px: float = 1.5, nis_gate: float = NIS_GATE_3DOF,
                  nis_gate_single_image: float = NIS_GATE_3DOF, single_image: bool = True,
-                 single_image_depth_sigma_mm: float = SINGLE_IMAGE_DEPTH_SIGMA_MM, lost_limit_s: float = 0.5, history_steps: int = 64, start_speed_mm_s: float = 15.0,
+                 single_image_depth_sigma_mm: float = SINGLE_IMAGE_DEPTH_SIGMA_MM,
+                 carry: Callable[[NDArray[np.float64], float, float], NDArray[np.float64]] | None = None,
+                 lost_limit_s: float = 0.5, history_steps: int = 64, start_speed_mm_s: float = 15.0,
                  max_search_radius_px: float = 40.0, max_extrapolation_s: float = 0.3) -> None:
         if rig.T_robot_camera is None:
             raise ValueError("rig: it has no T_robot_camera; run the camera→robot procedure first")
@@ -238,6 +247,7 @@ class StereoTipTracker:
         self.single_image = bool(single_image)   # fold in tips seen in one image (module docstring)
         self.single_image_depth_sigma_mm = as_finite_scalar("single_image_depth_sigma_mm",
                                                             single_image_depth_sigma_mm, positive=True)
+        self.carry = carry   # a platform's motion (module docstring); None: the stall stands still
         self.max_extrapolation_s = as_finite_scalar("max_extrapolation_s", max_extrapolation_s, positive=True)
         self.max_search_radius_px = max(self.search_radius_px,
                                         as_finite_scalar("max_search_radius_px", max_search_radius_px, positive=True))
@@ -259,6 +269,34 @@ class StereoTipTracker:
     def started(self) -> bool:
         return self._start is not None
 
+    def _to_robot(self, t_s: float) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
+        """(R (3, 3), b (3,)): the platform frame of the start instant → the robot frame at t_s
+        (p_robot = R p + b), from `carry`; None without a platform."""
+        if self.carry is None or self._start is None:
+            return None
+        t0 = self._start[2]
+        basis = np.vstack([np.zeros(3), np.eye(3)])
+        moved = np.asarray(self.carry(basis, t0, float(t_s)), dtype=np.float64)
+        return (moved[1:] - moved[0]).T, moved[0]
+
+    def _robot_at(self, points: NDArray[np.float64], cov: NDArray[np.float64] | None, t_s: float
+                  ) -> tuple[NDArray[np.float64], NDArray[np.float64] | None]:
+        """Filter-frame points (N, 3) and covariances (N, 3, 3) as robot-frame ones at t_s."""
+        frame = self._to_robot(t_s)
+        if frame is None:
+            return points, cov
+        R, b = frame
+        return points @ R.T + b, None if cov is None else np.einsum("ij,njk,lk->nil", R, cov, R)
+
+    def _filter_frame(self, point: NDArray[np.float64], cov: NDArray[np.float64], t_s: float
+                      ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """A robot-frame measurement at t_s in the filter's frame."""
+        frame = self._to_robot(t_s)
+        if frame is None:
+            return point, cov
+        R, b = frame
+        return (point - b) @ R, R.T @ cov @ R
+
     def start(self, tips_robot_mm: ArrayLike, covariances_mm2: ArrayLike, time_s: float) -> None:
         """Begin from a selection: (4, 3) tips and (4, 3, 3) covariances measured at `time_s`."""
         tips = as_array("tips_robot_mm", tips_robot_mm, (TEATS, 3))
@@ -279,7 +317,12 @@ class StereoTipTracker:
         return [i + 1 for i in range(TEATS) if now_s - self._last_seen_s[i] > self.lost_limit_s]
 
     def predict(self, time_s: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """(tips (4, 3), position covariances (4, 3, 3)) the filter expects at `time_s`."""
+        """(tips (4, 3), position covariances (4, 3, 3)) the filter expects at `time_s`, robot frame."""
+        positions, cov = self._predict_filter_frame(time_s)
+        robot, robot_cov = self._robot_at(positions, cov, time_s)
+        return robot, robot_cov  # type: ignore[return-value] - a covariance in, a covariance out
+
+    def _predict_filter_frame(self, time_s: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         if self._filter is None or self._start is None:
             raise ValueError("tracker: not started; make a selection first")
         if not self._filter.initialised:
@@ -321,10 +364,13 @@ class StereoTipTracker:
         t = as_finite_scalar("time_s", time_s)
         if t <= self._last_time_s:
             raise ValueError(f"time_s: {t} is not after the last pair's {self._last_time_s}")
-        predicted, predicted_cov = self.predict(t)
+        # the filter's frame is the robot's, or on a moving platform the platform's at the start
+        # (module docstring): `_f` names are in it, the others in the robot frame at t
+        predicted_f, predicted_cov_f = self._predict_filter_frame(t)
         if self.last is not None and not self.last.measured.all() and self.last.measured.sum() >= MIN_TIPS_TO_CARRY:
             # look for a lost tip where the udder carried it, not where its own velocity would
-            predicted = self._carried(predicted, self.last.measured)
+            predicted_f = self._carried(predicted_f, self.last.measured)
+        predicted, predicted_cov = self._robot_at(predicted_f, predicted_cov_f, t)
         measurements = measure_tips(self.rig, left_image, right_image, predicted,
                                     search_radius_px=self._search_radii(predicted, predicted_cov),
                                     sigma_px=self.sigma_px, max_residual_px=self.max_residual_px,
@@ -333,22 +379,24 @@ class StereoTipTracker:
         views = ["" for _ in range(TEATS)]
         reasons = ["" for _ in range(TEATS)]
         nis_values: list[float | None] = [None] * TEATS
-        tips = predicted.copy()
+        tips = predicted_f.copy()
         cov = np.array([np.eye(3) for _ in range(TEATS)])
+        anchors = self._robot_at(self._stereo_seen_mm, None, t)[0]
         initialising = not self._filter.initialised
         for i, m in enumerate(measurements):
             if m.found:
                 z, R, gate, view = m.robot_mm, m.covariance_robot_mm2, self.nis_gate, "stereo"
             elif m.view in ("left", "right") and self.single_image and not initialising:
                 # one image saw it: its line of sight (module docstring)
-                z, R = ray_constraint(self.rig, m.view, m.matches[m.view].pixel, self._stereo_seen_mm[i],
+                z, R = ray_constraint(self.rig, m.view, m.matches[m.view].pixel, anchors[i],
                                       sigma_px=self.sigma_px, along_sigma_mm=self.single_image_depth_sigma_mm)
                 gate, view = self.nis_gate_single_image, m.view
             else:
                 reasons[i] = m.reason
                 continue
-            innovation = z - predicted[i]
-            S = predicted_cov[i] + R
+            z, R = self._filter_frame(z, R, t)
+            innovation = z - predicted_f[i]
+            S = predicted_cov_f[i] + R
             value = float(innovation @ np.linalg.solve(S, innovation))
             nis_values[i] = round(value, 3)
             if value > gate:
@@ -365,7 +413,7 @@ class StereoTipTracker:
             self._last_time_s = t
             self._last_seen_s[accepted] = t
         if self._filter.initialised:
-            positions, position_cov = self.predict(t)
+            positions, position_cov = self._predict_filter_frame(t)
             velocities = self._filter.predict_at(max(t, self._last_time_s)).velocities_mm_s
         else:
             positions, position_cov, velocities = self._start[0], self._start[1], np.zeros((TEATS, 3))
@@ -377,6 +425,10 @@ class StereoTipTracker:
                     self._stereo_seen_mm[i] = positions[i]
         if accepted.sum() >= MIN_TIPS_TO_CARRY:
             positions = self._carried(positions, accepted)
+        positions, position_cov = self._robot_at(positions, position_cov, t)  # reported in the robot frame
+        frame = self._to_robot(t)
+        if frame is not None:  # the sway's velocity, turned to the robot frame (not the platform's own)
+            velocities = velocities @ frame[0].T
         sigma = np.sqrt(np.maximum(np.diagonal(position_cov, axis1=1, axis2=2), 0.0))
         self.pairs += 1
         self.last = TrackedTips(t, positions.copy(), sigma, velocities.copy(), accepted,

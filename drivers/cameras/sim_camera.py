@@ -145,6 +145,13 @@ class SimStereoPair:
             self._floor_views = views
         return views[2] if side == "left" else views[3]
 
+    def render_pair_at(self, frame_id: int, t_s: float) -> tuple[Frame, Frame]:
+        """Both cameras at the instant (frame_id, t_s), in the caller's thread, outside the pair's own
+        frame sequence: for a reader that keeps its own camera instants on the lab's clock (a
+        benchmark's tracker on a virtual clock, server/tracking_on_demand.py)."""
+        scene = self.world.scene(t_s, frame_id)
+        return (self.render("left", frame_id, t_s, scene=scene), self.render("right", frame_id, t_s, scene=scene))
+
     def read_pair(self) -> tuple[Frame, Frame]:
         """Both cameras at one new instant (rendered in two threads: cv2/numpy release the GIL)."""
         for camera in (self.left, self.right):

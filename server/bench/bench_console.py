@@ -63,6 +63,9 @@ SPECS: dict[str, tuple[str, str, float, str]] = {
     "product_cpu_cores_4_clients": ("cores", "<= 0.3 core", 0.3, "<="),
     "state_p99_ms": ("ms", "<= 20 ms", 20.0, "<="),
     "selection_p99_ms": ("ms", "<= 20 ms", 20.0, "<="),
+    # issue 15, item 1: the live tracker runs at camera rate; its frame → estimate latency reported
+    "tracker_rate_hz": ("pairs/s", ">= 95 % of the configured camera rate", float("nan"), ">="),
+    "tracker_latency_ms_median": ("ms", "reported (the executor bench models 80 ms)", float("inf"), "<="),
 }
 
 
@@ -317,8 +320,42 @@ async def _default_console(console: Console, plan: Plan, rate: float, load: list
         figures.append(await _state_p99(console, plan, counters, base, load))
         _log(f"{plan.selection_calls} POST /api/v1/selection (4 streams on)")
         figures.append(await _selection_p99(console, plan, base, load))
+        _log(f"the live tracker after that selection, feeds live, 4 streams on: {plan.stream_s:g} s")
+        figures.extend(await _tracking(console, plan, rate, base))
     finally:
         await _stop(streams)
+
+
+async def _tracking(console: Console, plan: Plan, rate: float, base: dict[str, Any]) -> list[Figure]:
+    """The live tracker's own rate and latency (GET /api/v1/state `tracking`, as the page shows them),
+    sampled every 0.5 s while it follows the last selection on the live feeds."""
+    rates, latencies, measured, pairs = [], [], [], []
+    async with RawHttp(HOST, console.port, console.viewer) as http:
+        loop = asyncio.get_running_loop()
+        end = loop.time() + plan.stream_s
+        while loop.time() < end:
+            status, _, body, _ = await http.request("GET", "/api/v1/state")
+            tracking = httpx.Response(200, content=body).json().get("tracking") or {} if status == 200 else {}
+            if tracking.get("following") and tracking.get("rate_hz") is not None:
+                rates.append(float(tracking["rate_hz"]))
+                if tracking.get("latency_ms") is not None:
+                    latencies.append(float(tracking["latency_ms"]))
+                measured.append(sum(bool(m) for m in tracking.get("measured") or []))
+                pairs.append(int(tracking.get("pairs") or 0))
+            await asyncio.sleep(0.5)
+    extra = {**base, "samples_rate_hz": _round(rates), "samples_latency_ms": _round(latencies, 1),
+             "tips_measured_per_sample": measured, "pairs_measured": (pairs[-1] - pairs[0]) if len(pairs) > 1 else 0,
+             "what": "the tracker's rate is over its last 30 pairs (wall), its latency the median of frame "
+                     "instant → estimate (clock) over the same; 4 MJPEG streams on"}
+    if not rates:
+        return [_not_measured("tracker_rate_hz", "the tracker never reported following", extra),
+                _not_measured("tracker_latency_ms_median", "the tracker never reported following", extra)]
+    target = 0.95 * rate
+    return [_figure("tracker_rate_hz", float(np.median(rates)), len(rates),
+                    "pairs/s the live tracker measures after a selection (median of its reported rate)", extra,
+                    target=f">= {target:g} pairs/s (95 % of {rate:g})", limit=target),
+            _figure("tracker_latency_ms_median", float(np.median(latencies)) if latencies else float("nan"),
+                    len(latencies), "frame instant → tracked estimate, the tracker's reported median", extra)]
 
 
 async def _state_p99(console: Console, plan: Plan, counters: list[StreamCounter], base: dict[str, Any],
@@ -570,7 +607,8 @@ def run(ctx: BenchContext) -> list[Figure]:
                 for served, _ in twins.values():
                     served.close()
 
-        phase(["idle_cpu_cores", "stream_fps_min_default", "state_p99_ms", "selection_p99_ms"], "default console",
+        phase(["idle_cpu_cores", "stream_fps_min_default", "state_p99_ms", "selection_p99_ms", "tracker_rate_hz",
+           "tracker_latency_ms_median"], "default console",
               default_phase)
         phase(["stream_fps_min_20fps", "stream_cpu_cores_20fps"], f"{FAST_FPS:g} fps console", fast_phase)
         phase(["product_cpu_cores_4_clients"], "product process", product_phase)

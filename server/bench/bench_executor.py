@@ -17,10 +17,14 @@ Per simulated cow (world.new_cow(seed), cow mode: the herd's udders, sway, stall
   plus N(0, 1 px) per coordinate → `server.estimation.estimate_selection` (triangulation with the
   software's calibration, robot frame, placement) → `provide_teats`;
 - the devices carry the thesis's error models (robot Table 5.4, linear Table 5.1, revolute
-  Tables 5.2/5.3 — drivers/sim); a teat watch (world truth 80 ms late + 0.5 mm noise, 20 Hz) stands
-  in for the camera tracker: the executor counts the udder's motion from the click instant with it
-  (relative to the clicks, so it never corrects the click's own error) and the arms follow that
-  motion from the end of the approach to the top of the rise (server/executor/following.py);
+  Tables 5.2/5.3 — drivers/sim); the teat watch is the console's own live tracker
+  (server/live_tracking.py, issue 15) started from those clicks and measuring the floor cameras'
+  frames rendered on the worker's virtual clock at the cameras' 15 fps (server/tracking_on_demand.py;
+  an estimate handed out 80 ms after its frame; frames rendered only while the job's decisions read
+  the watch, retrieval to the top of the rise): the executor counts the udder's motion from the click
+  instant with it (relative to the clicks) and the arms follow that motion from the end of the
+  approach to the top of the rise (server/executor/following.py). `MOTHERSHIP_BENCH_EXECUTOR_WATCH=
+  truth` puts back the bench's old stand-in (world truth 80 ms late + 0.5 mm noise) to compare;
 - after each job whose cups left their pads the robot parks below the stand ([park]), so from the
   second cow on a retrieval starts with the rise into contact;
 - figures: cups-on time ("teats known" → end of the release step) median and p95 for both
@@ -77,6 +81,7 @@ from drivers.virtual_clock import VirtualClock
 from drivers.sim.herd import Herd
 from server.bench.registry import BenchContext, Benchmark, Figure
 from server.estimation import estimate_selection
+from server.tracking_on_demand import OnDemandTracking
 from server.storage.cows import DEFAULT_ALPHA
 from server.executor import JobExecutor, NoValidPlanError, prepare_lab, return_cups_to_stand, sim_teat_watch
 
@@ -91,6 +96,16 @@ DEFAULT_SPEED = 8.0
 # leaves its core idle ~12 % of the time; a third fills those gaps (measured: 1.43 s a cow against 1.70).
 DEFAULT_WORKERS = 3
 CLICK_SIGMA_PX = 1.0
+# The teat watch the executor reads (issue 15): "vision", the console's live tracker
+# (server/live_tracking.py) on frames rendered on each worker's virtual clock
+# (server/tracking_on_demand.py), at the cameras' rate with a modelled frame → estimate latency; or
+# "truth", the world's tips late and noisy (server/executor/teat_watch.py), the bench before issue 15.
+WATCH = os.environ.get("MOTHERSHIP_BENCH_EXECUTOR_WATCH", "vision")
+CAMERA_PERIOD_S = 1.0 / 15.0      # the console's camera rate (15 fps)
+TRACKER_LATENCY_S = 0.08          # exposure + transfer + the tracker's ~10 ms (as the truth watch's 80 ms)
+# The job states whose decisions read the watch (server/executor/safety.py: fresh teats while
+# retrieving; the teat-movement abort and the arm follower from the approach to the rise's top).
+WATCHED_PHASES = ("idle", "waiting_for_teats", "retrieving", "approaching", "positioning", "applying")
 
 
 def _env(name: str, default: float) -> float:
@@ -108,10 +123,17 @@ def _wait_clock(lab: Any, t_s: float) -> None:
 
 def _clicked_tips(lab: Any, limits: MotionLimits, rng: np.random.Generator,
                   at_s: float | None = None, cow: int | None = None) -> tuple[np.ndarray | None, str | None]:
-    """(tips (4, 3) robot frame, None), or (None, the estimation's reason) when the clicks cannot
-    be made into tips. The operator clicks each tip that is inside an image (N(0, 1 px), kept
-    inside the image: nobody clicks beyond its edge) and marks the others not visible; then the
-    estimation places those from the cow's stored pattern (`_stored_pattern`)."""
+    """(tips (4, 3) robot frame, None), or (None, the estimation's reason): `_clicked_selection`'s tips."""
+    tips, _, why = _clicked_selection(lab, limits, rng, at_s, cow)
+    return tips, why
+
+
+def _clicked_selection(lab: Any, limits: MotionLimits, rng: np.random.Generator, at_s: float | None = None,
+                       cow: int | None = None) -> tuple[np.ndarray | None, np.ndarray | None, str | None]:
+    """(tips (4, 3) robot frame, their covariances (4, 3, 3), None), or (None, None, the estimation's
+    reason) when the clicks cannot be made into tips. The operator clicks each tip that is inside an
+    image (N(0, 1 px), kept inside the image: nobody clicks beyond its edge) and marks the others not
+    visible; then the estimation places those from the cow's stored pattern (`_stored_pattern`)."""
     t = lab.clock.now_s() if at_s is None else at_s
     pixels = lab.world.true_pixels(t)
     clicks, pattern = {}, None
@@ -130,10 +152,11 @@ def _clicked_tips(lab: Any, limits: MotionLimits, rng: np.random.Generator,
         result = estimate_selection(lab.rig, lab.effector, clicks["left"], clicks["right"], method="optimal",
                                     sigma_px=CLICK_SIGMA_PX, cow_pattern=pattern, clearance_mm=limits.clearance_mm)
     except ValueError as error:
-        return None, str(error)
+        return None, None, str(error)
     if result.misid is not None and result.misid.status == "rejected":
-        return None, result.misid.reason
-    return np.asarray(result.tips_robot_mm, float), None
+        return None, None, result.misid.reason
+    covariances = np.array([t.covariance_robot_mm2 for t in result.teats], float)
+    return np.asarray(result.tips_robot_mm, float), covariances, None
 
 
 # The stored pattern of a cow (server/storage/cows.py): first measured from one selection, then
@@ -180,16 +203,24 @@ def _run_cow(lab: Any, executor: JobExecutor, limits: MotionLimits, schedule: st
     known_at = start + (teats_known_s if schedule == "overlapped" else 0.0)
     world.new_cow(cow)
     return_cups_to_stand(lab)
-    watch = sim_teat_watch(world, lab.clock, sigma_mm=0.5, seed=cow)
+    if WATCH == "vision":  # the console's live tracker on frames rendered on this lab's clock
+        tracking = OnDemandTracking(lab.stereo, lambda: lab.rig, lab.clock, period_s=CAMERA_PERIOD_S,
+                                    latency_s=TRACKER_LATENCY_S,
+                                    wanted=lambda: executor.state()["job_state"] in WATCHED_PHASES)
+        watch = tracking.watch
+    else:  # MOTHERSHIP_BENCH_EXECUTOR_WATCH=truth: the world's tips 80 ms late + 0.5 mm (the old bench)
+        tracking, watch = None, sim_teat_watch(world, lab.clock, sigma_mm=0.5, seed=cow)
     job_id = executor.start_job(schedule=schedule, teat_watch=watch)
     _wait_clock(lab, known_at)
     seen_at = lab.clock.now_s()  # the images the operator clicks in
     out_of_view = _tips_out_of_view(world, seen_at)
-    tips, why = _clicked_tips(lab, limits, rng, seen_at, cow)
+    tips, covariances, why = _clicked_selection(lab, limits, rng, seen_at, cow)
     record: dict[str, Any] = {"cow": cow, "schedule": schedule, "job_id": job_id, "out_of_view": out_of_view}
     try:
         if tips is None:
             raise NoValidPlanError([f"the clicked pixels could not be triangulated: {why}"])
+        if tracking is not None:
+            tracking.follow(tips, covariances, seen_at, cow=str(cow))
         executor.provide_teats(job_id, tips, observed_at_s=seen_at)
     except NoValidPlanError as error:
         executor.abort(job_id, "no valid plan")

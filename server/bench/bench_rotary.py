@@ -22,6 +22,10 @@ What a rotary installation does, per stall (`run_rotary_cow`):
 - the operator clicks the teats on the images as soon as the stall is in the cameras' view
   (every tip in both images, 40 px from the border) — the stall then being where it is,
   upstream of its origin — true pixels + N(0, 1 px) → `server.estimation.estimate_selection`;
+- the teat watch is the console's live tracker from those clicks on the floor cameras' frames
+  rendered on the virtual clock (server/tracking_on_demand.py, as in the executor bench), its filter
+  in the platform's frame from the encoder (`RotaryPlatform.carry`: core/vision/tip_tracking.py);
+  `MOTHERSHIP_BENCH_EXECUTOR_WATCH=truth` puts back the old stand-in (truth carried by the encoder);
 - the executor gets the clicked tips and the platform's prediction
   (core.tracking.platform.StallPrediction: the turning frame of RotaryPlatform with the
   installation's ω and centre, the tips carried from the instant they were clicked; the cow's
@@ -53,7 +57,9 @@ from drivers.virtual_clock import VirtualClock
 from drivers.sim.herd import Carousel, Herd
 from server.bench.registry import BenchContext, Benchmark, Figure
 from server.estimation import estimate_selection
+from server.bench.bench_executor import CAMERA_PERIOD_S, TRACKER_LATENCY_S, WATCH, WATCHED_PHASES
 from server.executor import JobExecutor, NoValidPlanError, prepare_lab, return_cups_to_stand
+from server.tracking_on_demand import OnDemandTracking
 
 BENCH = "rotary"
 CLICK_SIGMA_PX = 1.0
@@ -106,9 +112,9 @@ def view_entry_upstream_mm(world: Any, carousel: Carousel, cow: int, *, step_mm:
 
 
 def clicked_tips(lab: Any, limits: MotionLimits, rng: np.random.Generator, t_s: float,
-                 sigma_px: float = CLICK_SIGMA_PX) -> tuple[np.ndarray | None, str | None]:
-    """The operator's clicks on the images taken at clock time t_s → ((4, 3) tips, robot frame, None),
-    or (None, the estimation's reason) when they cannot be triangulated."""
+                 sigma_px: float = CLICK_SIGMA_PX) -> tuple[np.ndarray | None, np.ndarray | None, str | None]:
+    """The operator's clicks on the images taken at clock time t_s → ((4, 3) tips, robot frame, their
+    covariances (4, 3, 3), None), or (None, None, the estimation's reason) when they cannot be triangulated."""
     pixels = lab.world.true_pixels(t_s)
     left = pixels["left"] + rng.normal(0.0, sigma_px, (4, 2))
     right = pixels["right"] + rng.normal(0.0, sigma_px, (4, 2))
@@ -116,8 +122,9 @@ def clicked_tips(lab: Any, limits: MotionLimits, rng: np.random.Generator, t_s: 
         result = estimate_selection(lab.rig, lab.effector, left, right, method="optimal", sigma_px=max(sigma_px, 0.1),
                                     clearance_mm=limits.clearance_mm)
     except ValueError as error:
-        return None, str(error)
-    return np.asarray(result.tips_robot_mm, float), None
+        return None, None, str(error)
+    covariances = np.array([t.covariance_robot_mm2 for t in result.teats], float)
+    return np.asarray(result.tips_robot_mm, float), covariances, None
 
 
 def platform_teat_watch(world: Any, clock: Any, platform: RotaryPlatform, *, sigma_mm: float = 0.5,
@@ -181,8 +188,14 @@ def run_rotary_cow(lab: Any, executor: JobExecutor, limits: MotionLimits, cow: i
 
     executor.on_plan = on_plan
     try:
-        job_id = executor.start_job(schedule="overlapped",
-                                    teat_watch=platform_teat_watch(world, clock, platform, seed=cow))
+        if WATCH == "vision":  # the console's live tracker on rendered frames, in the platform's frame
+            tracking = OnDemandTracking(lab.stereo, lambda: lab.rig, clock, period_s=CAMERA_PERIOD_S,
+                                        latency_s=TRACKER_LATENCY_S, carry=platform.carry,
+                                        wanted=lambda: executor.state()["job_state"] in WATCHED_PHASES)
+            watch = tracking.watch
+        else:  # MOTHERSHIP_BENCH_EXECUTOR_WATCH=truth: world truth carried by the encoder (the old bench)
+            tracking, watch = None, platform_teat_watch(world, clock, platform, seed=cow)
+        job_id = executor.start_job(schedule="overlapped", teat_watch=watch)
         _wait_clock(clock, visible_at)
         # The view was found with the sway of another instant: a tip at the image's edge may sway out
         # again. The operator clicks once all four are in both images (within CLICK_WAIT_S).
@@ -190,10 +203,12 @@ def run_rotary_cow(lab: Any, executor: JobExecutor, limits: MotionLimits, cow: i
             clock.sleep_s(0.005)
         t_click = clock.now_s()  # the images the operator clicks on are the ones of this instant
         record["clicked_upstream_mm"] = round(float(-carousel.angle_rad(t_click) * radius_mm), 1)
-        tips, why = clicked_tips(lab, limits, rng, t_click, sigma_px)
+        tips, covariances, why = clicked_tips(lab, limits, rng, t_click, sigma_px)
         try:
             if tips is None:
                 raise NoValidPlanError([f"the clicked pixels could not be triangulated: {why}"])
+            if tracking is not None:
+                tracking.follow(tips, covariances, t_click, cow=str(cow))
             predict = StallPrediction(platform, tips, t_click, the_cow.hock_width_mm if own_hock else None)
             executor.provide_teats(job_id, tips, predict_tips_at=predict)
         except NoValidPlanError as error:

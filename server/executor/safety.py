@@ -11,7 +11,8 @@
   watch against the plan's tips; a watch that fails aborts too (a blind tracker must not hide a
   moving cow). `Aborted` with the reason.
 - Stale teats — while the cups are retrieved, the watch's newest measurement older than
-  `limits.teat_watch_max_age_s` (or none that long since the job began): `Aborted` before the
+  `limits.teat_watch_max_age_s` (or none that long since the teats were known, or the job began if
+  later; nothing is checked before the teats are known): `Aborted` before the
   effector goes under the cow, where the floor cameras lose the tips (a tracker that stalled or
   lost the teats must not send the cups to where they were).
 - The inputs are read at most every INPUT_POLL_S clock seconds (each read is a serial exchange).
@@ -73,10 +74,18 @@ class SafetyMonitor:
             return
         limit = self.ctx.limits.teat_watch_max_age_s
         newest = track.newest_sample_s()
-        since = newest if newest is not None else run.job.created_s
+        # a tracker starts from the selection: before the teats are known there is nothing to be stale
+        # (a job may begin its retrieval before the clicks, the overlapped schedule and a rotary's);
+        # with none yet, its age counts from when they became known or the job began, the later
+        known = getattr(track, "known_s", None)
+        if known is None:
+            return
+        began = known if run.job.created_s is None else max(run.job.created_s, known)
+        since = newest if newest is not None else began
         if since is not None and now_s - since > limit:
             what = (f"the cameras' newest measurement of the teats is {now_s - since:.1f} s old" if newest is not None
-                    else f"the cameras have not measured the teats in the {now_s - since:.1f} s since the job began")
+                    else f"the cameras have not measured the teats in the {now_s - since:.1f} s since they were "
+                         "selected or the job began")
             raise Aborted(f"{what} (> {limit:g} s) while {run.phase}: not going under the cow on old teat positions")
 
     def check_teats(self, run: JobRun) -> None:

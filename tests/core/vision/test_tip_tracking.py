@@ -223,3 +223,25 @@ def test_a_checkpoint_is_offered_before_each_tip_and_raising_there_leaves_the_tr
     assert tracker.pairs == 1 and tracker.last is first  # nothing of the abandoned pair was kept
     again = tracker.step(left, right, 2 / 15)  # the same instant is still new to it
     assert again.measured.all() and tracker.pairs == 2
+
+
+def test_on_a_moving_platform_the_tips_are_followed_in_its_frame():
+    """A stall carried past the cameras at 100 mm/s (7 mm a frame, beyond a standing udder's gate): with
+    the platform's motion the filter works in its frame and follows the sway on top of it."""
+    speed = np.array([100.0, 0.0, 0.0])
+
+    def carry(points, from_s, to_s):
+        return np.asarray(points, float) + speed * (to_s - from_s)
+
+    sway = _sway(15)   # a second: 100 mm across the middle of the synthetic images
+    path = [tips + speed * ((k + 1) / 15 - 0.5) for k, tips in enumerate(sway)]
+    start = TIPS_CAMERA_MM - speed * 0.5
+    tracker = StereoTipTracker(RIG, carry=carry)
+    tracker.start(start, START_COV, 0.0)
+    outputs = _follow(tracker, path)
+    for k in range(3, 15):
+        assert outputs[k].measured.all(), (k, outputs[k].lost_reasons)
+        np.testing.assert_allclose(outputs[k].tips_mm, path[k], atol=0.3)  # robot frame, at the pair's instant
+    standing = StereoTipTracker(RIG)
+    standing.start(start, START_COV, 0.0)
+    assert not _follow(standing, path)[-1].measured.any()  # without it the udder is lost within frames
