@@ -92,8 +92,9 @@ class MotionLimits:
     Servos: each output shaft at `servo_speed_rad_s`, `servo_acceleration_rad_s2`.
     Application: cups start `clearance_mm` below the lowest tip and rise `stroke_mm`;
     `vacuum_on_s` / `vacuum_release_s`: pad vacuum build-up / vent times; `attachment_check_s`:
-    reading the cup sensors; `teat_movement_abort_mm`: the executor aborts when a tracked teat
-    moves more than this from its planned position during approach or application (§2.2.1);
+    reading the cup sensors; `teat_movement_abort_mm`: the executor aborts when the tracked udder
+    (its four teats' mean shift) moves more than this from its planned place during approach or
+    application (§2.2.1);
     `teat_watch_max_age_s`: a camera tracker's newest measurement may be at most this old while the
     cups are retrieved, or the job aborts before the effector goes under the cow (the floor
     cameras lose the tips once it is there, so what it goes in on must be fresh);

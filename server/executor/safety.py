@@ -4,10 +4,10 @@
   recovered): `Estopped`, the job ends where it stands. The `estop` input itself trips the
   executor's E-stop (`estop("estop input")`: every device stopped at once, latched).
 - Abort — `abort(job_id)` (its reason); the cow-movement input while the effector is at or under
-  the cow (approaching to releasing); the tracked teats more than `limits.teat_movement_abort_mm`
-  from where the plan put the cups (approaching to applying): the displacement since the click
-  instant, averaged over three reads (teat_track.py), so neither the click's own error nor one
-  frame's noise counts as movement — before the track has fitted the click's offset, the raw
+  the cow (approaching to releasing); the tracked udder — its four teats' mean shift — more than
+  `limits.teat_movement_abort_mm` from where the plan put the cups (approaching to applying): the
+  displacement since the click instant, averaged over three reads (teat_track.py), so neither the
+  click's own error nor one frame's noise nor one teat's estimate counts as movement — before the track has fitted the click's offset, the raw
   watch against the plan's tips; a watch that fails aborts too (a blind tracker must not hide a
   moving cow). `Aborted` with the reason.
 - Stale teats — while the cups are retrieved, the watch's newest measurement older than
@@ -99,11 +99,15 @@ class SafetyMonitor:
             moved_mm = track.movement_mm()
             if moved_mm is None:
                 return
-            moved = np.linalg.norm(moved_mm, axis=1)
-            worst = int(np.argmax(moved))
-            if moved[worst] > limit:
-                raise Aborted(f"teat {worst + 1} moved {moved[worst]:.1f} mm from where the plan put its cup "
-                              f"(> {limit:g} mm) while {run.phase}")
+            # The udder moves as one body (a step, a kick): its shift is the four teats' mean one. One
+            # teat's own estimate off by a few mm (seen in one image while the effector blocks the
+            # other, issue 15) is not the cow moving; averaged, it weighs a quarter.
+            shift = moved_mm.mean(axis=0)
+            moved = float(np.linalg.norm(shift))
+            if moved > limit:
+                per_teat = ", ".join(f"{v:.1f}" for v in np.linalg.norm(moved_mm, axis=1))
+                raise Aborted(f"the udder moved {moved:.1f} mm (its four teats' mean shift; per teat {per_teat} mm) "
+                              f"from where the plan put the cups (> {limit:g} mm) while {run.phase}")
             return
         try:
             seen = run.teat_watch()  # type: ignore[misc]
