@@ -23,7 +23,8 @@ one. A loose depth (metres) would leave the filter's velocity along the line uno
 depth drifts with it (1.5 mm in three seconds of sway in the tests); a sway moves a teat a few mm
 about its place, so the last stereo depth ± 5 mm is the better prior. This bridges the seconds
 the effector blocks one view; the stereo pair stays the measurement. The filter's start (its
-second measurement) still needs all four tips seen in both images.
+second measurement) needs three tips seen in both images; a fourth (outside one image, placed from
+the cow's pattern at the selection) is carried by their mean shift since the selection.
 
 On a moving platform (a rotary parlour) the udder is carried past the cameras at ~0.1 m/s: 7 mm
 between frames, beyond what a standing udder's prediction allows. Given `carry(points, from_s,
@@ -64,6 +65,8 @@ SINGLE_IMAGE_DEPTH_SIGMA_MM = 5.0  # the tracker's: the last stereo depth ± a s
 HOLE_DIAMETER_MM = 2.0       # the dummy teats' tip hole (thesis §2.1.6)
 TEATS = 4
 MIN_TIPS_TO_CARRY = 2        # a lost tip is carried by the mean displacement of at least this many measured ones
+MIN_TIPS_TO_START = 3        # the filter starts from a pair with this many; the others carried by them
+CARRIED_START_SIGMA_MM = 3.0  # a tip carried into the start: its place known this loosely beyond the selection's
 
 
 @dataclass(frozen=True)
@@ -407,7 +410,18 @@ class StereoTipTracker:
             views[i] = view
             tips[i], cov[i] = z, R
         if initialising and not accepted.all():
-            pass  # the filter's second measurement must see all four: wait for a pair that does
+            if accepted.sum() >= MIN_TIPS_TO_START:
+                # the filter's second measurement must hold all four: a tip not seen (out of one image,
+                # placed from the cow's pattern at the selection) is carried by the others' mean shift
+                # since the selection (the udder moves as one body), loosely
+                shift = np.mean(tips[accepted] - self._start[0][accepted], axis=0)
+                for i in np.flatnonzero(~accepted):
+                    tips[i] = self._start[0][i] + shift
+                    cov[i] = self._start[1][i] + CARRIED_START_SIGMA_MM ** 2 * np.eye(3)
+                self._filter.update(tips, t, measurement_cov_mm2=cov, visible=np.ones(TEATS, dtype=bool))
+                self._last_time_s = t
+                self._last_seen_s[accepted] = t
+            # else: wait for a pair that sees enough
         elif accepted.any():
             estimate = self._filter.update(tips, t, measurement_cov_mm2=cov, visible=accepted)
             self._last_time_s = t

@@ -523,6 +523,12 @@ def _attach_figures(records: dict[str, list[dict[str, Any]]], settings: dict[str
                           "mm", len(errors), f"teat {n + 1}: σ of the horizontal error (Table 5.5: σ 0.7–1.2 mm)"))
         out.append(Figure(BENCH, f"attach_rate_teat{n + 1}", 100.0 * teat_rate, "%", len(cups),
                           f"teat {n + 1}: cups attached"))
+    pooled = [e[n]["horizontal_mm"] for r in rows if r.get("errors") for e in [r["errors"]] for n in range(4)]
+    out.append(Figure(BENCH, "placement_error_horizontal_p95", _percentile(pooled, 95), "mm", len(pooled),
+                      "horizontal cup-to-tip error at the top of the stroke, every cup of the jobs that reached it "
+                      "(95th percentile; issue 15)", target="<= 2.5 mm",
+                      passed=bool(pooled) and _percentile(pooled, 95) <= 2.5,
+                      extra={"median_mm": _percentile(pooled, 50), "p99_mm": _percentile(pooled, 99)}))
     # what decides a capture: the horizontal miss where the opening rises through the tip's height,
     # and the worst distance during the insertion after it (drivers/sim/cup_physics.py `capture`)
     miss = [e.get("capture_miss_mm") for r in rows for e in (r.get("errors") or []) if e.get("capture_miss_mm") is not None]

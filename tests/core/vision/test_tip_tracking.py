@@ -245,3 +245,20 @@ def test_on_a_moving_platform_the_tips_are_followed_in_its_frame():
     standing = StereoTipTracker(RIG)
     standing.start(start, START_COV, 0.0)
     assert not _follow(standing, path)[-1].measured.any()  # without it the udder is lost within frames
+
+
+def test_a_tip_hidden_from_the_start_is_carried_by_the_other_three():
+    """A cow with one tip outside an image (placed from her pattern at the selection): the filter
+    starts from the three it sees and carries the fourth with them."""
+    path = _sway(30)
+    tracker = StereoTipTracker(RIG)
+    tracker.start(TIPS_CAMERA_MM, START_COV, 0.0)
+    outputs = _follow(tracker, path, hide={k: {"left": [3], "right": [3]} for k in range(30)})
+    last = outputs[-1]
+    assert list(last.measured) == [True, True, True, False]
+    np.testing.assert_allclose(last.tips_mm[:3], path[-1][:3], atol=0.3)
+    assert np.linalg.norm(last.tips_mm[3] - path[-1][3]) < 0.6  # carried with the udder
+    only_two = StereoTipTracker(RIG)
+    only_two.start(TIPS_CAMERA_MM, START_COV, 0.0)
+    out = _follow(only_two, path[:10], hide={k: {"left": [2, 3], "right": [2, 3]} for k in range(10)})[-1]
+    np.testing.assert_allclose(out.tips_mm, TIPS_CAMERA_MM, atol=1e-9)  # two are not enough to start: held
