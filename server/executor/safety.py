@@ -115,14 +115,16 @@ class SafetyMonitor:
             raise Aborted(f"the teat watch failed ({type(error).__name__}: {error}); cannot see the teats") from error
         if seen is None:
             return
-        if isinstance(seen, tuple):  # (tips, the clock time of their frame)
-            seen = seen[0]
+        at_s = self.ctx.waits.now_s()
+        if isinstance(seen, tuple):  # (tips, the clock time of their frame): compared where the plan had
+            seen, at_s = seen[0], float(seen[1])  # them then (on a platform moving 0.1 m/s, 80 ms is 8 mm)
         tips = np.asarray(seen, float).reshape(4, 3)
-        expected = run.expected_tips(self.ctx.waits.now_s())
+        expected = run.expected_tips(at_s)
         if expected is None:
             return
-        moved = np.linalg.norm(tips - expected, axis=1)
-        worst = int(np.argmax(moved))
-        if moved[worst] > limit:
-            raise Aborted(f"teat {worst + 1} moved {moved[worst]:.1f} mm from where the plan put its cup "
-                          f"(> {limit:g} mm) while {run.phase}")
+        moved_mm = tips - expected
+        moved = float(np.linalg.norm(moved_mm.mean(axis=0)))  # the udder's shift, as above
+        if moved > limit:
+            per_teat = ", ".join(f"{v:.1f}" for v in np.linalg.norm(moved_mm, axis=1))
+            raise Aborted(f"the udder moved {moved:.1f} mm (its four teats' mean shift; per teat {per_teat} mm) "
+                          f"from where the plan put the cups (> {limit:g} mm) while {run.phase}")
