@@ -7,11 +7,10 @@ The selection and Apply go through the API — what is under test here is the pa
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 from playwright.sync_api import expect
 
-from tests.browser.conftest import sign_in
+from tests.browser.live_selection import cow_on_a_live_page, select_on_a_new_pair
 from tests.waiting import wait_for
 
 pytestmark = pytest.mark.browser
@@ -22,29 +21,6 @@ SEED, TAG = 21, "STEP-21"
 SCREENSHOT = "/tmp/mothership-abort-reason.png"
 
 
-def _frame_id(console) -> int:
-    frame_id = console.api("GET", "/cameras")["latest_frame_id"]
-    return -1 if frame_id is None else frame_id  # None: no pair grabbed yet
-
-
-def _select_on_a_new_pair(console) -> dict:
-    """Clicks 0.5 px from the true holes of a pair rendered after the cow arrived (not snapped), then
-    the live tracker following all four tips in newer pairs — Apply is refused until it does."""
-    before = _frame_id(console)
-    frame_id = wait_for(lambda: _frame_id(console) > before + 1 and _frame_id(console), timeout_s=30.0,
-                        what="a pair rendered after the cow arrived", poll_s=0.05)
-    truth = console.api("GET", f"/sim/projections?frame_id={frame_id}")
-    rng = np.random.default_rng(SEED)
-    selection = console.api("POST", "/selection", {
-        "frame_id": truth["frame_id"], "snap": False,
-        "left": (np.array(truth["left"]) + rng.normal(0.0, 0.5, (4, 2))).tolist(),
-        "right": (np.array(truth["right"]) + rng.normal(0.0, 0.5, (4, 2))).tolist()})
-    wait_for(lambda: (t := console.api("GET", "/state")["tracking"]) and t.get("cow") == TAG and t.get("following")
-             and t.get("time_s", -1.0) > selection["timestamp_s"] and all(t.get("measured", [])),
-             timeout_s=60.0, what="the tracker following all four tips", poll_s=0.1)
-    return selection
-
-
 def _rising(console, job_id: str) -> bool:
     job = console.api("GET", f"/jobs/{job_id}")
     assert job["state"] not in FINAL, f"the job ended before its rise: {job['state']} {job.get('reason')}"
@@ -52,16 +28,9 @@ def _rising(console, job_id: str) -> bool:
 
 
 def test_an_aborted_job_shows_its_reason_in_words_and_every_cups_state(browser, console):
-    # the lab homes its axes after start-up: Apply is refused (409) until that has ended
-    wait_for(lambda: (s := console.api("GET", "/state"))["bringup"].get("state") != "running"
-             and not s.get("apply_blockers"), timeout_s=90.0, what="the lab's bring-up to end", poll_s=0.2)
-    console.api("POST", "/sim/cow", {"seed": SEED})
-    console.api("POST", f"/cows/{TAG}/arrive")
-    context, page = sign_in(browser, console, console.admin_token)
+    context, page = cow_on_a_live_page(browser, console, TAG, SEED)
     try:
-        page.on("pageerror", lambda error: print(f"page error: {error}"))
-        page.wait_for_function("document.getElementById('ws-status').textContent.includes('live')", timeout=15000)
-        _select_on_a_new_pair(console)
+        select_on_a_new_pair(console, TAG, SEED)
         started = console.api("POST", "/apply")
         assert started["teats_tracked"] is True, started
         job_id = started["job_id"]

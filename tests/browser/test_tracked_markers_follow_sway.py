@@ -13,8 +13,7 @@ import urllib.error
 import numpy as np
 import pytest
 
-from tests.browser.conftest import sign_in
-from tests.waiting import wait_for
+from tests.browser.live_selection import cow_on_a_live_page, select_on_a_new_pair
 
 pytestmark = pytest.mark.browser
 
@@ -52,38 +51,10 @@ def _truth(console, frame_id: int) -> dict | None:
         raise
 
 
-def _frame_id(console) -> int:
-    frame_id = console.api("GET", "/cameras")["latest_frame_id"]
-    return -1 if frame_id is None else frame_id  # None: no pair grabbed yet
-
-
-def _select_on_a_new_pair(console) -> None:
-    """As test_abort_reason.py: clicks 0.5 px from the true tips of a pair rendered after the cow
-    arrived (not snapped), then the live tracker following all four tips in newer pairs."""
-    before = _frame_id(console)
-    frame_id = wait_for(lambda: _frame_id(console) > before + 1 and _frame_id(console), timeout_s=30.0,
-                        what="a pair rendered after the cow arrived", poll_s=0.05)
-    truth = console.api("GET", f"/sim/projections?frame_id={frame_id}")
-    rng = np.random.default_rng(SEED)
-    selection = console.api("POST", "/selection", {
-        "frame_id": truth["frame_id"], "snap": False,
-        "left": (np.array(truth["left"]) + rng.normal(0.0, 0.5, (4, 2))).tolist(),
-        "right": (np.array(truth["right"]) + rng.normal(0.0, 0.5, (4, 2))).tolist()})
-    wait_for(lambda: (t := console.api("GET", "/state")["tracking"]) and t.get("cow") == TAG and t.get("following")
-             and t.get("time_s", -1.0) > selection["timestamp_s"] and all(t.get("measured", [])),
-             timeout_s=60.0, what="the tracker following all four tips", poll_s=0.1)
-
-
 def test_tracked_rings_follow_the_swaying_teats_on_both_feeds(browser, console):
-    wait_for(lambda: console.api("GET", "/state")["bringup"].get("state") != "running",
-             timeout_s=90.0, what="the lab's bring-up to end", poll_s=0.2)
-    console.api("POST", "/sim/cow", {"seed": SEED})
-    console.api("POST", f"/cows/{TAG}/arrive")
-    context, page = sign_in(browser, console, console.admin_token)
+    context, page = cow_on_a_live_page(browser, console, TAG, SEED)
     try:
-        page.on("pageerror", lambda error: print(f"page error: {error}"))
-        page.wait_for_function("document.getElementById('ws-status').textContent.includes('live')", timeout=15000)
-        _select_on_a_new_pair(console)  # true projections + 0.5 px noise, snap off; tracker follows all four
+        select_on_a_new_pair(console, TAG, SEED)  # true projections + 0.5 px noise, snap off; tracker follows all four
 
         samples, skipped, last_id = [], 0, None
         while not samples or samples[-1][0]["time_s"] - samples[0][0]["time_s"] < WINDOW_S:
