@@ -144,6 +144,7 @@ def platform_teat_watch(world: Any, clock: Any, platform: RotaryPlatform, *, sig
 
     watch.latency_s = 0.0  # type: ignore[attr-defined]
     watch.camera_latency_s = float(latency_s)  # type: ignore[attr-defined]
+    watch.relative_only = True  # type: ignore[attr-defined]  # its absolute value is the truth: motion only
     return watch
 
 

@@ -67,6 +67,9 @@ class TrackInFrame:
     def predict_mm(self, t_s: float) -> NDArray[np.float64] | None:
         return self._turn(self._track.predict_mm(t_s), t_s)
 
+    def aim_offsets_mm(self) -> NDArray[np.float64] | None:
+        return self._turn(self._track.aim_offsets_mm(), self._track.clock.now_s())
+
     def movement_mm(self) -> NDArray[np.float64] | None:
         # a norm is what the abort reads; turned anyway so that every vector from here is in C
         return self._turn(self._track.movement_mm(), self._track.clock.now_s())

@@ -200,7 +200,10 @@ class ArmFollower:
         norm = float(np.hypot(*shift))
         if norm > limit:  # never further from the plan than the abort threshold (the job aborts there)
             shift *= limit / norm
+        offsets = self.track.aim_offsets_mm() if hasattr(self.track, "aim_offsets_mm") else None
         aims = self.tips[:, :2] + shift - self.T_place[:2, 3]
+        if offsets is not None:
+            aims = aims + np.asarray(offsets, float)[:, :2]
         x_L, th = self.x_plan.copy(), self.th_plan.copy()
         for n in arms:
             sol = arm_inverse(self.lab.effector.arms[n], self.phi, aims[n])

@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from core.tracking.sway import SwayFit, fit_sway
 from drivers.clock import ClockThread
 from server.executor.waits import Waits
 
@@ -34,7 +35,7 @@ __all__ = ["TeatTrack", "WATCH_PERIOD_S", "REFERENCE_S", "MOVEMENT_SAMPLES"]
 WATCH_PERIOD_S = 0.05      # clock seconds between watch reads (a 20 Hz tracker)
 REFERENCE_S = 0.4          # clock seconds either side of the click: the udder's offset there (local fit)
 SHAPE_S = 1.0              # clock seconds after the click over which each teat's offset from the udder is averaged
-HISTORY_S = 2.0            # clock seconds of samples kept
+HISTORY_S = 6.0            # clock seconds of samples kept (the sway fit's window)
 FIT_S = 0.35               # constant-velocity fit window (≈ 7 samples)
 MOVEMENT_SAMPLES = 3       # reads averaged for the movement abort (0.15 s: a 0.3 s step still shows)
 # A camera tracker slower than 20 Hz (the console's, a few Hz while it renders full frames): the fits
@@ -42,6 +43,10 @@ MOVEMENT_SAMPLES = 3       # reads averaged for the movement abort (0.15 s: a 0.
 MAX_EXTRAPOLATION_S = 0.3  # clock seconds the fitted velocity is carried on once no new sample comes
 SLOW_SHAPE_S = 2.0
 SLOW_FIT_S = 1.0
+# The sway fit (core/tracking/sway.py) predicts once its samples span this share of its period and
+# fit it this closely; otherwise the constant velocity below does.
+SWAY_MIN_SPAN_PERIODS = 0.45
+SWAY_MAX_RMS_MM = 1.0
 
 
 class TeatTrack:
@@ -59,12 +64,19 @@ class TeatTrack:
         self.watch, self.clock = watch, clock
         self.waits = waits if waits is not None else Waits(clock)
         self.latency_s = float(getattr(watch, "latency_s", 0.0))
+        # A camera tracker measures the tips themselves (refined on the image in every frame: 0.05 mm
+        # median on stereo frames against 1 px clicks' ~0.8 mm), so the arms aim at what it measures.
+        # A stand-in whose absolute value is the world's truth says `relative_only`: only its motion
+        # since the click is used, as before issue 15.
+        self.absolute = not bool(getattr(watch, "relative_only", False))
         self.known_s: float | None = None
         self.expected: Callable[[float], NDArray | None] | None = None
         self._lock = threading.Lock()
         self._samples: list[tuple[float, NDArray[np.float64]]] = []    # (sample time, watch (4, 3))
         self._bias: NDArray[np.float64] | None = None                  # (4, 3) watch − expected at known_s
         self._model: tuple[NDArray[np.float64], NDArray[np.float64], float] | None = None  # (mean, velocity, t_mean)
+        self._sway: SwayFit | None = None      # the sinusoid fitted to the common displacement (None: not yet)
+        self.sway_fits = self.sway_refusals = 0
         self._stop = self.waits.event()
         self._thread: ClockThread | None = None
         self.failed: BaseException | None = None
@@ -93,13 +105,13 @@ class TeatTrack:
     def set_reference(self, known_s: float, expected: Callable[[float], NDArray | None]) -> None:
         with self._lock:
             self.known_s, self.expected = float(known_s), expected
-            self._bias = self._model = None
+            self._bias = self._model = self._sway = None
             self._update()
 
     def clear_reference(self) -> None:
         with self._lock:
             self.known_s = self.expected = None
-            self._bias = self._model = None
+            self._bias = self._model = self._sway = None
 
     def _read_loop(self) -> None:
         while not self._stop.is_set():
@@ -146,6 +158,7 @@ class TeatTrack:
             self._bias = self._fit_bias(self._bias)
         if self._bias is not None:
             self._model = self._fit_model()
+            self._sway = self._fit_sway()
 
     def _fit_bias(self, previous: NDArray[np.float64] | None) -> NDArray[np.float64] | None:
         """watch − clicks at the click instant, per teat: the udder's offset there (its mean over the
@@ -182,7 +195,7 @@ class TeatTrack:
     def _fit_model(self) -> tuple[NDArray[np.float64], NDArray[np.float64], float]:
         """The common displacement's constant-velocity fit over the last FIT_S."""
         t_last = self._samples[-1][0]
-        bias = self._bias.mean(axis=0)  # type: ignore[union-attr]
+        bias = self._common_bias()
         window = []
         # the last FIT_S, or the last three samples when a slower tracker gave fewer (within SLOW_FIT_S)
         recent = [(t, w) for t, w in self._samples if t >= t_last - FIT_S]
@@ -198,6 +211,29 @@ class TeatTrack:
             return common[-1], np.zeros(3), float(ts[-1])
         return common.mean(axis=0), _slope(ts, common), float(ts.mean())
 
+    def _common_bias(self) -> NDArray[np.float64]:
+        """What the motion fits subtract: the udder's offset at the click (relative), or nothing (absolute:
+        the fits are of where the tracker measures the udder, the clicks' common error included)."""
+        if self.absolute:
+            return np.zeros(3)
+        return self._bias.mean(axis=0)  # type: ignore[union-attr]
+
+    def _fit_sway(self) -> SwayFit | None:
+        """The common displacement since HISTORY_S ago, fitted with one sinusoid per axis
+        (core/tracking/sway.py); None while too few samples are kept."""
+        bias = self._common_bias()
+        rows = [(t, self._residual(t, w)) for t, w in self._samples]
+        rows = [(t, r.mean(axis=0) - bias) for t, r in rows if r is not None]
+        if len(rows) < 8:
+            return None
+        fit = fit_sway(np.array([t for t, _ in rows]), np.stack([c for _, c in rows]),
+                       min_span_periods=SWAY_MIN_SPAN_PERIODS, max_rms_mm=SWAY_MAX_RMS_MM)
+        if fit.valid:
+            self.sway_fits += 1
+        else:
+            self.sway_refusals += 1
+        return fit
+
     # -- what the executor asks --------------------------------------------------------
 
     @property
@@ -210,6 +246,17 @@ class TeatTrack:
         """(4, 3) watch − clicked tips at the click instant (the click's error as the watch sees it)."""
         with self._lock:
             return None if self._bias is None else self._bias.copy()
+
+    def aim_offsets_mm(self) -> NDArray[np.float64] | None:
+        """(4, 3) what each cup's aim adds to its clicked tip besides the udder's predicted shift: each
+        teat's measured offset from the udder's mean (the clicks' own error per teat; fixed over the
+        first SHAPE_S after the click, when the cameras see every tip) — zeros for a relative watch."""
+        with self._lock:
+            if self._bias is None:
+                return None
+            if not self.absolute:
+                return np.zeros((4, 3))
+            return self._bias - self._bias.mean(axis=0)
 
     def movement_mm(self) -> NDArray[np.float64] | None:
         """(4, 3) each teat's displacement from where the plan put it, over the last few reads."""
@@ -229,17 +276,31 @@ class TeatTrack:
             first = self._samples[0][0] if self._samples else None
             newest = self._samples[-1][0] if self._samples else None
             return {"reads": self.reads, "ready": self._model is not None, "bias_fitted": self._bias is not None,
+                    "aim": "measured" if self.absolute else "clicks + motion",
                     "known_s": None if self.known_s is None else round(self.known_s, 4),
                     "first_sample_s": None if first is None else round(first, 4),
-                    "newest_sample_s": None if newest is None else round(newest, 4)}
+                    "newest_sample_s": None if newest is None else round(newest, 4),
+                    "sway": self._sway_summary()}
+
+    def _sway_summary(self) -> dict[str, Any] | None:
+        sway = self._sway
+        if sway is None:
+            return None
+        return {"valid": sway.valid, "why": sway.why or None, "fits": self.sway_fits, "refusals": self.sway_refusals,
+                "period_s": [round(float(p), 2) for p in sway.period_s],
+                "amplitude_mm": [round(float(a), 2) for a in sway.amplitude_mm],
+                "rms_mm": [round(float(r), 3) for r in sway.rms_mm], "span_s": round(sway.span_s, 2)}
 
     def predict_mm(self, t_s: float) -> NDArray[np.float64] | None:
         """(3,) the udder's displacement predicted at clock time t_s (constant velocity over FIT_S)."""
         with self._lock:
-            model = self._model
+            model, sway = self._model, self._sway
             read_s = self._newest_read_s
         if model is None:
             return None
+        if sway is not None and sway.valid:
+            # the sway's turn is in the fit: no hold needed once the samples stop (module docstring)
+            return sway.predict_mm(float(t_s))
         mean, velocity, t_mean = model
         t = float(t_s)
         stale_s = self.clock.now_s() - read_s if read_s is not None else 0.0

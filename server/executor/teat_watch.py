@@ -34,6 +34,7 @@ def sim_teat_watch(world: Any, clock: Any, *, sigma_mm: float = 0.5, latency_s: 
         return world.true_tips_robot(clock.now_s() - latency_s) + rng.normal(0.0, sigma_mm, size=(4, 3))
 
     watch.latency_s = float(latency_s)  # type: ignore[attr-defined]
+    watch.relative_only = True  # type: ignore[attr-defined]  # its absolute value is the truth: motion only
     return watch
 
 

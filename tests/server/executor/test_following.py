@@ -143,3 +143,57 @@ def test_a_sample_of_the_reference_instant_fixes_the_offset_even_from_a_slow_tra
     track.read_once()
     assert track.ready and np.allclose(track.bias_mm, 0.0)
     np.testing.assert_allclose(track.movement_mm(), np.tile([0.5, 0.0, 0.0], (4, 1)), atol=1e-9)  # mean of 2 reads
+
+
+def _swaying_watch(clock, *, relative_only=False):
+    """The udder swaying as one body, one sinusoid per axis (the herd model's kind), LATENCY late."""
+    amplitude, period, phase = np.array([2.5, 3.5, 1.0]), np.array([4.3, 5.9, 6.4]), np.array([0.3, 2.0, 4.0])
+
+    def sway(t):
+        return amplitude * np.sin(2 * np.pi * t / period + phase)
+
+    def watch():
+        return TIPS + sway(clock.now_s() - LATENCY)
+
+    watch.latency_s = LATENCY
+    if relative_only:
+        watch.relative_only = True
+    return watch, sway
+
+
+def test_a_swaying_udder_is_predicted_across_the_blind_rise_by_its_fitted_sway():
+    """Five seconds of samples, then none for 1.5 s (the cups hide the tips): the prediction follows the
+    sway's turn to within a fraction of a mm, where the held constant velocity is mm off."""
+    clock = ManualClock(0.0)
+    watch, sway = _swaying_watch(clock)
+    track = TeatTrack(watch, clock)
+    track.set_reference(0.0, lambda t: TIPS + sway(0.0))  # exact clicks of the t = 0 images
+    _run_track(clock, track, 5.0)
+    clock.advance_s(1.5)
+    for ahead in (0.0, 0.2):
+        t = clock.now_s() + ahead
+        np.testing.assert_allclose(track.predict_mm(t), sway(t) - sway(0.0), atol=0.15)
+    summary = track.summary()["sway"]
+    assert summary["valid"] and summary["period_s"] == pytest.approx([4.3, 5.9, 6.4], rel=0.03)
+    # the held constant velocity (what predicts while the fit is refused) would be mm off here
+    mean, velocity, t_mean = track._model
+    held = mean + velocity * (clock.now_s() - 1.5 + 0.3 - t_mean)
+    assert np.linalg.norm((held - (sway(clock.now_s()) - sway(0.0)))[:2]) > 1.0
+
+
+def test_a_camera_tracker_is_aimed_at_what_it_measures_and_a_truth_stand_in_only_lends_its_motion():
+    clock = ManualClock(0.0)
+    error = np.array([[1.2, -0.8, 2.0], [-0.4, 0.6, -1.0], [0.9, 0.3, 0.5], [-1.5, -0.2, 1.1]])  # the clicks' own
+    aims = {}
+    for relative_only in (False, True):
+        clock = ManualClock(0.0)
+        watch, sway = _swaying_watch(clock, relative_only=relative_only)
+        track = TeatTrack(watch, clock)
+        clicked = TIPS + sway(0.0) + error
+        track.set_reference(0.0, lambda t, clicked=clicked: clicked)
+        _run_track(clock, track, 5.0)
+        t = clock.now_s() + 0.1
+        aims[relative_only] = clicked + track.aim_offsets_mm() + track.predict_mm(t)
+        truth = TIPS + sway(t)
+    np.testing.assert_allclose(aims[False], truth, atol=0.15)                  # the measured tips
+    np.testing.assert_allclose(aims[True], truth + error, atol=0.15)           # the clicks, moved
