@@ -42,11 +42,12 @@ import drivers.cameras.sim_camera  # noqa: F401,E402
 import drivers.epos.driver  # noqa: F401,E402
 import drivers.grbl.driver  # noqa: F401,E402
 import drivers.robot_line.driver  # noqa: F401,E402
+from drivers.platform import PlatformConfig  # noqa: E402
 
 DEFAULT_CONFIG = "default.toml"
 SERVO_KEYS = ("servo_1", "servo_2", "servo_3", "servo_4")
 CAMERA_KEYS = ("camera_left", "camera_right")
-TOP_LEVEL_KEYS = {"mode", "sim", "calibration", "effector", "motion", "devices", "server"}
+TOP_LEVEL_KEYS = {"mode", "sim", "calibration", "effector", "motion", "devices", "server", "platform"}
 
 # A twin on a pty shares the host's cores with the drivers that talk to it, so on a busy host its
 # "answer time" is the scheduler's, not a device's: a read timeout sized for a real EPOS (ms)
@@ -82,6 +83,8 @@ class Lab:
     # Why `rig` is None (build_lab(require_calibration=False) with a missing or unreadable file):
     # the console then runs without an active calibration until one is made and activated.
     calibration_error: str | None = None
+    # The milking platform (drivers/platform.py): the standing stall, or a rotary parlour's axis.
+    platform: PlatformConfig = field(default_factory=PlatformConfig)
 
     @property
     def cameras(self) -> dict[str, Camera]:
@@ -142,9 +145,15 @@ def build_lab(config: Mapping[str, Any] | str | os.PathLike[str] | None = None, 
     simulated cameras render in a child process (drivers/sim/render/worker.py), as `mothership serve` asks."""
     table = dict(config) if isinstance(config, Mapping) else load_lab_config(config)
     mode = table.get("mode", "sim")
+    platform = PlatformConfig.from_mapping(table.get("platform"))
     devices = _table(table, "devices", "devices")
     effector = EffectorConstants.from_mapping(load_toml(_table(table, "effector", "effector").get("file", "effector.toml")))
     motion_table = load_toml(_table(table, "motion", "motion").get("file", "motion.toml"))
+    rotary = motion_table.get("rotary", {}) if isinstance(motion_table.get("rotary", {}), Mapping) else {}
+    if platform.rotary and not (rotary.get("follow_stall") and rotary.get("conveyor_tracking", True)):
+        raise ConfigError("platform.kind = 'rotary' needs [rotary] follow_stall = true and conveyor_tracking = true "
+                          "in the motion file (the robot tracks the stall from the platform encoder); set them, "
+                          "or kind = 'static'")
     calibration_file = _table(table, "calibration", "calibration").get("file", "calibration/sim_lab.yaml")
     rig: StereoRig | None = None
     calibration_error: str | None = None
@@ -214,7 +223,8 @@ def build_lab(config: Mapping[str, Any] | str | os.PathLike[str] | None = None, 
         raise ConfigError("devices.robot: this robot driver does not carry the digital I/O the lab needs")
     return Lab(mode=mode, config=dict(table), clock=clock, robot=robot, io=io, linear=linear,
                servos=servos, stereo=stereo, rig=rig, effector=effector, motion_table=motion_table,
-               world=world, twins=twins, endpoints=endpoints, calibration_error=calibration_error)
+               world=world, twins=twins, endpoints=endpoints, calibration_error=calibration_error,
+               platform=platform)
 
 
 def _build_sim_world(sim: Mapping[str, Any], *, clock: Clock, seed: int, effector: EffectorConstants):

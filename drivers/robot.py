@@ -92,6 +92,16 @@ class TrackingStatus:
 
 
 @dataclass(frozen=True)
+class PlatformEncoderReading:
+    """The controller's platform encoder at one ENCODER reply: `angle_rad` θ, `rate_rad_s` dθ/dt (the
+    platform's ω: positive anticlockwise seen from above), `host_time_s` when the reply arrived."""
+
+    angle_rad: float
+    rate_rad_s: float
+    host_time_s: float
+
+
+@dataclass(frozen=True)
 class SpeedLimits:
     """The named speeds (thesis: "AX Control Cycle - fast/slow") and the highest allowed."""
 
@@ -227,6 +237,11 @@ class RobotArm(Device):
     @abc.abstractmethod
     def tracking_state(self) -> tuple[str, float]:
         """(OFF|SYNC|ON|STOP, θ(t) − θ0 in rad) as the controller reports it now."""
+
+    def platform_encoder(self) -> PlatformEncoderReading:
+        """The platform encoder's angle and rate now (a rotary installation; the controller reads it).
+        A controller without one raises RobotTrackingError."""
+        raise RobotTrackingError(self.name, "this robot driver reads no platform encoder")
 
     @abc.abstractmethod
     def ping(self) -> float:

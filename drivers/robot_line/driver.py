@@ -40,6 +40,7 @@ from drivers.digital_io import DEFAULT_INPUT_BITS, DEFAULT_OUTPUT_BITS, DigitalI
 from drivers.errors import ConfigError, DeviceNotConnectedError, DeviceProtocolError, DeviceTimeoutError
 from drivers.registry import register_device
 from drivers.robot import (
+    PlatformEncoderReading,
     RobotArm,
     RobotBusyError,
     RobotFaultError,
@@ -240,6 +241,14 @@ class RobotLineDriver(RobotArm, DigitalIO):
         reply, arrived = self._status_with_time()
         return TrackingStatus(reply.tracking, math.radians(reply.track_angle_deg), math.radians(reply.encoder_deg),
                               arrived)
+
+    def platform_encoder(self) -> PlatformEncoderReading:
+        """One ENCODER round trip: the platform encoder's angle θ (rad), its rate dθ/dt (rad/s) and the
+        reply's host time; RobotTrackingError when the controller has no platform encoder."""
+        self._require_connection("platform_encoder")
+        reply, slot = self._request(p.Encoder(), lambda r: isinstance(r, p.EncoderReply), what="ENCODER",
+                                    with_slot=True)
+        return PlatformEncoderReading(math.radians(reply.angle_deg), math.radians(reply.rate_deg_s), slot.arrived_s)
 
     def _wait_tracking(self, done: Callable[[p.StateReply], bool], what: str, timeout_s: float, *,
                        fail_when_off: bool = False) -> None:
@@ -465,7 +474,7 @@ class RobotLineDriver(RobotArm, DigitalIO):
             return RobotBusyError(self.name, f"{text}; wait for the move or stop() it")
         if err.code in (p.ERR_FAULT, p.ERR_ESTOP):
             return RobotFaultError(self.name, f"{text}; clear the cause (release the E-stop), then reset()")
-        if err.code == p.ERR_RANGE and what.startswith("TRACK"):
+        if err.code == p.ERR_RANGE and (what.startswith("TRACK") or what == "ENCODER"):
             return RobotTrackingError(self.name, f"{text} (tracking needs the controller's platform encoder input)")
         return DeviceProtocolError(self.name, f"{text}; the driver and the controller program disagree on the protocol")
 

@@ -101,6 +101,11 @@ class Status:
 
 
 @dataclass(frozen=True)
+class Encoder:
+    """`ENCODER`: the platform encoder's reading and rate, tracking or not (a rotary installation)."""
+
+
+@dataclass(frozen=True)
 class TrackOn:
     """`TRACK ON cx cy`: follow the platform about the vertical axis through (cx, cy) mm, robot frame."""
 
@@ -112,9 +117,10 @@ class TrackOff:
     pass
 
 
-Request = Ping | MoveL | GetPose | GetIO | SetIO | Stop | Reset | Status | TrackOn | TrackOff
+Request = Ping | MoveL | GetPose | GetIO | SetIO | Stop | Reset | Status | Encoder | TrackOn | TrackOff
 
-_NO_ARGS = {"PING": Ping, "GETPOSE": GetPose, "GETIO": GetIO, "STOP": Stop, "RESET": Reset, "STATUS": Status}
+_NO_ARGS = {"PING": Ping, "GETPOSE": GetPose, "GETIO": GetIO, "STOP": Stop, "RESET": Reset, "STATUS": Status,
+            "ENCODER": Encoder}
 _NO_ARGS_VERB = {v: k for k, v in _NO_ARGS.items()}
 
 
@@ -268,6 +274,15 @@ class StateReply:
 
 
 @dataclass(frozen=True)
+class EncoderReply:
+    """`ENC <angle_deg> <rate_deg_s>`: the platform encoder's reading θ and its rate dθ/dt (the
+    controller differentiates it over its servo interval), degrees and degrees per second."""
+
+    angle_deg: float
+    rate_deg_s: float
+
+
+@dataclass(frozen=True)
 class Err:
     code: str
     text: str
@@ -284,7 +299,7 @@ class EvtErr:
     code: str
 
 
-Reply = Pong | Ok | PoseReply | IOReply | StateReply | Err
+Reply = Pong | Ok | PoseReply | IOReply | StateReply | EncoderReply | Err
 Event = EvtDone | EvtErr
 
 
@@ -317,6 +332,8 @@ def parse_reply(line: bytes | str) -> Reply | Event:
         if args[3] not in TRACK_STATES:
             raise ProtocolSyntaxError(ERR_SYNTAX, f"tracking state {args[3][:10]!r} is not one of {TRACK_STATES}")
         return StateReply(args[0], last, code, args[3], _number(args[4], "track angle"), _number(args[5], "encoder"))
+    if verb == "ENC" and len(args) == 2:
+        return EncoderReply(_number(args[0], "encoder angle"), _number(args[1], "encoder rate"))
     if verb == "ERR" and args:
         return Err(_code(args[0]), text.split(None, 2)[2] if len(args) > 1 else "")
     if verb == "EVT" and len(args) == 2 and args[0] == "DONE":
@@ -342,6 +359,8 @@ def format_reply(reply: Reply | Event) -> bytes:
                 raise ValueError(f"tracking: {reply.tracking!r} is not one of {TRACK_STATES}")
             text += (f" {reply.tracking} {_fmt(reply.track_angle_deg, 4, 'track angle')}"
                      f" {_fmt(reply.encoder_deg, 4, 'encoder')}")
+    elif isinstance(reply, EncoderReply):
+        text = f"ENC {_fmt(reply.angle_deg, 6, 'encoder angle')} {_fmt(reply.rate_deg_s, 6, 'encoder rate')}"
     elif isinstance(reply, Err):
         clean = "".join(c if 32 <= ord(c) < 127 else "?" for c in reply.text)
         text = f"ERR {reply.code} {clean}".strip()[: MAX_LINE - 2]

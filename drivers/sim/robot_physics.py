@@ -382,6 +382,15 @@ class RobotPhysics:
     def has_platform_encoder(self) -> bool:
         return self._encoder is not None
 
+    def encoder_reading(self, t_s: float) -> tuple[float, float] | None:
+        """(θ, dθ/dt) of the platform encoder at t_s (rad, rad/s; the rate over ENCODER_RATE_WINDOW_S, as
+        the controller differentiates it), None without an encoder."""
+        encoder = self._encoder
+        if encoder is None:
+            return None
+        angle = float(encoder(t_s))
+        return angle, (angle - float(encoder(t_s - ENCODER_RATE_WINDOW_S))) / ENCODER_RATE_WINDOW_S
+
     def encoder_angle_rad(self, t_s: float) -> float | None:
         """The platform encoder's reading θ(t_s) (rad), None without an encoder."""
         encoder = self._encoder

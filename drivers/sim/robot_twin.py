@@ -219,6 +219,11 @@ class RobotTwin:
             encoder = self.physics.encoder_angle_rad(now) or 0.0
             return p.StateReply(state, self._last_id, self._fault, tracking,
                                 float(np.degrees(self.physics.platform_angle_rad(now))), float(np.degrees(encoder)))
+        if isinstance(request, p.Encoder):
+            reading = self.physics.encoder_reading(now)
+            if reading is None:
+                return p.Err(p.ERR_RANGE, "no platform encoder")
+            return p.EncoderReply(float(np.degrees(reading[0])), float(np.degrees(reading[1])))
         if isinstance(request, p.MoveL):
             return self._move(request, now)
         if isinstance(request, p.TrackOn):

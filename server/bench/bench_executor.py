@@ -242,6 +242,7 @@ def _run_cow(lab: Any, executor: JobExecutor, limits: MotionLimits, schedule: st
                   planned_from_neutral_s=planned["application_to_release_s"],
                   arm_follow=planned.get("arm_follow"),
                   tracked_shift_mm=planned.get("tracked_shift_mm"), park=planned.get("park"),
+                  teat_watch=planned.get("teat_watch"),
                   retrieval_steps=[s["name"] for s in job["steps"] if s["phase"] == "retrieving"],
                   reattach=planned.get("reattach"),
                   click_error_mm=np.round(tips - world.true_tips_robot(seen_at), 3).tolist(),

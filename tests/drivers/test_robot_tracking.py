@@ -525,3 +525,32 @@ def test_the_drivers_frame_helper_is_the_controllers_frame():
         T_robot_tracking((1.0, math.nan), 0.0)
     with pytest.raises(ValueError, match="angle_rad"):
         T_robot_tracking(CENTRE, math.inf)
+
+
+# -- the platform encoder, tracking or not (the console's rotary prediction reads it) ----------------
+
+@given(st.floats(-1e4, 1e4, allow_nan=False), st.floats(-100.0, 100.0, allow_nan=False))
+def test_encoder_reply_round_trips_to_the_printed_precision(angle_deg, rate_deg_s):
+    line = p.format_reply(p.EncoderReply(angle_deg, rate_deg_s))
+    assert line.startswith(b"ENC ") and line.endswith(p.EOL)
+    back = p.parse_reply(line[:-2])
+    assert back.angle_deg == pytest.approx(angle_deg, abs=1e-6) and back.rate_deg_s == pytest.approx(rate_deg_s, abs=1e-6)
+    assert p.parse_request(b"ENCODER") == p.Encoder() and p.format_request(p.Encoder()) == b"ENCODER\r\n"
+    with pytest.raises(p.ProtocolSyntaxError):
+        p.parse_reply(b"ENC 1.0 nan")
+
+
+def test_the_encoder_is_read_at_rest_and_while_tracking_and_refused_without_one():
+    with tracking_rig() as rig:
+        reading = rig.driver.platform_encoder()           # tracking OFF: still read
+        assert reading.angle_rad == pytest.approx(encoder(rig.clock.now_s()), abs=1e-7)
+        assert reading.rate_rad_s == pytest.approx(OMEGA, rel=1e-5)
+        start_synced(rig)
+        rig.advance(0.5)
+        reading = rig.driver.platform_encoder()
+        assert reading.angle_rad == pytest.approx(encoder(rig.clock.now_s()), abs=1e-7)
+        assert reading.host_time_s == pytest.approx(rig.clock.now_s())
+    with tracking_rig(with_encoder=False) as rig:
+        with pytest.raises(RobotTrackingError, match="no platform encoder"):
+            rig.driver.platform_encoder()
+        assert rig.twin.data_received(b"ENCODER\r\n") == b"ERR RANGE no platform encoder\r\n"
