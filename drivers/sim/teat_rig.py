@@ -24,7 +24,8 @@ from core.validation import as_array, as_finite_scalar, as_points
 class TeatGeometry:
     """Four teats in the robot frame, order 1..4 (1, 3 rear; 1, 2 on the cow's left, +y).
 
-    tips_mm (4, 3): centre of each tip's end face (the centre of the 2 mm hole).
+    tips_mm (4, 3): centre of each tip's end face (the centre of the 2 mm hole); for a cow drawn in the
+      parlour scene (drivers/sim/parlour_cow.py), the lowest point of the teat's rounded end.
     axes (4, 3): unit vectors from the tip up along the teat towards its root.
     lengths_mm (4,), diameters_mm (4,), hole_diameter_mm: sizes.
     """

@@ -10,6 +10,13 @@ t_s adaptively — an interval is halved while any cup opening or teat tip moves
 longer than 0.25 s — and the cup rule interpolates the tip-height crossing inside each sample,
 so an attach or a miss does not depend on how often cameras happen to render.
 
+What the cameras see (`scene`): the lab — the rig's aluminium teats with their 2 mm holes, or a cow
+drawn the same way under a dark udder — or, for a cow brought in with `new_cow(seed, scene="parlour")`
+(or `[world] scene = "parlour"`), the parlour scene (drivers/sim/parlour_cow.py): skin-toned teats
+with rounded ends and no hole under an udder, legs, tail, her own light and exposure. There each
+tip's truth is the lowest point of the teat's rounded end, and the teats' length, width and tilt are
+the parlour's drawing of her (the herd places the tips).
+
 Cameras: the TRUE stereo model (intrinsics, distortion, om/T — thesis Table 3.1) is part of the
 world; the left camera's pose is either fixed on the floor (T_robot_camera) or carried by the
 effector (T_robot_flange(t) @ T_flange_camera, thesis §3.2.1 / §5.4). What the rest of the
@@ -37,6 +44,7 @@ from drivers.sim.cup_physics import CupPhysics, CupReport
 from drivers.sim.effector_state import EffectorStateSource, JointState
 from drivers.sim.herd import Cow, CowMovement, Herd
 from drivers.sim.microscribe import Microscribe
+from drivers.sim.parlour_cow import ParlourCow, draw_parlour_cow, stall_pose
 from drivers.sim.render.marker import MarkerMount
 from drivers.sim.render.primitives import GlintPatch
 from drivers.sim.render.renderer import Lighting, Scene
@@ -54,6 +62,7 @@ from drivers.sim.scene import (
 )
 from drivers.sim.teat_rig import TeatGeometry, TeatRig
 
+SCENES = ("lab", "parlour")  # how a cow is drawn: as in the lab, or the parlour scene (parlour_cow.py)
 MIN_SAMPLE_S = 1e-3
 MAX_SAMPLE_S = 0.25
 
@@ -111,9 +120,13 @@ class World:
                  cups: CupPhysics | None = None, robot_io: Any = None, microscribe: Microscribe | None = None,
                  herd: Herd | None = None, layout: LabLayout | None = None, checkerboard: Checkerboard | None = None,
                  render: RenderSettings | None = None, seed: int = 0, max_step_mm: float = 2.0,
-                 marker: MarkerMount | None = None) -> None:
+                 marker: MarkerMount | None = None, scene: str = "lab") -> None:
         if effector is not None and constants is None:
             raise ValueError("constants: an effector source needs the effector's kinematic constants")
+        # the scene a cow is drawn in unless new_cow says otherwise ("lab" or "parlour"; the rig is the lab's)
+        self.default_scene = _check_scene(scene)
+        self._parlour: tuple[Cow, ParlourCow] | None = None  # the parlour look of that cow
+        self._parlour_rig: tuple | None = None  # (rig key, her look, its primitives) last drawn
         self.true_rig = true_rig
         self.clock = clock
         self.rig = rig
@@ -159,7 +172,8 @@ class World:
         return cow.geometry_at(t_s) if cow is not None else self.rig.geometry()
 
     def true_tips_robot(self, t_s: float | None = None) -> NDArray[np.float64]:
-        """(4, 3) true teat-tip positions (centres of the tip holes) in the robot frame, mm."""
+        """(4, 3) true teat-tip positions in the robot frame, mm: the centres of the tip holes, or in
+        the parlour scene the lowest points of the teats' rounded ends."""
         return self.teat_geometry(self._t(t_s)).tips_mm.copy()
 
     def set_teats(self, tips_mm: ArrayLike, axes: ArrayLike | None = None) -> None:
@@ -173,11 +187,30 @@ class World:
             self.cow = None
             return self.rig.set_slider_mm(reading_mm)
 
-    def new_cow(self, seed: int) -> Cow:
-        """Bring in cow number `seed` of the herd (cow mode). The same seed is the same cow."""
+    def new_cow(self, seed: int, scene: str | None = None) -> Cow:
+        """Bring in cow number `seed` of the herd (cow mode), drawn in `scene` ("lab" or "parlour";
+        default: `default_scene`). The same seed is the same cow; in the parlour her teats' lengths,
+        widths and tilts are the parlour's drawing of her (drivers/sim/parlour_cow.py), tips the herd's."""
+        kind = self.default_scene if scene is None else _check_scene(scene)
         with self._lock:
-            self.cow = self.herd.cow(int(seed))
-            return self.cow
+            cow = self.herd.cow(int(seed))
+            if kind == "parlour":
+                look = draw_parlour_cow(self.herd.seed, cow)
+                cow.udder = look.udder
+                self._parlour = (cow, look)
+            self.cow = cow
+            return cow
+
+    @property
+    def scene_kind(self) -> str:
+        """What the cameras show now: "parlour" with a cow brought in for the parlour scene, else "lab"."""
+        return "parlour" if self.parlour_cow is not None else "lab"
+
+    @property
+    def parlour_cow(self) -> ParlourCow | None:
+        """How the parlour scene draws the cow in the stall (None: no cow, or one drawn as in the lab)."""
+        cow, entry = self.cow, self._parlour
+        return entry[1] if cow is not None and entry is not None and entry[0] is cow else None
 
     def move_cow(self, kind: str, displacement_mm: ArrayLike, duration_s: float, t_s: float | None = None) -> CowMovement:
         """The cow in the stall makes a sudden movement (a step or a kick) starting at `t_s` (now): her
@@ -391,7 +424,11 @@ class World:
             if rng.random() < p:
                 dynamic.append(GlintPatch(teats.tips_mm[i], teats.axes[i], teats.hole_diameter_mm / 2.0,
                                           float(rng.uniform(-np.pi, np.pi))))
-        if self.cow is None:
+        parlour = self.parlour_cow
+        look = None
+        if parlour is not None:
+            rig_key, rig, dynamic, look = self._parlour_layers(parlour, teats, t_s)
+        elif self.cow is None:
             rig_key = ("rig", self.rig.version, self.rig.slider_mm)
             plate = self.rig.plate_centre_mm()
             rig = (teat_primitives(teats) + rod_primitives(teats, float(plate[2]))
@@ -422,7 +459,31 @@ class World:
             dynamic.append(checkerboard_primitive(state.T_robot_board, square_mm=b.square_mm, squares=b.squares,
                                                   margin_mm=b.margin_mm, focal_px=float(self.true_rig.left.fc.mean())))
         rig = rig + self._distractor
-        return Scene(self._lab_key, self._lab, rig_key, rig, dynamic, self.render_settings.lighting)
+        return Scene(self._lab_key, self._lab, rig_key, rig, dynamic, self.render_settings.lighting,
+                     kind="parlour" if parlour is not None else "lab", look=look)
+
+    def _parlour_layers(self, parlour: ParlourCow, teats: TeatGeometry, t_s: float) -> tuple:
+        """(rig_key, rig, dynamic, look) of the parlour scene: her udder, legs and tail at her mean
+        place (re-cast when that moves 5 mm, as the lab's udder), her teats swaying every frame, no
+        glints (no hole), and the teats' motion during the exposure smeared."""
+        cow = self.cow
+        mean = cow.stall_origin_robot_mm + cow.movement_mm(t_s)
+        angle = round(cow.carousel.angle_rad(t_s), 2)
+        key = ("parlour", cow.seed, tuple(np.round(mean / 5.0).astype(int)), angle)
+        lamp = cow.stall_origin_robot_mm + parlour.lamp_offset_mm
+        kept = self._parlour_rig
+        if kept is None or kept[0] != key or kept[1] is not parlour:
+            kept = (key, parlour, parlour.static_primitives(stall_pose(cow, t_s), lamp))
+            self._parlour_rig = kept
+        half = parlour.exposure_s / 2.0
+        shift = cow.geometry_at(t_s + half).tips_mm - cow.geometry_at(t_s - half).tips_mm
+        return key, kept[2], parlour.teat_primitives(teats, lamp), parlour.look(teats, shift)
+
+
+def _check_scene(scene: str) -> str:
+    if scene not in SCENES:
+        raise ValueError(f"scene: expected one of {list(SCENES)}, got {scene!r}")
+    return scene
 
 
 def checkerboard_pose_in_view(T_robot_camera: ArrayLike, distance_mm: float, board: Checkerboard, *,

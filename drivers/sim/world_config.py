@@ -28,11 +28,11 @@ from drivers.sim.render.effects import Effects
 from drivers.sim.render.marker import MarkerMount
 from drivers.sim.render.renderer import Lighting
 from drivers.sim.teat_rig import TeatGeometry, TeatRig, vertical_axes
-from drivers.sim.world import CameraMount, Checkerboard, RenderSettings, World
+from drivers.sim.world import SCENES, CameraMount, Checkerboard, RenderSettings, World
 
 _SECTIONS = {
-    "": ("mode", "seed", "max_step_mm", "effector_file", "cameras", "rig", "cow", "cup_stand", "cups", "microscribe",
-         "checkerboard", "render", "marker"),
+    "": ("mode", "scene", "seed", "max_step_mm", "effector_file", "cameras", "rig", "cow", "cup_stand", "cups",
+         "microscribe", "checkerboard", "render", "marker"),
     "cameras": ("true_calibration", "mount", "floor", "effector"),
     "cameras.floor": ("position_mm",),
     "cameras.effector": ("position_mm", "pitch_up_deg"),
@@ -170,9 +170,14 @@ def build_world(table: Mapping[str, Any], *, clock: SimClock, effector: Effector
     except ValueError as error:
         raise ConfigError(str(error)) from None
 
+    scene = table.get("scene", "lab")
+    if scene not in SCENES:
+        raise ConfigError(f"{where}.scene = {scene!r}: expected one of {list(SCENES)} (\"lab\": the thesis's "
+                          "rig and cows drawn as in the lab; \"parlour\": cows drawn as in a parlour)")
     world = World(true_rig=true_rig, clock=clock, rig=rig, mount=mount, effector=effector, constants=constants,
                   cups=cups, robot_io=robot_io, microscribe=microscribe, herd=herd, checkerboard=checkerboard,
-                  render=render, seed=seed, max_step_mm=float(table.get("max_step_mm", 2.0)), marker=marker)
+                  render=render, seed=seed, max_step_mm=float(table.get("max_step_mm", 2.0)), marker=marker,
+                  scene=scene)
     mode = table.get("mode", "rig")
     if mode == "cow":
         world.new_cow(int(cow_table.get("cow", 0)))

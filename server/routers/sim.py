@@ -1,5 +1,6 @@
-"""Simulation only (404 in hardware mode): the ground truth, moving the teats, a new cow, the true
-pixel projections of the tips in a buffered frame pair (thesis numbering, teats 1–4)."""
+"""Simulation only (404 in hardware mode): the ground truth, moving the teats, a new cow (drawn in the
+lab scene or the parlour scene), the true pixel projections of the tips in a buffered frame pair
+(thesis numbering, teats 1–4)."""
 
 from __future__ import annotations
 
@@ -28,6 +29,17 @@ router = APIRouter(prefix="/sim", tags=["sim"], dependencies=[Depends(require_si
 class NewCow(BaseModel):
     model_config = ConfigDict(extra="forbid")
     seed: int = Field(ge=0, le=2**31 - 1)
+    # how the cameras draw her: "lab" (teats with a tip hole) or "parlour" (drivers/sim/parlour_cow.py);
+    # default: the world's configured scene ([world] scene in config/world.toml)
+    scene: Literal["lab", "parlour"] | None = None
+
+
+def _cow_json(world: Any) -> dict:
+    """The cow in the stall (None: the teat rig) and the scene the cameras draw."""
+    cow = getattr(world, "cow", None)
+    hock = getattr(cow, "hock_width_mm", None)
+    return {"seed": None if cow is None else getattr(cow, "seed", None), "scene": getattr(world, "scene_kind", "lab"),
+            "hock_width_mm": None if hock is None else round(float(hock), 1)}
 
 
 def _camera_json(model: Any, T_robot_camera: Any) -> dict:
@@ -45,6 +57,7 @@ def truth(principal: Viewer, services: ServicesDep) -> dict:
              "teat": None if r.teat is None else int(r.teat) + 1, "engaged": bool(r.engaged)} for r in state.cups]
     return {"t_s": state.t_s, "tips_mm": np.round(state.teats.tips_mm, 4).tolist(), "cups": cups,
             "cow": None if getattr(world, "cow", None) is None else getattr(world.cow, "seed", True),
+            "scene": getattr(world, "scene_kind", "lab"),
             "cameras": {"left": _camera_json(world.camera_model("left"), state.T_robot_camera_left),
                         "right": _camera_json(world.camera_model("right"), state.T_robot_camera_right)}}
 
@@ -74,9 +87,18 @@ def put_teats(body: Tips, principal: Operator, services: ServicesDep) -> dict:
 
 @router.post("/cow")
 def new_cow(body: NewCow, principal: Operator, services: ServicesDep) -> dict:
-    services.lab.world.new_cow(body.seed)
-    services.recorder.record("sim", {"event": "new_cow", "seed": body.seed}, actor=principal.name)
-    return {"seed": body.seed, "tips_mm": np.round(services.lab.world.true_tips_robot(), 4).tolist()}
+    """Bring in cow `seed` of the herd, drawn in `scene` (default: the configured one)."""
+    world = services.lab.world
+    world.new_cow(body.seed, scene=body.scene)
+    services.recorder.record("sim", {"event": "new_cow", "seed": body.seed, "scene": world.scene_kind},
+                             actor=principal.name)
+    return {**_cow_json(world), "tips_mm": np.round(world.true_tips_robot(), 4).tolist()}
+
+
+@router.get("/cow")
+def current_cow(principal: Viewer, services: ServicesDep) -> dict:
+    """The cow in the stall (seed None: the teat rig is in use) and the scene the cameras draw."""
+    return _cow_json(services.lab.world)
 
 
 class CowMovementBody(BaseModel):

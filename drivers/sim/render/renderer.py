@@ -25,10 +25,16 @@ sub-rays of all the frame's holes are cast together). Then effects (effects.py):
 blur, noise — neither in the steady state wakes OpenCV's thread pool, whose workers would keep a
 core spinning after every call.
 
-Nothing lights or shadows across primitives (no shadow rays) and a frame is one instant (no motion
-blur), so a patch depends on its primitive alone. `full_frame=True` is the reference: no cache of
-any kind and every primitive cast over the whole frame; tests/drivers/sim/test_render_fast_path.py
-checks that the fast path draws the same images, bit for bit.
+Nothing lights or shadows across primitives (no shadow rays) and a frame is one instant, so a patch
+depends on its primitive alone. The parlour scene's shapes (drivers/sim/render/parlour.py: skin-
+textured round cones and ellipsoids carrying their own lamp) are cast by their own kernels like the
+others; its `Scene.look` (drivers/sim/render/look.py) applies the camera's exposure and uneven
+light to each layer and patch as it is cast, and smears what moved during the exposure along its
+image motion in the blurred image, before the noise.
+
+`full_frame=True` is the reference: no cache of any kind and every primitive cast over the whole
+frame; tests/drivers/sim/test_render_fast_path.py checks that the fast path draws the same images,
+bit for bit.
 """
 
 from __future__ import annotations
@@ -36,7 +42,7 @@ from __future__ import annotations
 import functools
 import threading
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import cv2
@@ -44,10 +50,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from core.camera import CameraModel
-from drivers.sim.render import holes, kernels
+from drivers.sim.render import holes, kernels, parlour
 from drivers.sim.render.bounds import RayGrid, Region, hull_points
 from drivers.sim.render.compositor import FrameCompositor, Patch, composite, expand, prim_key
 from drivers.sim.render.effects import Effects, add_noise, apply_effects, blur_by_depth
+from drivers.sim.render.look import ImageLook
 from drivers.sim.render.primitives import Box, Cylinder, GlintPatch, Quad
 from drivers.sim.render.rays import _cached_rays, pixel_rays, rays_at
 from drivers.sim.render.shading import Lighting
@@ -98,6 +105,14 @@ class Scene:
     rig: Sequence[Any]
     dynamic: Sequence[Any] = field(default_factory=tuple)
     lighting: Lighting = field(default_factory=Lighting)
+    # "lab" (the thesis's rig, or a cow drawn as in the lab) or "parlour" (drivers/sim/parlour_cow.py)
+    kind: str = "lab"
+    # what the parlour's camera adds before its noise (drivers/sim/render/look.py); None in the lab
+    look: ImageLook | None = None
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("lab", "parlour"):
+            raise ValueError(f"kind: expected 'lab' or 'parlour', got {self.kind!r}")
 
 
 class CameraRenderer:
@@ -128,12 +143,16 @@ class CameraRenderer:
     def render(self, T_camera_robot: NDArray[np.float64], scene: Scene, effects: Effects,
                rng: np.random.Generator | None = None) -> NDArray[np.uint8]:
         image, depth = self._compose(T_camera_robot, scene)
+        lens = replace(effects, noise_sigma_dn=0.0)  # the optics' part: blur only
         if effects.depth_of_field:
-            out = apply_effects(blur_by_depth(image, depth, self.camera, effects), effects, rng)
+            out = apply_effects(blur_by_depth(image, depth, self.camera, effects), lens)
         elif effects.blur_sigma_px > 0.0 and not self.full_frame:
-            out = add_noise(self._frames.blur(effects.blur_sigma_px), effects, rng)
+            out = self._frames.blur(effects.blur_sigma_px)
         else:
-            out = apply_effects(image, effects, rng)
+            out = apply_effects(image, lens)
+        if scene.look is not None:  # the parlour camera: what moved during the exposure is smeared
+            out = scene.look.smear(out, self.camera, T_camera_robot)
+        out = add_noise(out, effects, rng)
         return out.copy() if self._frames.owns(out) else out
 
     def render_clean(self, T_camera_robot: NDArray[np.float64], scene: Scene
@@ -162,21 +181,33 @@ class CameraRenderer:
             self._static_cache = (static_key, image, depth, moving)
             self._rig_cache = None
         self._last_pose = pose_key
-        rig_key = (static_key, scene.rig_key)
+        # the parlour camera's exposure and uneven light: applied to each layer and patch as it is cast
+        look = scene.look
+        look_key = None if look is None else look.gain_key
+        rig_key = (static_key, scene.rig_key, look_key)
         if self.full_frame or self._rig_cache is None or self._rig_cache[0] != rig_key:
             image, depth = self._static_cache[1].copy(), self._static_cache[2].copy()
             self._draw(image, depth, [p.transformed(T_camera_robot) for p in scene.rig], scene.lighting, light)
+            if look is not None:
+                look.expose(image, (0, 0), image.shape)
             image.setflags(write=False)
             depth.setflags(write=False)
             self._rig_version += 1
             self._rig_cache = (rig_key, image, depth, self._rig_version)
-        context = (light.tobytes(), scene.lighting)
-        entries, pending = [], []
+        context = (light.tobytes(), scene.lighting, look_key)
+        entries, pending, fresh = [], [], []
         for prim in (p.transformed(T_camera_robot) for p in scene.dynamic):
             key = None if self.full_frame else prim_key(prim, context)
             found, patch = self._frames.cached(key)
-            entries.append((key, patch if found else self._patch(prim, scene.lighting, light, pending)))
+            if not found:
+                patch = self._patch(prim, scene.lighting, light, pending)
+                fresh.append(patch)
+            entries.append((key, patch))
         holes.supersample(pending, self.grid.x, self.grid.y, self.grid.max_step)
+        if look is not None:
+            for patch in fresh:
+                if patch is not None:
+                    look.expose(patch.grey, (patch.region.v0, patch.region.u0), (self.grid.height, self.grid.width))
         self._axis_rays, self._axis_rays_used = self._axis_rays_used, {}
         return self._frames.compose(self._rig_cache[1:3], self._rig_cache[3], entries)
 
@@ -252,6 +283,10 @@ class CameraRenderer:
             t, grey = kernels.quad(prim, x, y, lighting, light)
         elif isinstance(prim, GlintPatch):
             t, grey = kernels.glint(prim, x, y)
+        elif isinstance(prim, parlour.RoundCone):  # a parlour teat keeps its axis while it sways
+            t, grey = prim.cast(x, y, self._rays_along(prim.axis, region))
+        elif isinstance(prim, parlour.Ellipsoid):
+            t, grey = prim.cast(x, y)
         else:
             t, grey = kernels.generic_grid(prim, x, y, lighting, light)
         if step > 1:
