@@ -142,12 +142,13 @@ class LiveTracking:
         with self._lock:
             return self._tracker is not None and self._error is None
 
-    def watch(self) -> tuple[NDArray[np.float64], float] | None:
-        """(tips (4, 3), the clock time of their frame) of the latest pair that measured at least three
-        tips, or None before the first (the executor's teat watch; a reader tells a new one by its time)."""
+    def watch(self) -> tuple[NDArray[np.float64], float, NDArray[np.float64]] | None:
+        """(tips (4, 3), the clock time of their frame, their 1σ per axis (4, 3)) of the latest pair that
+        measured at least three tips, or None before the first (the executor's teat watch; a reader tells
+        a new one by its time; the σ weighs a tip seen in one image below one seen in both)."""
         with self._lock:
             good = self._last_good
-        return None if good is None else (good.tips_mm.copy(), float(good.time_s))
+        return None if good is None else (good.tips_mm.copy(), float(good.time_s), good.sigma_mm.copy())
 
     def lost_too_long(self) -> list[int]:
         with self._lock:

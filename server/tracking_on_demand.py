@@ -64,8 +64,8 @@ class OnDemandTracking:
                                  search_radius_px=search_radius_px, lost_limit_s=lost_limit_s, carry=carry)
         self._next_s = math.inf
         self._frame_id = FRAME_ID_BASE
-        self._pending: list[tuple[float, tuple[NDArray[np.float64], float]]] = []   # (ready at, sample)
-        self._ready: tuple[NDArray[np.float64], float] | None = None
+        self._pending: list[tuple[float, tuple[NDArray[np.float64], float, NDArray[np.float64]]]] = []   # (ready at, sample)
+        self._ready: tuple[NDArray[np.float64], float, NDArray[np.float64]] | None = None
         self.pairs_rendered = 0
         self._lock = threading.Lock()
 
@@ -77,12 +77,12 @@ class OnDemandTracking:
             self._pending.clear()
             self._ready = None
 
-    def watch(self) -> tuple[NDArray[np.float64], float] | None:
+    def watch(self) -> tuple[NDArray[np.float64], float, NDArray[np.float64]] | None:
         """The executor's teat watch: the newest estimate old enough to exist (module docstring)."""
         with self._lock:  # the follower and the executor's checks read from their own threads
             return self._watch()
 
-    def _watch(self) -> tuple[NDArray[np.float64], float] | None:
+    def _watch(self) -> tuple[NDArray[np.float64], float, NDArray[np.float64]] | None:
         now = self.clock.now_s()
         if now >= self._next_s and self.live.following and (self.wanted is None or self.wanted()):
             # an instant at the call (a reader slower than the

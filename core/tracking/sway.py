@@ -44,6 +44,17 @@ class SwayFit:
     valid: bool
     why: str = ""
 
+    @classmethod
+    def stacked(cls, fits: list[SwayFit]) -> SwayFit:
+        """One fit of D axes from per-axis fits of the same samples (valid when all are; the first refusal's why)."""
+        if not fits:
+            raise ValueError("fits: expected at least one fit")
+        refused = [f for f in fits if not f.valid]
+        cat = np.concatenate
+        return cls(fits[0].t_ref_s, cat([f.offset_mm for f in fits]), cat([f.sin_mm for f in fits]),
+                   cat([f.cos_mm for f in fits]), cat([f.period_s for f in fits]), cat([f.rms_mm for f in fits]),
+                   min(f.span_s for f in fits), not refused, refused[0].why if refused else "")
+
     @property
     def amplitude_mm(self) -> NDArray[np.float64]:
         return np.hypot(self.sin_mm, self.cos_mm)

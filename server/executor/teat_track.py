@@ -45,8 +45,9 @@ SLOW_SHAPE_S = 2.0
 SLOW_FIT_S = 1.0
 # The sway fit (core/tracking/sway.py) predicts once its samples span this share of its period and
 # fit it this closely; otherwise the constant velocity below does.
-SWAY_MIN_SPAN_PERIODS = 0.45
+SWAY_MIN_SPAN_PERIODS = 0.3
 SWAY_MAX_RMS_MM = 1.0
+SWAY_SIGMA_FLOOR_MM = 0.05   # a tip's σ below this weighs no more (a filter's σ can shrink far below the truth)
 
 
 class TeatTrack:
@@ -73,6 +74,7 @@ class TeatTrack:
         self.expected: Callable[[float], NDArray | None] | None = None
         self._lock = threading.Lock()
         self._samples: list[tuple[float, NDArray[np.float64]]] = []    # (sample time, watch (4, 3))
+        self._sigmas: dict[float, NDArray[np.float64]] = {}              # sample time → its tips' 1σ (4, 3), if given
         self._bias: NDArray[np.float64] | None = None                  # (4, 3) watch − expected at known_s
         self._model: tuple[NDArray[np.float64], NDArray[np.float64], float] | None = None  # (mean, velocity, t_mean)
         self._sway: SwayFit | None = None      # the sinusoid fitted to the common displacement (None: not yet)
@@ -127,9 +129,11 @@ class TeatTrack:
         seen = self.watch()
         if seen is None:
             return
-        if isinstance(seen, tuple):  # (tips, the clock time of their frame): a camera tracker says when
-            seen, t = seen
-            t = float(t)
+        sigma = None
+        if isinstance(seen, tuple):  # (tips, the clock time of their frame[, their 1σ]): a camera tracker says when
+            if len(seen) > 2 and seen[2] is not None:
+                sigma = np.asarray(seen[2], float).reshape(4, 3)
+            seen, t = seen[0], float(seen[1])
         else:
             t = self.clock.now_s() - self.latency_s
         with self._lock:
@@ -138,11 +142,13 @@ class TeatTrack:
             self.reads += 1
             self._newest_read_s = self.clock.now_s()
             self._samples.append((t, np.asarray(seen, float).reshape(4, 3)))
+            if sigma is not None and np.all(np.isfinite(sigma)) and np.all(sigma > 0):
+                self._sigmas[t] = sigma
             keep_from = t - HISTORY_S
             if self.known_s is not None and t <= self.known_s + SHAPE_S + 0.5:
                 keep_from = min(keep_from, self.known_s - REFERENCE_S)  # the reference window stays
             while len(self._samples) > 2 * MOVEMENT_SAMPLES and self._samples[0][0] < keep_from:
-                self._samples.pop(0)
+                self._sigmas.pop(self._samples.pop(0)[0], None)
             self._update()
 
     def _residual(self, t: float, seen: NDArray[np.float64]) -> NDArray[np.float64] | None:
@@ -222,12 +228,27 @@ class TeatTrack:
         """The common displacement since HISTORY_S ago, fitted with one sinusoid per axis
         (core/tracking/sway.py); None while too few samples are kept."""
         bias = self._common_bias()
-        rows = [(t, self._residual(t, w)) for t, w in self._samples]
-        rows = [(t, r.mean(axis=0) - bias) for t, r in rows if r is not None]
+        rows = []
+        for t, w in self._samples:
+            r = self._residual(t, w)
+            if r is None:
+                continue
+            sigma = self._sigmas.get(t)
+            if sigma is None:  # a watch without σ: the four teats' mean, every sample alike
+                rows.append((t, r.mean(axis=0) - bias, np.ones(3)))
+            else:  # the teats' inverse-variance mean per axis: a tip seen in one image counts less
+                weight = 1.0 / np.maximum(sigma, SWAY_SIGMA_FLOOR_MM) ** 2
+                total = weight.sum(axis=0)
+                rows.append((t, (weight * r).sum(axis=0) / total - bias, total))
         if len(rows) < 8:
             return None
-        fit = fit_sway(np.array([t for t, _ in rows]), np.stack([c for _, c in rows]),
-                       min_span_periods=SWAY_MIN_SPAN_PERIODS, max_rms_mm=SWAY_MAX_RMS_MM)
+        ts = np.array([t for t, _, _ in rows])
+        values = np.stack([c for _, c, _ in rows])
+        weights = np.stack([w for _, _, w in rows])
+        # each axis with its own weights (a tip's σ differs per axis: along a line of sight it is wide)
+        axes = [fit_sway(ts, values[:, d], weights=weights[:, d], min_span_periods=SWAY_MIN_SPAN_PERIODS,
+                         max_rms_mm=SWAY_MAX_RMS_MM) for d in range(3)]
+        fit = SwayFit.stacked(axes)
         if fit.valid:
             self.sway_fits += 1
         else:

@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from core.tracking.sway import fit_sway
+from core.tracking.sway import SwayFit, fit_sway
 
 sways = st.tuples(st.floats(0.5, 5.0), st.floats(3.0, 7.0), st.floats(0.0, 2 * math.pi), st.floats(-20.0, 20.0),
                   st.floats(0.0, 1000.0))
@@ -93,3 +93,15 @@ def test_weights_discount_a_bad_sample_and_bad_input_is_named():
         fit_sway(t, v, weights=-w)
     with pytest.raises(ValueError, match="periods_s"):
         fit_sway(t, v, periods_s=[1.0, 2.0])
+
+
+def test_per_axis_fits_stack_into_one_and_a_refused_axis_refuses_the_whole():
+    t = np.arange(0.0, 6.0, 1 / 15)
+    x, y = 2.0 * np.sin(2 * math.pi * t / 4.0), 3.0 * np.sin(2 * math.pi * t / 6.0 + 1.0)
+    both = fit_sway(t, np.stack([x, y], 1))
+    stacked = SwayFit.stacked([fit_sway(t, x), fit_sway(t, y)])
+    assert stacked.valid
+    np.testing.assert_allclose(stacked.predict_mm(7.3), both.predict_mm(7.3), atol=1e-9)
+    step = np.where(t < 3.0, 0.0, 12.0)
+    refused = SwayFit.stacked([fit_sway(t, x), fit_sway(t, step)])
+    assert not refused.valid and "not a sway" in refused.why
