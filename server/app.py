@@ -153,10 +153,15 @@ def create_app(settings: Settings | None = None, *, lab: Any = None, executor: A
                 services.scene3d = _start_scene(the_lab, settings)
             from server.live_tracking import LiveTracking  # noqa: PLC0415
 
+            if the_lab.platform.rotary:  # a turning parlour: its axis from config, its ω from the encoder
+                from drivers.platform import PlatformModel  # noqa: PLC0415
+
+                services.platform = PlatformModel(the_lab.platform, the_lab.robot, the_lab.clock)
             services.live = LiveTracking(hub, lambda: services.lab.rig, the_lab.clock,
                                          search_radius_px=settings.tracking_search_radius_px,
                                          lost_limit_s=settings.tracking_lost_limit_s,
-                                         on_update=services.draw_tracked_tips)
+                                         on_update=services.draw_tracked_tips,
+                                         carry=None if services.platform is None else services.platform.carry)
             services.monitor = StateMonitor(services)
             if services.executor is not None and settings.bring_up:
                 bring_up_when_connected(services)  # at once, or when the last motion device connects
@@ -237,10 +242,10 @@ def create_app(settings: Settings | None = None, *, lab: Any = None, executor: A
         return JSONResponse(status_code=exc.status_code, headers=getattr(exc, "headers", None),
                             content={"detail": detail, "message": detail if isinstance(detail, str) else str(detail)})
 
-    from server.routers import (auth, cameras, cows, epipolar, estop, health, jobs, selection, sessions, sim,  # noqa: PLC0415
-                                state, ws)
+    from server.routers import (auth, cameras, cows, detect, epipolar, estop, health, jobs, selection,  # noqa: PLC0415
+                                sessions, sim, state, ws)
 
-    for module in (health, auth, cameras, selection, epipolar, jobs, estop, state, cows, sim, sessions, ws):
+    for module in (health, auth, cameras, selection, detect, epipolar, jobs, estop, state, cows, sim, sessions, ws):
         app.include_router(module.router, prefix=API_PREFIX)
     from server.routers import calibration, devices, experiments, setup  # noqa: PLC0415 - issue 7/8 pages, issue 19
 

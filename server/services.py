@@ -82,6 +82,9 @@ class Services:
     estop_latch: EstopLatch = field(default_factory=EstopLatch)
     tracker: Any = None                       # server.teat_tracking.ConsoleTracker (made on first use)
     live: Any = None                          # server.live_tracking.LiveTracking: the tips in every new pair
+    platform: Any = None                      # drivers.platform.PlatformModel on a rotary parlour, else None
+    cow_hock_width_mm: float | None = None    # the cow in the stall's width at the hocks, if her record has it
+    waiting_job_id: str | None = None         # a job retrieving ahead: the next usable selection's teats go to it
     _lock: threading.RLock = field(default_factory=threading.RLock)
 
     @property
@@ -268,6 +271,9 @@ class Services:
                 self.live.stop_following(f"cannot track this selection: {error}")
         with self._lock:
             self.selection, self.selection_result = body, result
+        if self.waiting_job_id is not None and body.get("usable"):
+            with phases("job"):
+                body["job"] = self._hand_to_waiting_job(result, float(pair.left.timestamp_s))
         with phases("publish"):
             self.bus.publish("selection", body, plain=True)
         if self.scene3d is not None:
@@ -277,6 +283,31 @@ class Services:
             except Exception:  # noqa: BLE001 - the 3D view must never break a selection
                 log.exception("scene3d could not draw the estimates")
         return body
+
+    def _hand_to_waiting_job(self, result: Any, observed_at_s: float) -> dict[str, Any]:
+        """A usable selection's tips to the job retrieving ahead (POST /apply wait_for_selection): its
+        application is planned now. What happened is in the selection's answer (`job`): accepted, or
+        refused with the reasons (the job keeps waiting, so the operator can select again)."""
+        from server.executor.errors import JobNotFoundError, JobStateError, NoValidPlanError  # noqa: PLC0415
+        from server.stall_prediction import PlatformUnreadable, platform_json, stall_prediction  # noqa: PLC0415
+
+        job_id = self.waiting_job_id
+        tips = np.asarray(result.tips_robot_mm, float)
+        try:
+            predict = stall_prediction(self, tips, observed_at_s)
+            self.executor.provide_teats(job_id, tips, predict_tips_at=predict, observed_at_s=observed_at_s)
+        except (JobNotFoundError, JobStateError) as error:
+            with self._lock:
+                self.waiting_job_id = None
+            return {"job_id": job_id, "accepted": False, "reasons": [f"the job no longer takes teats: {error}"]}
+        except NoValidPlanError as error:
+            return {"job_id": job_id, "accepted": False, "reasons": list(error.reasons)}
+        except PlatformUnreadable as error:
+            return {"job_id": job_id, "accepted": False, "reasons": [str(error)]}
+        with self._lock:
+            self.waiting_job_id = None
+        self.recorder.record("job", {"event": "teats_given", "platform": platform_json(predict)}, job_id=str(job_id))
+        return {"job_id": job_id, "accepted": True, "platform": platform_json(predict)}
 
     def draw_tracked_tips(self, tracking: dict[str, Any]) -> None:
         """The live tracker's newest estimate (its `as_json()`) into the 3D view: each tip with its 1σ."""
@@ -575,6 +606,7 @@ class StateMonitor:
         state["cow"] = s.cow_tag
         state["tracker"] = s.tracker.as_json() if s.tracker is not None else None
         state["tracking"] = s.live.as_json() if s.live is not None else None
+        state["platform"] = s.platform.as_json() if s.platform is not None else {"kind": "static"}
         state["bringup"] = {k: v for k, v in s.bringup.items() if k != "result"}
         if s.devices is not None:
             state["devices"] = s.devices.as_json()

@@ -67,6 +67,11 @@ MIN_SAMPLE_S = 1e-3
 MAX_SAMPLE_S = 0.25
 
 
+
+# A new cow on a turning carousel comes in from this far upstream of her stall's origin (mm of arc):
+# the floor cameras see a typical stall from ~85 mm upstream (server/bench/bench_rotary.py).
+ARRIVE_UPSTREAM_MM = 100.0
+
 @dataclass(frozen=True, eq=False)
 class CameraMount:
     """kind "floor": T is T_robot_camera (left camera). kind "effector": T is T_flange_camera."""
@@ -187,13 +192,21 @@ class World:
             self.cow = None
             return self.rig.set_slider_mm(reading_mm)
 
-    def new_cow(self, seed: int, scene: str | None = None) -> Cow:
+    def new_cow(self, seed: int, scene: str | None = None, *, upstream_mm: float | None = None) -> Cow:
         """Bring in cow number `seed` of the herd (cow mode), drawn in `scene` ("lab" or "parlour";
         default: `default_scene`). The same seed is the same cow; in the parlour her teats' lengths,
-        widths and tilts are the parlour's drawing of her (drivers/sim/parlour_cow.py), tips the herd's."""
+        widths and tilts are the parlour's drawing of her (drivers/sim/parlour_cow.py), tips the herd's.
+        upstream_mm: on a turning carousel, her stall is that far (mm of arc) before its origin now,
+        coming in (the console's sim API gives ARRIVE_UPSTREAM_MM by default); None keeps the herd's
+        carousel timing (a bench sets it); on a standing stall it is refused."""
         kind = self.default_scene if scene is None else _check_scene(scene)
         with self._lock:
             cow = self.herd.cow(int(seed))
+            if upstream_mm is not None and cow.carousel.stall_speed_mm_s > 0.0:
+                cow.carousel = cow.carousel.arriving(float(upstream_mm), self.clock.now_s())
+            elif upstream_mm is not None:
+                raise ValueError("upstream_mm: the stall stands still (world.cow carousel_radius_mm or "
+                                 "carousel_omega_rad_s is 0): there is no upstream")
             if kind == "parlour":
                 look = draw_parlour_cow(self.herd.seed, cow)
                 cow.udder = look.udder

@@ -8,7 +8,7 @@ import math
 from typing import Any
 
 from fastapi import APIRouter, HTTPException
-from pydantic import BaseModel, ConfigDict, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from server.auth import Operator, Viewer
 from server.routers.deps import ServicesDep
@@ -62,7 +62,8 @@ def cow_json(services: Services, tag: str) -> dict:
                    "measured_at": latest.measured_at, "points_mm": latest.pattern.points_mm.round(3).tolist(),
                    "frame": "cluster"}
     return {"tag": record.tag_id, "name": record.name, "created_at": record.created_at, "pattern": pattern,
-            "revisions": len(services.cows.history(tag)), "in_stall": services.cow_tag == record.tag_id}
+            "revisions": len(services.cows.history(tag)), "in_stall": services.cow_tag == record.tag_id,
+            "hock_width_mm": services.cow_hock_width_mm if services.cow_tag == record.tag_id else None}
 
 
 @router.get("/{tag}")
@@ -83,15 +84,25 @@ def put_pattern(tag: str, body: PatternBody, principal: Operator, services: Serv
     return cow_json(services, tag)
 
 
+class Arrival(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    # What the herd records know of her (Table 2.1: 184 ± 40 mm, 115–256 mm): the planner's band
+    # between her hind legs is hers instead of the worst case (on a rotary platform it sets how fast
+    # the robot can follow the stall in and out).
+    hock_width_mm: float | None = Field(default=None, gt=50.0, lt=400.0, allow_inf_nan=False)
+
+
 @router.post("/{tag}/arrive")
-def arrive(tag: str, principal: Operator, services: ServicesDep) -> dict:
+def arrive(tag: str, principal: Operator, services: ServicesDep, body: Arrival | None = None) -> dict:
     tag = _tag(tag)
     services.cows.register(tag)
     with services._lock:
         changed = services.cow_tag != tag
         services.cow_tag = tag
+        services.cow_hock_width_mm = None if body is None else body.hock_width_mm
     if changed and services.live is not None:
         services.live.stop_following(f"cow {tag} arrived: select her teats")
-    services.recorder.record("cow", {"tag": tag, "event": "arrived"}, actor=principal.name)
+    services.recorder.record("cow", {"tag": tag, "event": "arrived",
+                                     "hock_width_mm": services.cow_hock_width_mm}, actor=principal.name)
     services.bus.publish("cow", {"tag": tag, "event": "arrived"})
     return cow_json(services, tag)

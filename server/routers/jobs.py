@@ -15,6 +15,7 @@ from server.auth import Operator, Viewer
 from server.events import jsonable
 from server.routers.deps import ServicesDep
 from server.services import BadInput, NoExecutorError, Services
+from server.stall_prediction import PlatformUnreadable, platform_json, stall_prediction
 
 router = APIRouter(tags=["jobs"])
 
@@ -22,6 +23,9 @@ router = APIRouter(tags=["jobs"])
 class Apply(BaseModel):
     model_config = ConfigDict(extra="forbid")
     selection_id: int | None = Field(default=None, description="must be the latest selection if given")
+    wait_for_selection: bool = Field(default=False, description=(
+        "start the cups' retrieval now and take the teats from the next usable selection (the overlapped "
+        "schedule, thesis Fig. 2.10; on a rotary platform the cups must be ready before the stall passes)"))
 
 
 def _executor(services: Services) -> Any:
@@ -47,6 +51,8 @@ def apply(principal: Operator, services: ServicesDep, body: Apply | None = None)
     if blockers:
         status, content = refusal(blockers)
         return JSONResponse(status_code=status, content=content)
+    if body is not None and body.wait_for_selection:
+        return _apply_before_selection(principal, services, executor)
     result, selection = services.selection_result, services.selection
     if result is None or selection is None:
         raise BadInput("selection", "no selection yet: POST /api/v1/selection first")
@@ -74,10 +80,14 @@ def apply(principal: Operator, services: ServicesDep, body: Apply | None = None)
     tips, observed_at_s = result.tips_robot_mm, selection.get("timestamp_s")
     latest = watch() if watch is not None else None
     if latest is not None:
-        tips, observed_at_s = latest
+        tips, observed_at_s = latest[0], latest[1]
+    try:  # a rotary parlour: the stall predicted from the platform encoder (None: a standing stall)
+        predict = stall_prediction(services, tips, observed_at_s)
+    except PlatformUnreadable as error:
+        raise HTTPException(503, f"{error}; nothing was moved") from None
     try:
         job_id = executor.start_job(teats_robot_mm=tips, schedule=services.settings.schedule,
-                                    cow_tag=services.cow_tag, teat_watch=watch,
+                                    cow_tag=services.cow_tag, teat_watch=watch, predict_tips_at=predict,
                                     observed_at_s=None if observed_at_s is None else float(observed_at_s))
     except (JobBusyError, EstopLatchedError) as error:
         raise HTTPException(409, str(error)) from None
@@ -86,9 +96,41 @@ def apply(principal: Operator, services: ServicesDep, body: Apply | None = None)
     except DeviceError as error:  # reading where the devices are failed: nothing was sent, say which device
         raise HTTPException(503, f"device {error.device}: {error}; nothing was moved") from None
     services.recorder.record("job", {"event": "requested", "selection_id": selection.get("selection_id"),
-                                     "teats_tracked": watch is not None},
+                                     "teats_tracked": watch is not None,
+                                     "platform": platform_json(predict)},
                              job_id=str(job_id), actor=principal.name, frame_id=selection.get("frame_id"))
-    return {"job_id": job_id, "selection_id": selection.get("selection_id"), "teats_tracked": watch is not None}
+    return {"job_id": job_id, "selection_id": selection.get("selection_id"), "teats_tracked": watch is not None,
+            "platform": platform_json(predict)}
+
+
+def _apply_before_selection(principal: Any, services: Services, executor: Any) -> dict:
+    """The retrieval now; the next usable selection's tips go to this job (Services.select)."""
+    from drivers.errors import DeviceError  # noqa: PLC0415
+    from server.executor.errors import EstopLatchedError, JobBusyError, NoValidPlanError  # noqa: PLC0415
+
+    if services.estop_state().get("latched"):
+        raise HTTPException(409, "E-stop is latched: POST /api/v1/reset first")
+    if services.settings.schedule != "overlapped":
+        raise BadInput("wait_for_selection", "the sequential schedule retrieves only once the teats are known; "
+                                             "select first, or run the overlapped schedule")
+    live = services.live
+    if live is not None:  # the job's teats are the next selection's, not one made before it
+        live.stop_following("a job waits for the next selection")
+    try:
+        job_id = executor.start_job(schedule="overlapped", cow_tag=services.cow_tag,
+                                    teat_watch=None if live is None else live.watch)
+    except (JobBusyError, EstopLatchedError) as error:
+        raise HTTPException(409, str(error)) from None
+    except NoValidPlanError as error:
+        raise HTTPException(422, f"plan: {error}") from None
+    except DeviceError as error:
+        raise HTTPException(503, f"device {error.device}: {error}; nothing was moved") from None
+    with services._lock:
+        services.waiting_job_id = job_id
+    services.recorder.record("job", {"event": "requested", "waiting_for_selection": True}, job_id=str(job_id),
+                             actor=principal.name)
+    return {"job_id": job_id, "selection_id": None, "teats_tracked": live is not None,
+            "waiting_for_selection": True, "platform": None}
 
 
 @router.get("/jobs")

@@ -32,6 +32,9 @@ class NewCow(BaseModel):
     # how the cameras draw her: "lab" (teats with a tip hole) or "parlour" (drivers/sim/parlour_cow.py);
     # default: the world's configured scene ([world] scene in config/world.toml)
     scene: Literal["lab", "parlour"] | None = None
+    # on a turning carousel: how far (mm of arc) upstream of its origin her stall is now, coming in
+    # (default drivers/sim/world.py ARRIVE_UPSTREAM_MM); refused on a standing stall
+    upstream_mm: float | None = Field(default=None, ge=0.0, le=20000.0, allow_inf_nan=False)
 
 
 def _cow_json(world: Any) -> dict:
@@ -39,7 +42,18 @@ def _cow_json(world: Any) -> dict:
     cow = getattr(world, "cow", None)
     hock = getattr(cow, "hock_width_mm", None)
     return {"seed": None if cow is None else getattr(cow, "seed", None), "scene": getattr(world, "scene_kind", "lab"),
-            "hock_width_mm": None if hock is None else round(float(hock), 1)}
+            "hock_width_mm": None if hock is None else round(float(hock), 1),
+            "carousel": _carousel_json(world, cow)}
+
+
+def _carousel_json(world: Any, cow: Any) -> dict | None:
+    """A turning carousel's truth: its stall speed and how far upstream of its origin the stall is now."""
+    carousel = getattr(cow, "carousel", None)
+    if carousel is None or carousel.stall_speed_mm_s <= 0.0:
+        return None
+    now = world.clock.now_s()
+    return {"stall_speed_mm_s": round(carousel.stall_speed_mm_s, 3), "radius_mm": carousel.radius_mm,
+            "omega_rad_s": carousel.omega_rad_s, "upstream_mm": round(-carousel.angle_rad(now) * carousel.radius_mm, 2)}
 
 
 def _camera_json(model: Any, T_robot_camera: Any) -> dict:
@@ -88,8 +102,16 @@ def put_teats(body: Tips, principal: Operator, services: ServicesDep) -> dict:
 @router.post("/cow")
 def new_cow(body: NewCow, principal: Operator, services: ServicesDep) -> dict:
     """Bring in cow `seed` of the herd, drawn in `scene` (default: the configured one)."""
+    from drivers.sim.world import ARRIVE_UPSTREAM_MM  # noqa: PLC0415
+
     world = services.lab.world
-    world.new_cow(body.seed, scene=body.scene)
+    upstream = body.upstream_mm
+    if upstream is None and world.herd.carousel.stall_speed_mm_s > 0.0:
+        upstream = ARRIVE_UPSTREAM_MM
+    try:
+        world.new_cow(body.seed, scene=body.scene, upstream_mm=upstream)
+    except ValueError as error:
+        raise BadInput("upstream_mm", str(error).removeprefix("upstream_mm: ")) from None
     services.recorder.record("sim", {"event": "new_cow", "seed": body.seed, "scene": world.scene_kind},
                              actor=principal.name)
     return {**_cow_json(world), "tips_mm": np.round(world.true_tips_robot(), 4).tolist()}
