@@ -43,6 +43,9 @@ class SwayFit:
     span_s: float
     valid: bool
     why: str = ""
+    # (D, 3, 3) covariance of (offset, sine, cosine) at the fitted period, from the residual: how well
+    # the samples pin the curve down (a short span of a long period leaves the three nearly collinear)
+    coef_cov: NDArray[np.float64] | None = None
 
     @classmethod
     def stacked(cls, fits: list[SwayFit]) -> SwayFit:
@@ -51,13 +54,22 @@ class SwayFit:
             raise ValueError("fits: expected at least one fit")
         refused = [f for f in fits if not f.valid]
         cat = np.concatenate
+        covs = None if any(f.coef_cov is None for f in fits) else cat([f.coef_cov for f in fits])
         return cls(fits[0].t_ref_s, cat([f.offset_mm for f in fits]), cat([f.sin_mm for f in fits]),
                    cat([f.cos_mm for f in fits]), cat([f.period_s for f in fits]), cat([f.rms_mm for f in fits]),
-                   min(f.span_s for f in fits), not refused, refused[0].why if refused else "")
+                   min(f.span_s for f in fits), not refused, refused[0].why if refused else "", covs)
 
     @property
     def amplitude_mm(self) -> NDArray[np.float64]:
         return np.hypot(self.sin_mm, self.cos_mm)
+
+    def predict_sigma_mm(self, t_s: float) -> NDArray[np.float64]:
+        """(D,) 1σ of `predict_mm(t_s)` from the coefficients' covariance (the period taken as fitted)."""
+        if self.coef_cov is None:
+            return np.full(self.offset_mm.shape, math.inf)
+        phase = 2.0 * math.pi * (float(t_s) - self.t_ref_s) / self.period_s
+        a = np.stack([np.ones_like(phase), np.sin(phase), np.cos(phase)], axis=1)     # (D, 3)
+        return np.sqrt(np.maximum(np.einsum("di,dij,dj->d", a, self.coef_cov, a), 0.0))
 
     def predict_mm(self, t_s: float) -> NDArray[np.float64]:
         """(D,) the fitted displacement at time t_s (same clock as the samples)."""
@@ -67,12 +79,18 @@ class SwayFit:
 
 def fit_sway(times_s: ArrayLike, values_mm: ArrayLike, *, weights: ArrayLike | None = None,
              periods_s: ArrayLike = DEFAULT_PERIODS_S, min_span_periods: float = 0.5,
-             max_rms_mm: float = 0.6, max_amplitude_mm: float = 15.0) -> SwayFit:
+             max_rms_mm: float = 0.6, max_amplitude_mm: float = 15.0,
+             max_predict_sigma_mm: float = math.inf, check_ahead_s: float = 2.0,
+             min_gain_over_line: float = 1.25) -> SwayFit:
     """Fit one sinusoid per column of `values_mm` (N, D) sampled at `times_s` (N,).
 
     weights (N,): each sample's weight (1/σ², any scale); None: equal. The fit is valid when the
     samples span at least `min_span_periods` of each axis's fitted period, each axis's weighted
-    residual RMS is at most `max_rms_mm`, and no amplitude exceeds `max_amplitude_mm`.
+    residual RMS is at most `max_rms_mm`, no amplitude exceeds `max_amplitude_mm`, and the prediction
+    `check_ahead_s` past the newest sample is known to `max_predict_sigma_mm` (1σ from the coefficients'
+    covariance: a clean track pins a sway down from less of its period than a noisy one), and a
+    straight line's residual is at least `min_gain_over_line` times the sinusoid's (a drift or a still
+    axis is not a sway: a long-period sinusoid would bend its extrapolation).
     """
     t = np.asarray(times_s, dtype=float).reshape(-1)
     v = np.asarray(values_mm, dtype=float)
@@ -107,8 +125,19 @@ def fit_sway(times_s: ArrayLike, values_mm: ArrayLike, *, weights: ArrayLike | N
     coef = np.stack([_solve(dt, v[:, d], w, period[d]) for d in range(n_axes)])  # (D, 3)
     fitted = np.stack([_design(dt, period[d]) @ coef[d] for d in range(n_axes)], axis=1)
     rms = np.sqrt(np.sum(w[:, None] * (v - fitted) ** 2, axis=0) / np.sum(w))
-    fit = SwayFit(t_ref, coef[:, 0], coef[:, 1], coef[:, 2], period, rms, span, True)
+    dof = max(t.size - 4, 1)  # three coefficients and the period
+    covs = np.stack([_coef_cov(dt, w, period[d], float(np.sum(w * (v[:, d] - fitted[:, d]) ** 2)) / dof)
+                     for d in range(n_axes)])
+    fit = SwayFit(t_ref, coef[:, 0], coef[:, 1], coef[:, 2], period, rms, span, True, "", covs)
+    ahead = fit.predict_sigma_mm(t_ref + check_ahead_s)
     amplitude = fit.amplitude_mm
+    line = _line_rms(dt, v, w)
+    if np.any(line <= min_gain_over_line * rms):
+        return _refused(fit, f"a straight line fits as well ({float(line.min()):.3f} mm against "
+                             f"{float(rms[np.argmin(line / np.maximum(rms, 1e-12))]):.3f} mm): a drift or stillness, not a sway")
+    if np.any(ahead > max_predict_sigma_mm):
+        return _refused(fit, f"the prediction {check_ahead_s:g} s ahead is uncertain by {float(ahead.max()):.2f} mm "
+                             f"(over {max_predict_sigma_mm} mm): too little of the sway seen")
     if np.any(span < min_span_periods * period):
         return _refused(fit, f"the samples span {span:.1f} s, under {min_span_periods} of a period")
     if np.any(rms > max_rms_mm):
@@ -120,7 +149,19 @@ def fit_sway(times_s: ArrayLike, values_mm: ArrayLike, *, weights: ArrayLike | N
 
 def _refused(fit: SwayFit, why: str) -> SwayFit:
     return SwayFit(fit.t_ref_s, fit.offset_mm, fit.sin_mm, fit.cos_mm, fit.period_s, fit.rms_mm, fit.span_s,
-                   False, why)
+                   False, why, fit.coef_cov)
+
+
+def _line_rms(dt: NDArray[np.float64], v: NDArray[np.float64], w: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(D,) weighted residual RMS of a straight line through each column."""
+    a = np.stack([np.ones_like(dt), dt], axis=1)
+    coef = np.linalg.lstsq(a.T @ (w[:, None] * a), a.T @ (w[:, None] * v), rcond=None)[0]
+    return np.sqrt(np.sum(w[:, None] * (v - a @ coef) ** 2, axis=0) / np.sum(w))
+
+
+def _coef_cov(dt: NDArray[np.float64], w: NDArray[np.float64], period_s: float, variance: float) -> NDArray[np.float64]:
+    a = _design(dt, period_s)
+    return variance * np.linalg.pinv(a.T @ (w[:, None] * a))
 
 
 def _design(dt: NDArray[np.float64], period_s: float) -> NDArray[np.float64]:

@@ -102,6 +102,13 @@ CLICK_SIGMA_PX = 1.0
 # (server/tracking_on_demand.py), at the cameras' rate with a modelled frame → estimate latency; or
 # "truth", the world's tips late and noisy (server/executor/teat_watch.py), the bench before issue 15.
 WATCH = os.environ.get("MOTHERSHIP_BENCH_EXECUTOR_WATCH", "vision")
+# How the teats become known (issue 17): "clicks", an operator's eight clicks (N(0, 1 px) on the true
+# tips); "detect", the console's detector (core/vision/teat_detect.py) on the pair rendered at that
+# instant, its pixels confirmed as they are and estimated as POST /selection does. SCENE: the cows
+# drawn as the lab's dummy teats ("lab") or realistic ones ("parlour", drivers/sim/parlour_cow.py).
+TEATS = os.environ.get("MOTHERSHIP_BENCH_EXECUTOR_TEATS", "clicks")
+SCENE = os.environ.get("MOTHERSHIP_BENCH_EXECUTOR_SCENE", "lab")
+DETECT_FRAME_ID = 3_000_000_000
 CAMERA_PERIOD_S = 1.0 / 15.0      # the console's camera rate (15 fps)
 TRACKER_LATENCY_S = 0.08          # exposure + transfer + the tracker's ~10 ms (as the truth watch's 80 ms)
 # The job states whose decisions read the watch (server/executor/safety.py: fresh teats while
@@ -136,6 +143,8 @@ def _clicked_selection(lab: Any, limits: MotionLimits, rng: np.random.Generator,
     image (N(0, 1 px), kept inside the image: nobody clicks beyond its edge) and marks the others not
     visible; then the estimation places those from the cow's stored pattern (`_stored_pattern`)."""
     t = lab.clock.now_s() if at_s is None else at_s
+    if TEATS == "detect":
+        return _detected_selection(lab, limits, t, cow)
     pixels = lab.world.true_pixels(t)
     clicks, pattern = {}, None
     for side in ("left", "right"):
@@ -157,6 +166,28 @@ def _clicked_selection(lab: Any, limits: MotionLimits, rng: np.random.Generator,
     if result.misid is not None and result.misid.status == "rejected":
         return None, None, result.misid.reason
     covariances = np.array([t.covariance_robot_mm2 for t in result.teats], float)
+    return np.asarray(result.tips_robot_mm, float), covariances, None
+
+
+def _detected_selection(lab: Any, limits: MotionLimits, t: float,
+                        cow: int | None) -> tuple[np.ndarray | None, np.ndarray | None, str | None]:
+    """As `_clicked_selection`, with the detector's pixels on the pair rendered at clock time t in place
+    of the clicks (a teat it did not find in an image: not visible there, placed from her pattern)."""
+    from core.vision.teat_detect import detect_teats  # noqa: PLC0415
+
+    left, right = lab.stereo.render_pair_at(DETECT_FRAME_ID + int(t * 1000), t)
+    pattern = _stored_pattern(lab, np.random.default_rng([int(cow or 0), 7]))
+    found = detect_teats(left.image, right.image, lab.rig, pattern=pattern, scene=SCENE, sigma_px=CLICK_SIGMA_PX)
+    pixels = {side: np.array([getattr(teat, side) if getattr(teat, side) is not None else [np.nan, np.nan]
+                              for teat in found.teats], float) for side in ("left", "right")}
+    try:
+        result = estimate_selection(lab.rig, lab.effector, pixels["left"], pixels["right"], method="optimal",
+                                    sigma_px=CLICK_SIGMA_PX, cow_pattern=pattern, clearance_mm=limits.clearance_mm)
+    except ValueError as error:
+        return None, None, f"detection: {error}"
+    if result.misid is not None and result.misid.status == "rejected":
+        return None, None, f"detection: {result.misid.reason}"
+    covariances = np.array([tip.covariance_robot_mm2 for tip in result.teats], float)
     return np.asarray(result.tips_robot_mm, float), covariances, None
 
 
@@ -202,7 +233,7 @@ def _run_cow(lab: Any, executor: JobExecutor, limits: MotionLimits, schedule: st
     world = lab.world
     start = lab.clock.now_s()
     known_at = start + (teats_known_s if schedule == "overlapped" else 0.0)
-    world.new_cow(cow)
+    world.new_cow(cow, scene=SCENE)
     return_cups_to_stand(lab)
     if WATCH == "vision":  # the console's live tracker on frames rendered on this lab's clock
         tracking = OnDemandTracking(lab.stereo, lambda: lab.rig, lab.clock, period_s=CAMERA_PERIOD_S,
@@ -330,6 +361,7 @@ def run(context: BenchContext) -> list[Figure]:
     limits = MotionLimits.from_mapping(load_toml(load_lab_config().get("motion", {}).get("file", "motion.toml")))
     settings = {"limits": limits.to_mapping(), "clock": "virtual", "workers": workers, "cows": cows,
                 "teats_known_s": teats_known_s, "click_sigma_px": CLICK_SIGMA_PX, "seed": context.seed,
+                "teats": TEATS, "scene": SCENE,
                 "host_load_average_at_start": list(os.getloadavg())}
     _log(f"executor bench: {cows} cows × 2 schedules + {still_cows} still cows on {workers} worker(s), each its own "
          f"lab on a virtual clock; {estops} E-stops on a {speed:g}× real-time clock over ptys; teats known "

@@ -289,6 +289,7 @@ def _figures(kind: str, all_rows: list[dict[str, Any]], extra: dict[str, Any], w
     states = [r["state"] for r in rows]
     cups_on = [float(r["cups_on_s"]) for r in rows if r.get("cups_on_s") is not None and r["state"] == "done"]
     cycles = [float(r["cycle_s"]) for r in rows if r.get("cycle_s") is not None and r["state"] == "done"]
+    robot_s = sum(float(r["cycle_s"]) for r in rows if r.get("cycle_s") is not None)
     refusals = [f"cow {r['cow']}: {(r.get('reasons') or [r.get('reason')])[0]}" for r in rows if r["state"] != "done"]
     ex = {**extra, "states": states, "not_done": refusals[:10],
           "hock_widths_mm": [r.get("hock_width_mm") for r in rows],
@@ -312,6 +313,9 @@ def _figures(kind: str, all_rows: list[dict[str, Any]], extra: dict[str, Any], w
         Figure(BENCH, f"{kind}_cycle_median", float(np.median(cycles)) if cycles else float("nan"), "s", len(cycles),
                f"robot time per cow, job start (cups fetched) → job end, executed (median; {what_band})"),
         Figure(BENCH, f"{kind}_cycle_p95", _pct(cycles, 95), "s", len(cycles), "the same, 95th percentile"),
+        Figure(BENCH, f"{kind}_cows_per_hour", 3600.0 * served / robot_s if robot_s > 0 else float("nan"), "cows/h",
+               len(rows), f"cows served with all four cups per hour of one robot's time (every tried cow's cycle "
+                          f"counted, a failed one too; {what_band}); the platform's stall pitch caps it beside this"),
     ]
 
 

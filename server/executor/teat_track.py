@@ -43,10 +43,13 @@ MOVEMENT_SAMPLES = 3       # reads averaged for the movement abort (0.15 s: a 0.
 MAX_EXTRAPOLATION_S = 0.3  # clock seconds the fitted velocity is carried on once no new sample comes
 SLOW_SHAPE_S = 2.0
 SLOW_FIT_S = 1.0
-# The sway fit (core/tracking/sway.py) predicts once its samples span this share of its period and
-# fit it this closely; otherwise the constant velocity below does.
-SWAY_MIN_SPAN_PERIODS = 0.3
+# The sway fit (core/tracking/sway.py) predicts once its samples fit it this closely and pin its
+# prediction 2 s ahead down to this 1σ (a clean stereo track needs ~2 s of a 5 s sway, a noisy one
+# more: offline, 2.2 s at 0.03 mm noise predicts 2.5 s ahead to p95 1.8 mm, constant velocity 7 mm);
+# otherwise the constant velocity below does.
+SWAY_MIN_SPAN_PERIODS = 0.1
 SWAY_MAX_RMS_MM = 1.0
+SWAY_MAX_PREDICT_SIGMA_MM = 0.4
 SWAY_SIGMA_FLOOR_MM = 0.05   # a tip's σ below this weighs no more (a filter's σ can shrink far below the truth)
 
 
@@ -78,6 +81,7 @@ class TeatTrack:
         self._bias: NDArray[np.float64] | None = None                  # (4, 3) watch − expected at known_s
         self._model: tuple[NDArray[np.float64], NDArray[np.float64], float] | None = None  # (mean, velocity, t_mean)
         self._sway: SwayFit | None = None      # the sinusoid fitted to the common displacement (None: not yet)
+        self._sway_axes = [False, False, False]  # which axes it predicts (the others: constant velocity)
         self.sway_fits = self.sway_refusals = 0
         self._stop = self.waits.event()
         self._thread: ClockThread | None = None
@@ -247,9 +251,11 @@ class TeatTrack:
         weights = np.stack([w for _, _, w in rows])
         # each axis with its own weights (a tip's σ differs per axis: along a line of sight it is wide)
         axes = [fit_sway(ts, values[:, d], weights=weights[:, d], min_span_periods=SWAY_MIN_SPAN_PERIODS,
-                         max_rms_mm=SWAY_MAX_RMS_MM) for d in range(3)]
+                         max_rms_mm=SWAY_MAX_RMS_MM, max_predict_sigma_mm=SWAY_MAX_PREDICT_SIGMA_MM)
+                for d in range(3)]
         fit = SwayFit.stacked(axes)
-        if fit.valid:
+        self._sway_axes = [a.valid for a in axes]
+        if any(self._sway_axes):
             self.sway_fits += 1
         else:
             self.sway_refusals += 1
@@ -307,7 +313,8 @@ class TeatTrack:
         sway = self._sway
         if sway is None:
             return None
-        return {"valid": sway.valid, "why": sway.why or None, "fits": self.sway_fits, "refusals": self.sway_refusals,
+        return {"valid": sway.valid, "axes": ["".join("xyz"[d]) for d in range(3) if self._sway_axes[d]],
+                "why": sway.why or None, "fits": self.sway_fits, "refusals": self.sway_refusals,
                 "period_s": [round(float(p), 2) for p in sway.period_s],
                 "amplitude_mm": [round(float(a), 2) for a in sway.amplitude_mm],
                 "rms_mm": [round(float(r), 3) for r in sway.rms_mm], "span_s": round(sway.span_s, 2)}
@@ -315,13 +322,21 @@ class TeatTrack:
     def predict_mm(self, t_s: float) -> NDArray[np.float64] | None:
         """(3,) the udder's displacement predicted at clock time t_s (constant velocity over FIT_S)."""
         with self._lock:
-            model, sway = self._model, self._sway
+            model, sway, axes = self._model, self._sway, list(self._sway_axes)
             read_s = self._newest_read_s
         if model is None:
             return None
-        if sway is not None and sway.valid:
+        if sway is not None and all(axes):
             # the sway's turn is in the fit: no hold needed once the samples stop (module docstring)
             return sway.predict_mm(float(t_s))
+        predicted = self._constant_velocity(model, read_s, t_s)
+        if sway is not None and any(axes):  # each swaying axis from its fit, the rest as a constant velocity
+            fitted = sway.predict_mm(float(t_s))
+            predicted = np.where(axes, fitted, predicted)
+        return predicted
+
+    def _constant_velocity(self, model: tuple[NDArray[np.float64], NDArray[np.float64], float],
+                           read_s: float | None, t_s: float) -> NDArray[np.float64]:
         mean, velocity, t_mean = model
         t = float(t_s)
         stale_s = self.clock.now_s() - read_s if read_s is not None else 0.0

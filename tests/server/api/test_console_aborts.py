@@ -161,3 +161,23 @@ def test_a_movement_needs_a_cow_in_the_stall(console):
     assert call(console, "PUT", "/api/v1/sim/teats", body={"tips_mm": tips}).status_code == 200  # the rig
     refused = call(console, "POST", "/api/v1/sim/cow/movement", body={"displacement_mm": [3, 0, 0]})
     assert refused.status_code == 409 and "no cow in the stall" in refused.text
+
+
+def test_a_cow_swaying_3_mm_gets_her_cups_with_the_arms_following_her_tracked_tips(console):
+    """Herd cow 15 sways 2.2 mm (x) and 2.4 mm (y) over 4.8 and 3.3 s: the udder is 3 mm from where the
+    clicks saw it within a second. The cups go on because the arms follow the live tracker's tips and its
+    fitted sway carries them across the rise, when no camera sees a tip (the job's record says so)."""
+    return_cups_to_stand(console.services.lab)
+    assert call(console, "POST", "/api/v1/sim/cow", body={"seed": 15}).status_code == 200
+    assert call(console, "POST", "/api/v1/cows/SWAY-15/arrive").status_code == 200
+    _select_on_a_new_pair(console, "SWAY-15", seed=15)
+    job_id = _apply(console)
+    job = wait_for(lambda: (j := _job(console, job_id))["state"] in FINAL and j, timeout_s=120.0,
+                   what="the job's end", poll_s=0.1)
+    _assert_every_cup_accounted_for(job)
+    assert job["state"] == "done" and job["outcome"]["cups_on"] == 4, (job["state"], job.get("reason"), job["outcome"])
+    follow = job["planned"]["arm_follow"]
+    assert all(follow["updates"].get(drive, 0) > 0 for drive in ("linear", "servo1", "servo2", "servo3", "servo4")), follow
+    watch = job["planned"]["teat_watch"]
+    assert watch["aim"] == "measured" and watch["reads"] > 10, watch
+    assert watch["sway"] is not None and watch["sway"]["axes"], watch["sway"]  # the sway fitted, axes named
