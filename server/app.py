@@ -251,6 +251,8 @@ def create_app(settings: Settings | None = None, *, lab: Any = None, executor: A
 
     for module in (calibration, experiments, devices, setup):
         app.include_router(module.router, prefix=API_PREFIX)
+    from server.routers import auto_apply  # noqa: PLC0415 - issue 17: detect and apply with no operator, opt-in
+    app.include_router(auto_apply.router, prefix=API_PREFIX)
 
     from drivers.config_files import web_dir  # noqa: PLC0415
 

@@ -287,11 +287,21 @@ class CameraHub:
     def frozen(self) -> FramePair | None:
         return self._frozen
 
-    def freeze(self, frozen: bool) -> FramePair | None:
-        """Freeze both feeds on the newest pair (returns it), or unfreeze (returns None)."""
+    def freeze(self, frozen: bool, frame_id: int | None = None) -> FramePair | None:
+        """Freeze both feeds on the newest pair (returns it), or unfreeze (returns None). `frame_id`:
+        freeze on that buffered pair instead, frozen already or not (FrameNotBufferedError if it is gone)."""
         with self._lock:
             if not frozen:
                 self._frozen = None
+            elif frame_id is not None:
+                pinned = self._frozen if self._frozen is not None and self._frozen.frame_id == frame_id else None
+                pair = pinned or self._buffer.get(int(frame_id))
+                if pair is None:
+                    ids = list(self._buffer)
+                    span = f"{ids[0]}–{ids[-1]}" if ids else "none yet"
+                    raise FrameNotBufferedError(f"frame_id: frame {frame_id} is not in the recent-frames buffer "
+                                                f"(buffered: {span}); freeze on the newest pair instead")
+                self._frozen = pair
             elif self._frozen is None:
                 if not self._buffer:
                     raise FrameNotBufferedError("frozen: no frame has been grabbed yet; nothing to freeze on")

@@ -85,6 +85,9 @@ class Services:
     platform: Any = None                      # drivers.platform.PlatformModel on a rotary parlour, else None
     cow_hock_width_mm: float | None = None    # the cow in the stall's width at the hocks, if her record has it
     waiting_job_id: str | None = None         # a job retrieving ahead: the next usable selection's teats go to it
+    # automatic apply (server/routers/auto_apply.py): off at every start until an operator switches it on
+    auto_apply: dict[str, Any] = field(default_factory=lambda: {"enabled": False, "min_score": 0.9,
+                                                                "changed_by": None, "changed_at": None})
     _lock: threading.RLock = field(default_factory=threading.RLock)
 
     @property

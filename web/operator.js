@@ -13,6 +13,8 @@ const TEAT_COLOURS = { 1: "#ff3b3b", 2: "#ffd21f", 3: "#3bd1ff", 4: "#ff5cf0" };
 const MAX_ZOOM = 64;
 const DRAG_THRESHOLD_PX = 4;
 const SVG_NS = "http://www.w3.org/2000/svg";
+const DETECT_PERIOD_MS = 500; // "detect on each new cow / new frame": at most 2 Hz, one request at a time
+const MARKER_HIT_PX = 14;     // screen pixels: how near a click must land to take a detected teat's marker
 const TERMINAL = new Set(["done", "succeeded", "success", "completed", "complete", "finished", "failed", "error",
   "aborted", "fault", "stopped", "estopped", "cancelled", "canceled"]);
 
@@ -41,6 +43,14 @@ const state = {
   lastState: null,
   health: null,
   snap: false,
+  // The last POST /teats/detect shown (issue 17): {frameId, teats: [{id, left, right, score, source}],
+  // corrected: {left|right: [bool × 4]} (moved before Enter), confirmed, elapsedMs}; null: none.
+  detection: null,
+  correcting: null,        // {cam, index}: the next click in that image places teat index + 1
+  detecting: false,        // a detection request in flight (never two at once)
+  detectError: "",
+  autoDetect: false,       // "detect on each new cow / new frame until confirmed" (remembered)
+  cowTag: undefined,       // the cow in the stall as /state last said (undefined: not heard yet)
 };
 window.mothership = state; // for the browser tests and for looking around in the console
 
@@ -92,11 +102,13 @@ function frameIdFrom(response) {
   return null;
 }
 
-async function freeze() {
-  const response = await api("POST", "/cameras/freeze", { frozen: true });
+// Freeze both feeds on the newest pair, or on pair `onFrameId` (a detection's; 422 once it has left the buffer).
+async function freeze(onFrameId = null) {
+  const response = await api("POST", "/cameras/freeze", onFrameId === null ? { frozen: true } : { frozen: true, frame_id: onFrameId });
   const frameId = frameIdFrom(response);
   if (frameId === null) throw new Error(`the server did not give a frame id: ${JSON.stringify(response)}`);
   if (state.frozen && state.frameId !== frameId) clearPicks(false);
+  if (state.detection && state.detection.frameId !== frameId) dropDetection(); // proposals belong to their pair
   state.frozen = true;
   state.frameId = frameId;
   showFrozen(frameId);
@@ -246,18 +258,28 @@ async function onPick(cam, clientX, clientY) {
   if (u < -0.5 || v < -0.5 || u > W - 0.5 || v > H - 0.5) return;
   if (!state.frozen) {
     // The clicks of one selection must come from one frame pair: freeze first (thesis: the
-    // images are captured, then clicked).
-    try { await freeze(); } catch (e) { setHint(`cannot freeze: ${e.message}`, true); return; }
+    // images are captured, then clicked) — on the pair of the proposals shown, if there are some.
+    try { await freezeForClick(); } catch (e) { setHint(`cannot freeze: ${e.message}`, true); return; }
   }
-  const index = state.teat - 1;
+  if (state.detection && onDetectionClick(cam, u, v, clientX, clientY)) return;
+  setPick(cam, state.teat - 1, u, v);
+  advanceTeat();
+  picksChanged();
+}
+
+async function freezeForClick() {
+  if (!state.detection) { await freeze(); return; }
+  try { await freeze(state.detection.frameId); } catch (e) { await freeze(); } // that pair is gone: the newest
+}
+
+// Teat index `index` clicked at (u, v) in camera cam (undo takes it back).
+function setPick(cam, index, u, v) {
   state.activeCam = cam;
   state.history.push({ cam, index, before: state.picks[cam][index], beforeHidden: state.hidden[cam][index] });
   state.picks[cam][index] = [u, v];
   state.hidden[cam][index] = false;
   state.snapped[cam][index] = null;
-  advanceTeat();
   fetchEpipolar(cam, index, u, v);
-  picksChanged();
 }
 
 // Teat index i has a click or a "not visible" mark in camera cam.
@@ -362,6 +384,7 @@ function clearPicks(render = true) {
   }
   state.history = [];
   state.selectionKey = "";
+  dropDetection(); // the proposals (and what was confirmed from them) go with the points
   if (render) {
     selectTeat(1);
     picksChanged();
@@ -469,7 +492,7 @@ function drawOverlay(cam) {
       }
       const label = svg("text", { x: u + 2.2 * r, y: v - 1.2 * r, fill: colour, "font-size": 14 * px, "font-weight": "bold",
         stroke: "#000", "stroke-width": 0.6 * px, "paint-order": "stroke" });
-      label.textContent = String(i + 1);
+      label.textContent = pickLabel(cam, i);
       g.append(label);
       overlay.append(g);
     }
@@ -478,6 +501,8 @@ function drawOverlay(cam) {
       overlay.append(svg("circle", { cx: snapped[0], cy: snapped[1], r: 2 * px, fill: colour, class: `snapped t${i + 1}` }));
     }
   }
+  drawProposals(cam, overlay, px);
+  drawCorrecting(cam, overlay, px);
   drawTrackedMarkers(cam, overlay, px);
 }
 
@@ -664,6 +689,290 @@ function selectionUsable() {
   const placementOk = !r.placement || r.placement.reachable !== false;
   const misid = r.misid || r.misidentification;
   return placementOk && !(misid && misid.status === "rejected");
+}
+
+// --- teat detection (issue 17) ---------------------------------------------------------------
+// Detect (D) runs POST /teats/detect on the frozen pair (freezing first, as a click does) and draws
+// its four proposals on both feeds with their labels and scores; a teat not found in one image is
+// drawn only where it was found. Enter confirms them: they become the eight points (a pixel not
+// found stays "not visible", placed from her pattern) and go to POST /selection exactly as
+// detected, so the answer is the one eight clicks there would give. Clicking a detected teat's
+// marker picks it in that image: the next click there places it (before Enter: the proposal moves;
+// after: the point moves and the selection runs again).
+
+function dropDetection() {
+  state.detection = null;
+  state.correcting = null;
+  renderDetect();
+}
+
+async function detect({ auto = false } = {}) {
+  if (state.detecting) return;
+  state.detecting = true;
+  state.detectError = "";
+  renderDetect();
+  try {
+    if (!auto && !state.frozen) await freeze(); // one pair, as the click flow has it
+    const frameId = state.frozen ? state.frameId : null; // live (auto only): the newest pair
+    const response = await api("POST", "/teats/detect", frameId === null ? {} : { frame_id: frameId });
+    if (detectionStillWanted(frameId, auto)) showDetection(response);
+  } catch (e) {
+    state.detectError = e.status === 403 ? "your role cannot detect" : `detection failed: ${e.message}`;
+    if (e.status === 401 || e.status === 403) setAutoDetect(false);
+  } finally {
+    state.detecting = false;
+    renderDetect();
+  }
+}
+
+// The answer is still for what the page shows: the same frozen pair, or (asked live) still live and,
+// for an automatic run, nothing placed meanwhile.
+function detectionStillWanted(frameId, auto) {
+  if (frameId !== null) return state.frozen && state.frameId === frameId;
+  return !state.frozen && (!auto || (state.autoDetect && nothingPlaced()));
+}
+
+function showDetection(response) {
+  const teats = [0, 1, 2, 3].map((i) => {
+    const t = (response.teats || []).find((x) => x.id === i + 1) || {};
+    return { id: i + 1, left: t.left || null, right: t.right || null, score: t.score, source: t.source, robot_mm: t.robot_mm || null };
+  });
+  state.detection = { frameId: response.frame_id, teats, confirmed: false, elapsedMs: response.elapsed_ms,
+    corrected: { left: [false, false, false, false], right: [false, false, false, false] } };
+  state.correcting = null;
+  const unseen = teats.filter((t) => !t.left || !t.right).map((t) => t.id);
+  setHint(`${4 - unseen.length} of 4 teats found in both images${unseen.length ? ` (teat ${unseen.join(", ")} not in both)` : ""}: `
+    + "Enter confirms the four; click a proposal's marker to move it in that image");
+  for (const cam of CAMS) drawOverlay(cam);
+  renderDetect();
+}
+
+// Teat index i's pixel in cam as the detection has it now: its proposal, or once confirmed the point.
+function detectedPixel(cam, i) {
+  const d = state.detection;
+  if (!d) return null;
+  return d.confirmed ? state.picks[cam][i] : d.teats[i][cam];
+}
+
+async function confirmDetection() {
+  const d = state.detection;
+  if (!d || d.confirmed) return;
+  if (!state.frozen || state.frameId !== d.frameId) {
+    try { await freeze(d.frameId); } catch (e) {
+      setHint(`the pair of these proposals is gone (${e.message}): detect again`, true);
+      return;
+    }
+    if (state.detection !== d) return; // replaced meanwhile
+  }
+  for (const cam of CAMS) {
+    for (let i = 0; i < 4; i++) {
+      const p = d.teats[i][cam];
+      state.picks[cam][i] = p ? [p[0], p[1]] : null;
+      state.hidden[cam][i] = !p; // not found in this image: sent as null, placed from her stored pattern
+      state.snapped[cam][i] = null;
+      state.epipolar[OTHER[cam]][i] = null;
+      if (p) fetchEpipolar(cam, i, p[0], p[1]);
+    }
+  }
+  state.history = [];
+  d.confirmed = true;
+  state.correcting = null;
+  const nowhere = d.teats.findIndex((t) => !t.left && !t.right);
+  selectTeat(nowhere >= 0 ? nowhere + 1 : 1);
+  picksChanged(); // all eight in: POST /selection with exactly these pixels
+  setHint(nowhere >= 0 ? `teat ${nowhere + 1} was found in neither image: click it`
+    : "confirmed; click a teat's marker to correct it in that image (the next click places it)");
+  renderDetect();
+}
+
+// A click on a page showing a detection: true when it was handled here.
+function onDetectionClick(cam, u, v, clientX, clientY) {
+  const pending = state.correcting;
+  state.correcting = null;
+  if (pending && pending.cam === cam) { placeDetected(cam, pending.index, u, v); return true; }
+  const near = markerNear(cam, clientX, clientY);
+  if (near !== null) { startCorrection(cam, near); return true; }
+  if (detectedPixel(cam, state.teat - 1) === null) { placeDetected(cam, state.teat - 1, u, v); return true; }
+  if (pending) { for (const c of CAMS) drawOverlay(c); }
+  setHint("click a teat's marker to correct it in that image; keys 1–4 then a click place a teat not found there", true);
+  return true;
+}
+
+// The index of the detected teat whose marker is within MARKER_HIT_PX (screen) of the click, or null.
+function markerNear(cam, clientX, clientY) {
+  let best = null;
+  let bestDistance = MARKER_HIT_PX;
+  for (let i = 0; i < 4; i++) {
+    const p = detectedPixel(cam, i);
+    if (!p) continue;
+    const [x, y] = pixelToClient(cam, p[0], p[1]);
+    const distance = Math.hypot(x - clientX, y - clientY);
+    if (distance <= bestDistance) { best = i; bestDistance = distance; }
+  }
+  return best;
+}
+
+function startCorrection(cam, index) {
+  selectTeat(index + 1);
+  state.correcting = { cam, index };
+  setHint(`teat ${index + 1}, ${cam} image: click where its tip is`);
+  for (const c of CAMS) drawOverlay(c);
+}
+
+function placeDetected(cam, index, u, v) {
+  const d = state.detection;
+  if (d.confirmed) {
+    setPick(cam, index, u, v);
+    picksChanged(); // the selection again, with this one point moved
+  } else {
+    d.teats[index][cam] = [u, v];
+    d.corrected[cam][index] = true;
+    for (const c of CAMS) drawOverlay(c);
+  }
+  setHint(`teat ${index + 1} placed in the ${cam} image${d.confirmed ? "" : "; Enter confirms the four"}`);
+}
+
+function samePixel(a, b) {
+  return Boolean(a && b && a[0] === b[0] && a[1] === b[1]);
+}
+
+function scoreText(score) {
+  return Number.isFinite(score) ? score.toFixed(2) : "?";
+}
+
+// A point's label: its number, and its detection score while it is where the detection put it.
+function pickLabel(cam, i) {
+  const d = state.detection;
+  if (!d || !d.confirmed || d.corrected[cam][i] || !samePixel(state.picks[cam][i], d.teats[i][cam])) return String(i + 1);
+  return `${i + 1} · ${scoreText(d.teats[i].score)}`;
+}
+
+// Called by drawOverlay: the proposals not yet confirmed, a dashed diamond with a dot on the tip.
+function drawProposals(cam, overlay, px) {
+  const d = state.detection;
+  if (!d || d.confirmed) return;
+  d.teats.forEach((t, i) => {
+    const p = t[cam];
+    if (!p) return;
+    const [u, v] = p;
+    const colour = TEAT_COLOURS[i + 1];
+    const r = 10 * px;
+    const g = svg("g", { class: `proposal t${i + 1}`, "data-teat": i + 1 });
+    g.append(svg("path", { d: `M ${u} ${v - r} L ${u + r} ${v} L ${u} ${v + r} L ${u - r} ${v} Z`, fill: "none",
+      stroke: colour, "stroke-width": 1.8 * px, "stroke-dasharray": `${4 * px} ${2 * px}` }));
+    g.append(svg("circle", { cx: u, cy: v, r: 1.5 * px, fill: colour }));
+    const label = svg("text", { x: u + 1.4 * r, y: v - 1.1 * r, fill: colour, "font-size": 14 * px, "font-weight": "bold",
+      stroke: "#000", "stroke-width": 0.6 * px, "paint-order": "stroke", class: "proposal-label" });
+    label.textContent = `${i + 1} · ${d.corrected[cam][i] ? "moved" : scoreText(t.score)}`;
+    g.append(label);
+    overlay.append(g);
+  });
+}
+
+// Called by drawOverlay: a white ring on the marker whose teat the next click places.
+function drawCorrecting(cam, overlay, px) {
+  const c = state.correcting;
+  const p = c && c.cam === cam ? detectedPixel(cam, c.index) : null;
+  if (!p) return;
+  overlay.append(svg("circle", { class: `correcting t${c.index + 1}`, cx: p[0], cy: p[1], r: 16 * px, fill: "none",
+    stroke: "#fff", "stroke-width": 2 * px, "stroke-dasharray": `${3 * px} ${3 * px}` }));
+}
+
+function renderDetect() {
+  const button = document.getElementById("detect");
+  if (!button) return;
+  button.hidden = !isOperator();
+  button.disabled = state.detecting;
+  document.getElementById("auto-detect-label").hidden = !isOperator();
+  const status = document.getElementById("detect-status");
+  const d = state.detection;
+  let text = state.detectError;
+  let kind = state.detectError ? "bad" : "";
+  if (state.detecting) { text = "detecting…"; kind = "busy"; }
+  else if (d && d.confirmed) { text = `detection of frame ${d.frameId} confirmed`; kind = "good"; }
+  else if (d) { text = `proposals · frame ${d.frameId} · ${fmt(d.elapsedMs, 0)} ms · Enter confirms`; kind = "busy"; }
+  status.textContent = text;
+  status.className = `pill ${kind}`;
+  status.hidden = !text;
+}
+
+// --- detect on each new cow / new frame until confirmed (the page option) ---------------------
+
+function nothingPlaced() {
+  return CAMS.every((cam) => [0, 1, 2, 3].every((i) => !placed(cam, i)));
+}
+
+// Due: the option is on, nothing is in flight, no job runs, the operator has placed nothing (no
+// click, nothing confirmed) and is not moving a proposal; live: each tick; frozen: once per pair.
+function autoDetectDue() {
+  if (!state.autoDetect || state.detecting || !isOperator() || jobRunning() || !nothingPlaced()) return false;
+  const d = state.detection;
+  if (d && (state.correcting || d.corrected.left.some(Boolean) || d.corrected.right.some(Boolean))) return false;
+  if (state.frozen) return !(d && d.frameId === state.frameId);
+  return true;
+}
+
+let autoDetectTimer = null;
+function scheduleAutoDetect(delay_ms) {
+  clearTimeout(autoDetectTimer);
+  if (state.autoDetect) autoDetectTimer = setTimeout(autoDetectTick, delay_ms);
+}
+
+async function autoDetectTick() {
+  const started = performance.now();
+  if (autoDetectDue()) await detect({ auto: true });
+  scheduleAutoDetect(Math.max(0, DETECT_PERIOD_MS - (performance.now() - started)));
+}
+
+function setAutoDetect(on) {
+  state.autoDetect = on;
+  document.getElementById("auto-detect").checked = on;
+  try { localStorage.setItem("mothership.autoDetect", on ? "on" : "off"); } catch (e) { /* ignore */ }
+  if (on) scheduleAutoDetect(0); else clearTimeout(autoDetectTimer);
+}
+
+// The cow in the stall, from /state: a new one (with the option on and no job running) starts the
+// search again on live frames — the previous cow's points go.
+async function noteCow(tag) {
+  const before = state.cowTag;
+  state.cowTag = tag;
+  if (before === undefined || tag === before || tag == null || !state.autoDetect || jobRunning()) return;
+  try {
+    if (state.frozen) await unfreeze(); else clearPicks();
+  } catch (e) { setHint(`cannot unfreeze for the new cow: ${e.message}`, true); }
+  scheduleAutoDetect(0);
+}
+
+// --- automatic apply (server side, opt-in: POST /teats/auto_apply) ---------------------------
+
+async function loadAutoApply() {
+  try { showAutoApply(await api("GET", "/teats/auto_apply")); } catch (e) { showAutoApply(null, e.message); }
+}
+
+function showAutoApply(setting, error = "") {
+  const box = document.getElementById("auto-apply");
+  const min = document.getElementById("auto-apply-min");
+  const status = document.getElementById("auto-apply-status");
+  box.disabled = min.disabled = !isOperator() || !setting;
+  if (setting) {
+    box.checked = Boolean(setting.enabled);
+    min.value = String(setting.min_score);
+  }
+  status.textContent = error || (setting && setting.enabled
+    ? `on (every teat score ≥ ${setting.min_score}; switched on by ${setting.changed_by})` : "off");
+  status.className = `status ${error ? "bad" : setting && setting.enabled ? "warn" : ""}`;
+}
+
+async function switchAutoApply() {
+  const enabled = document.getElementById("auto-apply").checked;
+  const minScore = Number(document.getElementById("auto-apply-min").value);
+  try {
+    showAutoApply(await api("POST", "/teats/auto_apply", { enabled, min_score: minScore }));
+  } catch (e) {
+    let setting = null; // what the server has now, beside why it refused
+    try { setting = await api("GET", "/teats/auto_apply"); } catch (again) { /* shown as refused */ }
+    showAutoApply(setting, `refused: ${ApiError.text(e.detail) || e.message}`);
+  }
 }
 
 // --- cow ------------------------------------------------------------------------------------
@@ -932,11 +1241,15 @@ function onState(s) {
   if (s.cups) renderCups(s.cups);
   if (s.job && typeof s.job === "object") mergeJob(s.job);
   if ("tracking" in s) renderTracking(s.tracking);
+  if ("cow" in s) noteCow(s.cow);
   if (s.frozen !== undefined || (s.cameras && s.cameras.frozen !== undefined)) {
     const frozen = s.frozen ?? s.cameras.frozen;
     const frameId = s.frozen_frame_id ?? (s.cameras && s.cameras.frozen_frame_id);
     if (frozen === false && state.frozen) { state.frozen = false; state.frameId = null; clearPicks(); showLive(); renderFreeze(); }
-    else if (frozen === true && !state.frozen && Number.isInteger(frameId)) { state.frozen = true; state.frameId = frameId; showFrozen(frameId); renderFreeze(); }
+    else if (frozen === true && !state.frozen && Number.isInteger(frameId)) {
+      state.frozen = true; state.frameId = frameId; showFrozen(frameId); renderFreeze();
+      if (state.detection && state.detection.frameId !== frameId) dropDetection();
+    }
   }
   renderApply();
 }
@@ -966,7 +1279,7 @@ function onEvent(message) {
     renderJob();
     pollJob();
   } else if (type === "hello") {
-    if (data && data.role) { state.role = data.role; document.getElementById("role").textContent = `role: ${data.role}`; renderApply(); }
+    if (data && data.role) { state.role = data.role; document.getElementById("role").textContent = `role: ${data.role}`; renderApply(); renderDetect(); }
     if (data && data.state) onState(data.state);
   } else if (type === "estop") {
     estop.show(true);
@@ -975,6 +1288,8 @@ function onEvent(message) {
   } else if (type === "reset") {
     estop.show(false);
     refreshState();
+  } else if (type === "auto_apply") {
+    showAutoApply(data); // switched here or by another operator
   } else if (type === "fault") {
     document.getElementById("faults").textContent = `fault: ${data && (data.message || JSON.stringify(data))}`;
   }
@@ -1008,9 +1323,13 @@ function viserUrl(health) {
 document.addEventListener("keydown", (event) => {
   if (event.key === "Escape") { event.preventDefault(); estop.press(); return; }
   const target = event.target;
-  if (target && (target.tagName === "INPUT" || target.tagName === "TEXTAREA" || target.isContentEditable)) return;
+  // typing goes to a text field; a checkbox just ticked (e.g. the detect option) leaves the keys to the page
+  const typing = target && target.tagName === "INPUT" && !["checkbox", "radio"].includes(target.type);
+  if (target && (typing || target.tagName === "TEXTAREA" || target.isContentEditable)) return;
   if (event.ctrlKey || event.metaKey || event.altKey) return;
-  if (["1", "2", "3", "4"].includes(event.key)) { selectTeat(Number(event.key)); event.preventDefault(); }
+  if (event.key === "Enter" && state.detection && !state.detection.confirmed) { event.preventDefault(); confirmDetection(); }
+  else if (event.key === "d" || event.key === "D") { detect(); event.preventDefault(); }
+  else if (["1", "2", "3", "4"].includes(event.key)) { selectTeat(Number(event.key)); event.preventDefault(); }
   else if (event.key === "z" || event.key === "Z" || event.key === "Backspace") { undo(); event.preventDefault(); }
   else if (event.key === "c" || event.key === "C") { clearPicks(); event.preventDefault(); }
   else if (event.key === "n" || event.key === "N") { markNotVisible(); event.preventDefault(); }
@@ -1032,6 +1351,10 @@ async function toggleFreeze() {
 
 async function start() {
   document.getElementById("freeze").addEventListener("click", toggleFreeze);
+  document.getElementById("detect").addEventListener("click", () => detect());
+  document.getElementById("auto-detect").addEventListener("change", (event) => setAutoDetect(event.target.checked));
+  document.getElementById("auto-apply").addEventListener("change", switchAutoApply);
+  document.getElementById("auto-apply-min").addEventListener("change", switchAutoApply);
   document.getElementById("undo").addEventListener("click", undo);
   document.getElementById("not-visible").addEventListener("click", markNotVisible);
   document.getElementById("clear").addEventListener("click", () => clearPicks());
@@ -1073,6 +1396,11 @@ async function start() {
   selectTeat(1);
   renderPickTable();
   renderApply();
+  renderDetect();
+  loadAutoApply();
+  let autoDetect = null;
+  try { autoDetect = localStorage.getItem("mothership.autoDetect"); } catch (e) { /* ignore */ }
+  setAutoDetect(autoDetect === "on" && isOperator()); // off by default
 
   const url = viserUrl(state.health);
   document.getElementById("scene-link").href = url;

@@ -16,7 +16,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, Query, WebSocket, WebSocketDisconnect
 from fastapi.responses import Response, StreamingResponse
-from pydantic import BaseModel, ConfigDict
+from pydantic import BaseModel, ConfigDict, Field
 from starlette.concurrency import run_in_threadpool
 
 from server.auth import Operator, Viewer
@@ -30,6 +30,8 @@ BOUNDARY = "mothershipframe"
 class Freeze(BaseModel):
     model_config = ConfigDict(extra="forbid")
     frozen: bool
+    frame_id: int | None = Field(default=None, ge=0, description=(
+        "freeze on this buffered pair (e.g. the one a detection ran on) rather than the newest"))
 
 
 def _frame_headers(pair, cam: str) -> dict[str, str]:
@@ -55,11 +57,13 @@ def cameras(principal: Viewer, services: ServicesDep) -> dict:
 @router.post("/freeze")
 def freeze(body: Freeze, principal: Operator, services: ServicesDep) -> dict:
     try:
-        pair = services.hub.freeze(body.frozen)
+        pair = services.hub.freeze(body.frozen, body.frame_id)
     except LookupError as error:
         from server.services import BadInput
 
-        raise BadInput("frozen", str(error).removeprefix("frozen: ")) from None
+        field_name, _, message = str(error).partition(": ")
+        field_name = field_name if field_name in ("frozen", "frame_id") else "frozen"
+        raise BadInput(field_name, message or str(error)) from None
     frame_id = None if pair is None else pair.frame_id
     services.bus.publish("frozen", {"frozen": body.frozen, "frame_id": frame_id})
     return {"frozen": body.frozen, "frame_id": frame_id}

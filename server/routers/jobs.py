@@ -44,6 +44,13 @@ def _as_dict(job: Any) -> dict:
 
 @router.post("/apply", status_code=202)
 def apply(principal: Operator, services: ServicesDep, body: Apply | None = None) -> dict:
+    return start_apply(principal, services, body)
+
+
+def start_apply(principal: Any, services: Services, body: Apply | None = None, *,
+                record: dict[str, Any] | None = None) -> dict | JSONResponse:
+    """POST /apply's work, for other routers too (server/routers/auto_apply.py): every check, then the
+    job; `record` is added to the job's "requested" record (e.g. `automatic` and the detection's scores)."""
     executor = _executor(services)
     from server.readiness import apply_blockers, refusal  # noqa: PLC0415
 
@@ -97,7 +104,7 @@ def apply(principal: Operator, services: ServicesDep, body: Apply | None = None)
         raise HTTPException(503, f"device {error.device}: {error}; nothing was moved") from None
     services.recorder.record("job", {"event": "requested", "selection_id": selection.get("selection_id"),
                                      "teats_tracked": watch is not None,
-                                     "platform": platform_json(predict)},
+                                     "platform": platform_json(predict), **(record or {})},
                              job_id=str(job_id), actor=principal.name, frame_id=selection.get("frame_id"))
     return {"job_id": job_id, "selection_id": selection.get("selection_id"), "teats_tracked": watch is not None,
             "platform": platform_json(predict)}

@@ -38,6 +38,20 @@ def test_freeze_pins_a_pair_past_eviction():
     assert hub.freeze(False) is None and hub.latest().frame_id == 5
 
 
+def test_freeze_on_a_named_buffered_pair():
+    hub = CameraHub(None, capacity=3)
+    for i in range(1, 5):
+        hub.add(*pair(i))
+    assert hub.freeze(True, 3).frame_id == 3 and hub.latest().frame_id == 3  # not the newest (4)
+    assert hub.freeze(True, 4).frame_id == 4  # frozen already: moves to the named pair
+    for i in range(5, 9):
+        hub.add(*pair(i))
+    assert hub.freeze(True, 4).frame_id == 4  # the frozen pair, though evicted from the buffer
+    with pytest.raises(FrameNotBufferedError, match="frame_id: frame 2 is not in the recent-frames buffer"):
+        hub.freeze(True, 2)
+    assert hub.latest().frame_id == 4  # a refused freeze changes nothing
+
+
 def test_each_frame_is_encoded_once():
     hub = CameraHub(None)
     p = hub.add(*pair(1))
