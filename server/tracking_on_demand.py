@@ -67,6 +67,7 @@ class OnDemandTracking:
         self._pending: list[tuple[float, tuple[NDArray[np.float64], float, NDArray[np.float64]]]] = []   # (ready at, sample)
         self._ready: tuple[NDArray[np.float64], float, NDArray[np.float64]] | None = None
         self.pairs_rendered = 0
+        self.pairs: list[tuple[float, NDArray[np.float64], NDArray[np.bool_], list[str]]] = []  # (t, tips, measured, views)
         self._lock = threading.Lock()
 
     def follow(self, tips_robot_mm: ArrayLike, covariances_mm2: ArrayLike, time_s: float, cow: str | None = None) -> None:
@@ -92,7 +93,11 @@ class OnDemandTracking:
             self._frame_id += 1
             pair = RenderedPair(self._frame_id, *self.stereo.render_pair_at(self._frame_id, t))
             self.pairs_rendered += 1
-            if self.live.measure(pair) is not None:
+            tracked = self.live.measure(pair)
+            if tracked is not None:
+                # what each pair gave (a bench scores it against the truth; nothing here reads it)
+                self.pairs.append((t, tracked.tips_mm.copy(), tracked.measured.copy(), list(tracked.views)))
+            if tracked is not None:
                 sample = self.live.watch()
                 if sample is not None and sample[1] == t:
                     self._pending.append((t + self.latency_s, sample))

@@ -278,9 +278,70 @@ def _run_cow(lab: Any, executor: JobExecutor, limits: MotionLimits, schedule: st
                   reattach=planned.get("reattach"),
                   click_error_mm=np.round(tips - world.true_tips_robot(seen_at), 3).tolist(),
                   seen_at_s=round(seen_at, 4), **_cow_motion(world.cow, start, steps, planned.get("reattach")))
+    if tracking is not None:
+        record["tracker"] = _tracker_against_truth(world, tracking, steps)
     if job["state"] != "done" and executor.state()["latched_by"]:
         _recover(lab, executor, limits)
     return record
+
+
+def _tracker_against_truth(world: Any, tracking: Any, steps: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """Scoring only: each rendered pair's estimate against the world's tips at its instant, per tip
+    measured there (its error per axis, how it was seen), and the tips the pair did not measure while
+    the cameras can see them (before the approach) — the tracker's σ, bias and lost-tip rate."""
+    approach = (steps.get("approach") or {}).get("started_s")
+    errors: list[list[float]] = []
+    views: list[str] = []
+    lost = seen = 0
+    for t, tips, measured, tip_views in tracking.pairs:
+        truth = world.true_tips_robot(t)
+        for i in range(4):
+            if measured[i]:
+                errors.append(np.round(tips[i] - truth[i], 4).tolist())
+                views.append(tip_views[i] or "stereo")
+        if approach is None or t < approach:
+            seen += 4
+            lost += int(4 - np.count_nonzero(measured))
+    span = (tracking.pairs[-1][0] - tracking.pairs[0][0]) if len(tracking.pairs) > 1 else 0.0
+    return {"errors_mm": errors, "views": views, "lost_before_approach": lost, "tips_before_approach": seen,
+            "pairs": len(tracking.pairs), "span_s": round(span, 3)}
+
+
+def _tracker_figures(rows: list[dict[str, Any]]) -> list[Figure]:
+    """The live tracker against the truth over every rendered pair of every job (issue 15 item 5)."""
+    tracked = [r["tracker"] for r in rows if r.get("tracker")]
+    errors = np.array([e for t in tracked for e in t["errors_mm"]], float).reshape(-1, 3)
+    views = [v for t in tracked for v in t["views"]]
+    if not len(errors):
+        return []
+    stereo = np.array([v == "stereo" for v in views])
+    lost = sum(t["lost_before_approach"] for t in tracked)
+    seen = sum(t["tips_before_approach"] for t in tracked)
+    pairs = sum(t["pairs"] for t in tracked)
+    span = sum(t["span_s"] for t in tracked)
+    norm = np.linalg.norm(errors, axis=1)
+    extra = {"sigma_mm_xyz": np.round(errors.std(axis=0), 4).tolist(), "bias_mm_xyz": np.round(errors.mean(axis=0), 4).tolist(),
+             "stereo_sigma_mm_xyz": np.round(errors[stereo].std(axis=0), 4).tolist() if stereo.any() else None,
+             "single_image_sigma_mm_xyz": np.round(errors[~stereo].std(axis=0), 4).tolist() if (~stereo).any() else None,
+             "single_image_share": round(float(np.mean(~stereo)), 4),
+             "error_median_mm": _percentile(list(norm), 50), "error_p95_mm": _percentile(list(norm), 95),
+             "lost_tips_before_approach": lost, "tips_before_approach": seen,
+             "latency_ms": 1000.0 * TRACKER_LATENCY_S}
+    out = [Figure(BENCH, f"tracker_sigma_{axis}_mm", float(errors[:, k].std()), "mm", len(errors),
+                  f"the live tracker's estimate of a measured tip against the truth at its frame, {axis} (σ; every "
+                  "rendered pair of every job, stereo and single-image)", extra=extra if k == 0 else {})
+           for k, axis in enumerate("xyz")]
+    out += [Figure(BENCH, f"tracker_bias_{axis}_mm", float(errors[:, k].mean()), "mm", len(errors),
+                   f"the same, mean error {axis}") for k, axis in enumerate("xyz")]
+    out.append(Figure(BENCH, "tracker_error_p95", _percentile(list(norm), 95), "mm", len(norm),
+                      "the same, 3-D error (95th percentile)"))
+    out.append(Figure(BENCH, "tracker_lost_tip_rate", 100.0 * lost / seen if seen else float("nan"), "%", seen,
+                      "tips a pair did not measure before the approach (when nothing of the effector hides them)"))
+    out.append(Figure(BENCH, "tracker_rate_hz", pairs / span if span > 0 else float("nan"), "pairs/s", pairs,
+                      f"pairs measured per second of tracking (the cameras' {1.0 / CAMERA_PERIOD_S:g} fps; frame → "
+                      f"estimate latency modelled {1000.0 * TRACKER_LATENCY_S:g} ms — the console measures its own, "
+                      "bench --only console tracker_latency_ms_median)"))
+    return out
 
 
 def _cow_motion(cow: Any, start_s: float, steps: dict[str, dict[str, Any]],
@@ -572,6 +633,7 @@ def _attach_figures(records: dict[str, list[dict[str, Any]]], settings: dict[str
                       "largest cup-to-tip distance from the crossing to the 20 mm insertion (95th percentile)",
                       extra={"over_5_mm": int(sum(m > 5.0 for m in after))}))
     out += _reattach_figures(ran)
+    out += _tracker_figures(rows)
     follows = [r["arm_follow"] for r in rows if r.get("arm_follow")]
     if follows:
         per_s = [sum(f["updates"].values()) / max(f["span_s"], 1e-9) for f in follows]
