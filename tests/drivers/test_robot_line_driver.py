@@ -251,13 +251,15 @@ def test_standalone_twin_serves_a_socket():
 
 def test_events_arriving_between_replies_are_routed_to_the_move_not_to_requests():
     with robot_rig() as rig:
-        move_id = rig.driver.move_linear(offset(dx=60.0), speed="fast")
+        move_id = rig.driver.move_linear(offset(dx=60.0), speed="slow")
         poses = []
         deadline = time.monotonic() + 3.0
         while rig.driver.is_moving and time.monotonic() < deadline:
             poses.append(rig.driver.pose()[0, 3])  # GETPOSE replies interleave with EVT DONE
         rig.driver.wait_done(move_id, timeout_s=1.0)
-        assert len(poses) > 5 and poses == sorted(poses)
+        # how many round trips fit in the move is the host's speed (5 under a load of 10 on 2 cores);
+        # what matters is that replies kept coming during it, in order, and no line went astray
+        assert len(poses) >= 2 and poses == sorted(poses)
         assert rig.driver.stray_lines == 0
 
 

@@ -96,6 +96,7 @@ def test_the_console_knows_its_platform_and_reads_the_encoder(console):
 def test_apply_after_the_selection_says_how_much_earlier_the_cups_must_be_ready(console):
     """At 0.1 m/s a retrieval started once the stall is in view cannot catch it inside the workspace:
     refused with the planner's reason (nothing moved), which names the way out."""
+    _ready_to_apply(console)
     _bring_in_cow(console, 1)
     _select_in_view(console, 1)
     refused = call(console, "POST", "/api/v1/apply")
@@ -105,6 +106,7 @@ def test_apply_after_the_selection_says_how_much_earlier_the_cups_must_be_ready(
 
 
 def test_cups_retrieved_ahead_go_on_the_passing_stall_with_the_controller_tracking_it(console):
+    _ready_to_apply(console)
     ahead = call(console, "POST", "/api/v1/apply", body={"wait_for_selection": True})
     assert ahead.status_code == 202, ahead.text
     job_id = ahead.json()["job_id"]
@@ -129,7 +131,17 @@ def test_cups_retrieved_ahead_go_on_the_passing_stall_with_the_controller_tracki
     assert call(console, "GET", "/api/v1/state", "viewer").json()["platform"]["encoder_reads"] >= 2
 
 
+def _ready_to_apply(console) -> None:
+    """A job before may have ended latched (a fault on a loaded host): reset, then wait for the lab."""
+    if call(console, "GET", "/api/v1/state", "viewer").json()["estop"].get("latched"):
+        assert call(console, "POST", "/api/v1/reset").status_code == 200
+    wait_for(lambda: (s := call(console, "GET", "/api/v1/state", "viewer").json())["bringup"].get("state") != "running"
+             and not s.get("apply_blockers") and not s["estop"].get("latched"), timeout_s=120.0,
+             what="the lab ready to apply", poll_s=0.2)
+
+
 def test_an_unreadable_encoder_refuses_apply_naming_the_device(console):
+    _ready_to_apply(console)
     robot_physics = console.services.lab.twins["robot"].physics
     world = console.services.lab.world
     _bring_in_cow(console, 2)
