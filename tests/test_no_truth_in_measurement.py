@@ -27,7 +27,8 @@ SIM_SENSORS = {"server/executor/cups.py", "server/executor/teat_watch.py", "serv
 MEASUREMENT = sorted({p.relative_to(ROOT).as_posix() for p in (ROOT / "core").rglob("*.py")}
                      | {p.relative_to(ROOT).as_posix() for p in (ROOT / "server" / "executor").glob("*.py")}
                      | {"server/estimation.py", "server/live_tracking.py", "server/tracking_on_demand.py",
-                        "server/routers/jobs.py", "server/routers/selection.py", "server/routers/detect.py"})
+                        "server/routers/jobs.py", "server/routers/selection.py", "server/routers/detect.py",
+                        "server/routers/auto_apply.py", "server/stall_prediction.py", "drivers/platform.py"})
 
 
 def _truth_uses(path: Path) -> list[str]:

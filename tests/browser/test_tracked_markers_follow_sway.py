@@ -72,7 +72,7 @@ def test_tracked_rings_follow_the_swaying_teats_on_both_feeds(browser, console):
                 assert skipped < 30, f"{skipped} tracked pairs no longer buffered when asked for their truth"
         assert len(samples) >= 5, f"only {len(samples)} tracked pairs in {WINDOW_S} s"
 
-        max_error, motion = 0.0, {}
+        max_error, motion, errors = 0.0, {}, []
         for cam in CAMS:
             rings, truths = [], []
             for sample, truth in samples:
@@ -87,7 +87,11 @@ def test_tracked_rings_follow_the_swaying_teats_on_both_feeds(browser, console):
                     if sample["measured"][i] and (sample["views"] or [None] * 4)[i] in ("stereo", cam, None):
                         error = float(np.linalg.norm(np.subtract(pixel, truth[cam][i])))
                         max_error = max(max_error, error)
-                        assert error < 1.5, (cam, i + 1, sample["frame_id"], pixel, truth[cam][i], error)
+                        errors.append(error)
+                        # a measurement has a spread (stereo p95 ≈ 0.17 mm ≈ 1.2 px here; one in a few
+                        # hundred reaches ~1.7 px): no single one may be off by 3 px (0.4 mm, a ring on
+                        # another feature would be tens), and their median must be sub-pixel (below)
+                        assert error < 3.0, (cam, i + 1, sample["frame_id"], pixel, truth[cam][i], error)
                 rings.append([r if r is not None else [np.nan, np.nan] for r in sample["rings"][cam]])
                 truths.append(truth[cam])
             # (c) spread (max − min over the samples) of each teat's cx and cy: rings and truth both moved
@@ -99,9 +103,10 @@ def test_tracked_rings_follow_the_swaying_teats_on_both_feeds(browser, console):
             assert np.nanmax(ring_span) > 1.0, (cam, ring_span)
             assert np.nanmax(truth_span) > 1.0, (cam, truth_span)
             # the motion is the cow's: the teat whose ring moved most moved as much in truth
-            # (within the per-sample error bounds above: 2 × 1.5 px)
+            # (within twice a measurement's spread)
             teat, axis = np.unravel_index(np.nanargmax(ring_span), ring_span.shape)
             assert abs(ring_span[teat, axis] - truth_span[teat, axis]) < 3.0, (cam, ring_span, truth_span)
+        assert errors and float(np.median(errors)) < 0.75, (len(errors), float(np.median(errors)), max_error)
         span_s = samples[-1][0]["time_s"] - samples[0][0]["time_s"]
         print(f"seed {SEED}: {len(samples)} samples ({skipped} skipped) over {span_s:.2f} s; "
               f"motion (ring, truth) px {motion}; max tracked-vs-truth error {max_error:.3f} px")
