@@ -44,6 +44,10 @@ class Settings(BaseSettings):
     sigma_px: float = Field(default=0.5, gt=0, description="1-sigma click uncertainty, pixels")
     clearance_mm: float = Field(default=30.0, ge=0, description="cups start this far below the lowest tip (core.placement)")
     snap_radius_px: float = Field(default=12.0, gt=0)
+    detect_scene: Literal["lab", "parlour"] = Field(default="lab", description=(
+        "what POST /api/v1/teats/detect looks for when a request names no scene: \"lab\" the dummy rig's "
+        "and the lab herd's teats with a dark hole at the tip, \"parlour\" real-looking rounded teats "
+        "with no hole (core/vision/teat_candidates.py)"))
 
     # live teat tracking (server/live_tracking.py): the tips measured again in every new pair
     tracking_search_radius_px: float = Field(default=10.0, gt=0, le=100, description="how far from its "

@@ -3,9 +3,12 @@
 The first stage of `core/vision/teat_detect.py`: each scene kind has its own candidate finder,
 chosen by name from `CANDIDATE_FINDERS` (`find_candidates(image, scene=...)`), and every finder
 returns the same `TipCandidate`s, so the stereo matching and labelling after it do not care how a
-tip was found. A finder only says where a tip may be in one image, how sure it is, and how big
+tip was found (but for where the tip is from what was found: teat_detect.py's parlour tip model). A finder only says where a tip may be in one image, how sure it is, and how big
 the feature it found looks (`size_px`) beside how big that feature is (`size_mm`): the matching
 uses the pair to check a candidate's stereo depth against its apparent size.
+
+"parlour" — real-looking rounded teats with no hole: core/vision/parlour_candidates.py (registered
+here lazily, as it imports this module), whose candidates are the ends' outline circles.
 
 "lab" — the thesis's dummy teat rig (§2.1.6, §5.2) and the simulated herd's teats in the lab: a
 grey cylinder hanging down, its flat lower end bright under the lamp by the cameras, with a dark
@@ -57,19 +60,24 @@ import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["CANDIDATE_FINDERS", "LabCandidateSettings", "TipCandidate", "find_candidates", "find_lab_candidates"]
+__all__ = ["CANDIDATE_FINDERS", "LabCandidateSettings", "TipCandidate", "as_gray", "find_candidates",
+           "find_lab_candidates", "find_parlour_candidates"]
 
 
 @dataclass(frozen=True)
 class TipCandidate:
     """One possible teat tip in one image.
 
-    pixel (2,): the tip (u, v), sub-pixel.  score: 0..1, how tip-like it looks in this image.
+    pixel (2,): the tip (u, v), sub-pixel (the parlour's: the centre of the end's outline circle,
+    see CANDIDATE_FINDERS).  score: 0..1, how tip-like it looks in this image.
     size_px: the apparent radius of the feature the finder measured (lab: the hole's major
     semi-axis), whose physical radius is size_mm (lab: 1.0 for the 2 mm hole) — the stereo depth
     must agree with the apparent size; size_is_lower_bound: part of the feature may be hidden (lab: a
     glint over the hole's rim), so it may look smaller than it is, never bigger. features: the
     finder's own measurements (for reports and tuning: contrast, roundness, face_ratio, ...).
+    alternatives: other readings (u, v, size_px) of the same feature, less likely than this one
+    (the parlour: the end's outline one parallel edge in or out); the stereo matching may take one
+    of them instead when it agrees better with the other image.
     """
 
     pixel: NDArray[np.float64]
@@ -78,6 +86,14 @@ class TipCandidate:
     size_mm: float
     features: dict[str, float] = field(default_factory=dict)
     size_is_lower_bound: bool = False
+    alternatives: tuple[tuple[float, float, float], ...] = ()
+
+    def reading(self, k: int) -> tuple[NDArray[np.float64], float]:
+        """(pixel (2,), size_px) of reading k: 0 its own, k ≥ 1 its alternative k."""
+        if k == 0:
+            return self.pixel, self.size_px
+        u, v, size_px = self.alternatives[k - 1]
+        return np.array([u, v]), size_px
 
 
 @dataclass(frozen=True)
@@ -106,7 +122,8 @@ class LabCandidateSettings:
     blur_variance_px2: float = 0.45      # lens blur σ² plus a pixel's 1/12, taken off the moments
 
 
-def _gray(image: ArrayLike) -> NDArray[np.uint8]:
+def as_gray(image: ArrayLike) -> NDArray[np.uint8]:
+    """`image` (H, W) or (H, W, 3) as a contiguous uint8 grey image (ValueError naming `image` otherwise)."""
     img = np.asarray(image)
     if img.ndim == 3:
         img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
@@ -252,7 +269,7 @@ def find_lab_candidates(image: ArrayLike, settings: LabCandidateSettings | None 
     """Teat tips of the lab scene (module docstring) in one image (H, W) or (H, W, 3) uint8,
     best score first."""
     s = settings or LabCandidateSettings()
-    gray = _gray(image)
+    gray = as_gray(image)
     found: list[TipCandidate] = []
     for u0, v0, extent in _seeds(gray, s):
         hole = _hole(gray, u0, v0, extent, s)
@@ -299,11 +316,20 @@ def find_lab_candidates(image: ArrayLike, settings: LabCandidateSettings | None 
     return found
 
 
+def find_parlour_candidates(image: ArrayLike) -> list[TipCandidate]:
+    """Teat-end candidates of the parlour scene (core/vision/parlour_candidates.py: the end circle's
+    centre as `pixel`, its radius as `size_px`)."""
+    from core.vision.parlour_candidates import find_parlour_candidates as find  # noqa: PLC0415 - it imports this module
+
+    return find(image)
+
+
 CandidateFinder = Callable[[ArrayLike], list[TipCandidate]]
-# Scene kind → its candidate finder. A parlour scene (skin-toned rounded teats, no hole) adds its
-# own finder here (a function of the image returning TipCandidates, `size_px`/`size_mm` of whatever
-# it measures, e.g. the teat's width); the matching and labelling in teat_detect.py stay as they are.
-CANDIDATE_FINDERS: dict[str, CandidateFinder] = {"lab": find_lab_candidates}
+# Scene kind → its candidate finder: a function of the image returning TipCandidates with the
+# `size_px`/`size_mm` of whatever it measures. "lab": the hole at the tip (its pixel is the tip);
+# "parlour": the rounded end's outline circle (its pixel is the end sphere's centre as seen, and
+# teat_detect.py puts the tip in 3-D below it).
+CANDIDATE_FINDERS: dict[str, CandidateFinder] = {"lab": find_lab_candidates, "parlour": find_parlour_candidates}
 
 
 def find_candidates(image: ArrayLike, *, scene: str = "lab") -> list[TipCandidate]:

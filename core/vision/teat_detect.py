@@ -4,14 +4,27 @@ Thesis §7.2 names it the next step; §4.6 the risk it brings — a spurious obj
 Today an operator clicks the four tips in both images (`POST /api/v1/selection`); this finds them:
 
 1. candidates in each image, by the scene's finder (core/vision/teat_candidates.py, chosen by
-   `scene`: "lab" is the dummy rig's and the lab herd's holed tips);
+   `scene`: "lab" is the dummy rig's and the lab herd's holed tips, "parlour" real-looking rounded
+   teats with no hole, core/vision/parlour_candidates.py; "auto" runs both and keeps the answer
+   whose teats score more in total);
 2. stereo matching under the epipolar constraint: for every left/right pair the distance of the
    right candidate from the left one's epipolar line (E of core/stereo_rig.py on undistorted
    normalized coordinates, in right-image pixels, and the same the other way), then the depth of
    the midpoint triangulation checked against the candidate's apparent size in each image (a 2 mm
    hole at depth Z looks f·1 mm/Z in radius: this refuses the rear pair's crossed pairing, which
    lies on the same epipolar line, and the calibration marker, whose 3 mm dot is too big for its
-   depth); one-to-one by least total cost (scipy's linear_sum_assignment);
+   depth); one-to-one by least total cost (scipy's linear_sum_assignment). A parlour candidate is
+   its end's outline circle (the end sphere's centre and radius as seen), of no fixed size: its
+   radius must give 4–16 mm at the stereo depth and the same in both images; it may carry other
+   readings of the outline (one edge in or out), and a pair is matched at the readings that agree
+   best (`alternative_cost` for not taking a candidate's own); a good parlour candidate left
+   unmatched is looked for again in the other image along its epipolar line (`look_again`: the
+   finder refines an image's strongest few proposals only) and the pair matched again;
+   the parlour's tip is then the lowest point of that end sphere, C − r·ẑ (C the midpoint of the
+   circle centres' rays, r the two images' radius × depth / f averaged, ẑ the robot's up): the
+   truth (drivers/sim/parlour_cow.py), inside the outline as the floor cameras see it, and its
+   pixels are that point's projections (for one seen in one image only, `tip_pixels`;
+   core/vision/parlour_stereo.py);
 3. the matched points in the robot frame (T_robot_camera) labelled 1–4 from their geometry, with
    her stored pattern when given (core/vision/teat_labels.py); a point no teat takes is left out;
 4. a teat left without a stereo point, with her pattern: its single-image candidate near where the
@@ -45,10 +58,12 @@ from core.stereo_rig import StereoRig
 from core.teat_pattern import TeatPattern
 from core.triangulation import triangulate
 from core.validation import as_transform
+from core.vision.parlour_stereo import look_again, parlour_tips
 from core.vision.teat_candidates import TipCandidate, find_candidates
 from core.vision.teat_labels import MAX_POINTS, label_tips
 
-__all__ = ["DetectedTeat", "DetectionSettings", "StereoMatch", "TeatDetection", "detect_teats", "match_candidates"]
+__all__ = ["PARLOUR_DETECTION", "SCENES", "SCENE_SETTINGS", "DetectedTeat", "DetectionSettings", "StereoMatch",
+           "TeatDetection", "detect_teats", "match_candidates"]
 
 TEAT_IDS = (1, 2, 3, 4)
 SIDES = ("left", "right")
@@ -63,7 +78,14 @@ class DetectionSettings:
     error and the tip's own ~0.05 px); size_tol: largest |log| of depth-from-size over stereo depth,
     hidden_size_tol: how much smaller (in log) a partly hidden feature may look on top of that;
     depth_range_mm: the tips' depth in the left camera; pattern_search_px: how far from where the
-    fitted pattern puts an unmatched teat its single-image candidate may be."""
+    fitted pattern puts an unmatched teat its single-image candidate may be; size_agree_tol (None:
+    not checked): largest |log| of the left image's depth-from-size over the right one's;
+    alternative_cost: what taking a candidate's alternative reading instead of its own costs (χ²);
+    recover_min_score (None: not done, the lab's): a candidate of at least this score left unmatched
+    is looked for again in the other image along its epipolar line, within recover_depth_band_mm of
+    the matched ends' depths (the parlour's finder refines an image's strongest proposals only; a
+    small teat in shadow may not be among them), for the recover_max best such candidates, while
+    fewer than four are matched."""
 
     epipolar_tol_px: float = 2.0
     epipolar_sigma_px: float = 0.7
@@ -73,13 +95,33 @@ class DetectionSettings:
     depth_range_mm: tuple[float, float] = (250.0, 2500.0)
     pattern_search_px: float = 12.0
     min_match_score: float = 0.05
+    size_agree_tol: float | None = None
+    size_agree_sigma: float = 0.05
+    alternative_cost: float = 2.0
+    recover_min_score: float | None = None
+    recover_depth_band_mm: float = 150.0
+    recover_max: int = 2
+
+
+# The parlour's ends have no fixed size: a candidate's nominal 8 mm radius (core/vision/
+# parlour_candidates.py) may be 4–16 mm (size_tol), but the two images must agree on it (size_agree:
+# |log| of the ratio of the radii they give at the stereo depth). An end circle's centre is found to
+# about a pixel, but a few pixels off along the teat now and then (where the outline's end and sides
+# trade off), and the teats placed from her pattern fitted to two or three stereo ones may be ~5 mm
+# off: wider gates than the lab's holes.
+PARLOUR_DETECTION = DetectionSettings(epipolar_tol_px=8.0, epipolar_sigma_px=2.5, size_tol=0.7, size_sigma=0.4,
+                                      size_agree_tol=0.25, size_agree_sigma=0.08, pattern_search_px=25.0,
+                                      alternative_cost=0.5, recover_min_score=0.6)
+SCENE_SETTINGS = {"lab": DetectionSettings(), "parlour": PARLOUR_DETECTION}
+SCENES = ("lab", "parlour", "auto")
 
 
 @dataclass(frozen=True, eq=False)
 class StereoMatch:
     """A left candidate and a right one that may be the same tip: indices into each list, their
     epipolar distance (px), the size ratios (apparent size × depth / physical size, per image), the
-    midpoint in the left camera frame and the match's score 0..1."""
+    midpoint in the left camera frame, the match's score 0..1 and which reading of each candidate
+    it took (0: its own, k: its alternative k; `TipCandidate.reading`)."""
 
     left: int
     right: int
@@ -87,6 +129,7 @@ class StereoMatch:
     size_ratio: tuple[float, float]
     point_camera_mm: NDArray[np.float64]
     score: float
+    readings: tuple[int, int] = (0, 0)
 
 
 @dataclass(frozen=True, eq=False)
@@ -143,8 +186,11 @@ def match_candidates(rig: StereoRig, left: list[TipCandidate], right: list[TipCa
     s = settings or DetectionSettings()
     if not left or not right:
         return []
-    rays_l = _rays(rig, "left", np.array([c.pixel for c in left]))
-    rays_r = _rays(rig, "right", np.array([c.pixel for c in right]))
+    # every reading of every candidate (its own, then its alternatives): a row of the matrices below
+    group_l, alt_l, pixel_l, size_l = _readings(left)
+    group_r, alt_r, pixel_r, size_r = _readings(right)
+    rays_l = _rays(rig, "left", pixel_l)
+    rays_r = _rays(rig, "right", pixel_r)
     E = rig.essential_matrix()
     f_l, f_r = float(np.mean(rig.left.fc)), float(np.mean(rig.right.fc))
     lines_r = rays_l @ E.T                      # (n, 3): the epipolar line of each left point, right plane
@@ -170,35 +216,62 @@ def match_candidates(rig: StereoRig, left: list[TipCandidate], right: list[TipCa
     points = 0.5 * (lam[:, :, None] * dl + centre_r + mu[:, :, None] * dr)       # (n, m, 3)
     z_l = points[:, :, 2]
     z_r = (points @ R.T + T)[:, :, 2]
-    size_l = np.array([c.size_px / c.size_mm for c in left])[:, None]            # px per mm of the feature
-    size_r = np.array([c.size_px / c.size_mm for c in right])[None, :]
     with np.errstate(divide="ignore", invalid="ignore"):
-        ratio_l = size_l * z_l / f_l             # 1 when the apparent size fits the stereo depth
-        ratio_r = size_r * z_r / f_r
+        ratio_l = size_l[:, None] * z_l / f_l    # 1 when the apparent size fits the stereo depth
+        ratio_r = size_r[None, :] * z_r / f_r
     low, high = s.depth_range_mm
     ok = ((epi <= s.epipolar_tol_px) & (lam > 0) & (mu > 0) & (z_l >= low) & (z_l <= high) & (z_r > 0)
           & np.isfinite(ratio_l) & np.isfinite(ratio_r) & (ratio_l > 0) & (ratio_r > 0))
     log_l = np.log(np.where(ok, ratio_l, 1.0))
     log_r = np.log(np.where(ok, ratio_r, 1.0))
     # a feature partly hidden (a glint on a hole's rim) looks smaller, never bigger: only too big refutes
-    lower_l = np.array([c.size_is_lower_bound for c in left])[:, None]
-    lower_r = np.array([c.size_is_lower_bound for c in right])[None, :]
+    lower_l = np.array([left[i].size_is_lower_bound for i in group_l])[:, None]
+    lower_r = np.array([right[j].size_is_lower_bound for j in group_r])[None, :]
     log_l = np.where(lower_l & (log_l < 0), np.minimum(0.0, log_l + s.hidden_size_tol), log_l)
     log_r = np.where(lower_r & (log_r < 0), np.minimum(0.0, log_r + s.hidden_size_tol), log_r)
     ok &= (np.abs(log_l) <= s.size_tol) & (np.abs(log_r) <= s.size_tol)
-    scores_l = np.array([c.score for c in left])[:, None]
-    scores_r = np.array([c.score for c in right])[None, :]
+    scores_l = np.array([left[i].score for i in group_l])[:, None]
+    scores_r = np.array([right[j].score for j in group_r])[None, :]
     chi2 = (epi / s.epipolar_sigma_px) ** 2 + (log_l / s.size_sigma) ** 2 + (log_r / s.size_sigma) ** 2
+    if s.size_agree_tol is not None:   # a feature of unknown size: the two images must agree on it
+        ok &= np.abs(log_l - log_r) <= s.size_agree_tol
+        chi2 = chi2 + ((log_l - log_r) / s.size_agree_sigma) ** 2
     match_score = np.exp(-0.5 * chi2 / 3.0)
-    cost = np.where(ok, chi2 - 2.0 * np.log(np.clip(scores_l * scores_r, 1e-6, None)), 1e6)
-    rows, cols = linear_sum_assignment(cost)
+    alt_cost = s.alternative_cost * ((alt_l > 0)[:, None].astype(float) + (alt_r > 0)[None, :])
+    cost = np.where(ok, chi2 + alt_cost - 2.0 * np.log(np.clip(scores_l * scores_r, 1e-6, None)), 1e6)
+    # each candidate pair at its best pair of readings, then one-to-one over the candidates
+    best = np.zeros((len(left), len(right)), dtype=np.int64)
+    group_cost = np.full((len(left), len(right)), 1e6)
+    flat = np.arange(cost.size).reshape(cost.shape)
+    for i in range(len(left)):
+        rows_i = np.flatnonzero(group_l == i)
+        for j in range(len(right)):
+            block = flat[np.ix_(rows_i, np.flatnonzero(group_r == j))].ravel()
+            k = block[int(np.argmin(cost.ravel()[block]))]
+            best[i, j], group_cost[i, j] = k, cost.ravel()[k]
+    rows, cols = linear_sum_assignment(group_cost)
     matches = []
-    for i, j in zip(rows.tolist(), cols.tolist()):
+    for gi, gj in zip(rows.tolist(), cols.tolist()):
+        i, j = np.unravel_index(int(best[gi, gj]), cost.shape)
         if not ok[i, j] or match_score[i, j] < s.min_match_score:
             continue
-        matches.append(StereoMatch(i, j, float(epi[i, j]), (float(ratio_l[i, j]), float(ratio_r[i, j])),
-                                   points[i, j].copy(), float(match_score[i, j])))
+        matches.append(StereoMatch(gi, gj, float(epi[i, j]), (float(ratio_l[i, j]), float(ratio_r[i, j])),
+                                   points[i, j].copy(), float(match_score[i, j]), (int(alt_l[i]), int(alt_r[j]))))
     return matches
+
+
+def _readings(candidates: list[TipCandidate]) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64],
+                                                       NDArray[np.float64]]:
+    """Per reading of the candidates (each one's own, then its alternatives): its candidate, its
+    number (0: the candidate's own), pixel (n, 2) and size in px per mm of the feature."""
+    group, alt, pixel, size = [], [], [], []
+    for i, c in enumerate(candidates):
+        for k, (u, v, size_px) in enumerate([(c.pixel[0], c.pixel[1], c.size_px), *c.alternatives]):
+            group.append(i)
+            alt.append(k)
+            pixel.append((u, v))
+            size.append(size_px / c.size_mm)
+    return np.array(group), np.array(alt), np.array(pixel, dtype=np.float64), np.array(size, dtype=np.float64)
 
 
 def _project(rig: StereoRig, T_camera_robot: NDArray[np.float64], point_robot: NDArray[np.float64]
@@ -220,8 +293,17 @@ def detect_teats(image_left: ArrayLike, image_right: ArrayLike, rig: StereoRig, 
                  settings: DetectionSettings | None = None) -> TeatDetection:
     """The four teats of a stereo pair (module docstring). `rig`: the calibration in use; its
     T_robot_camera unless `T_robot_camera` (4, 4) is given. `pattern`: her stored teat pattern, or
-    None. `method`, `sigma_px`: the triangulation's, as the selection uses them."""
-    s = settings or DetectionSettings()
+    None. `scene`: "lab", "parlour" (the candidate finder and the tip model), or "auto" (both; the
+    answer whose teats score more in total, the lab's on a tie). `settings`: the scene's own
+    (SCENE_SETTINGS) when None. `method`, `sigma_px`: the triangulation's, as the selection uses them."""
+    if scene not in SCENES:
+        raise ValueError(f"scene: expected one of {list(SCENES)}, got {scene!r}")
+    if scene == "auto":
+        answers = [detect_teats(image_left, image_right, rig, T_robot_camera=T_robot_camera, pattern=pattern,
+                                scene=kind, method=method, sigma_px=sigma_px, settings=settings)
+                   for kind in ("lab", "parlour")]
+        return max(answers, key=lambda a: (sum(t.score for t in a.teats), a.scene == "lab"))
+    s = settings or SCENE_SETTINGS[scene]
     if not isinstance(rig, StereoRig):
         raise ValueError(f"rig: expected a StereoRig, got {type(rig).__name__}")
     T_value = rig.T_robot_camera if T_robot_camera is None else T_robot_camera
@@ -234,6 +316,15 @@ def detect_teats(image_left: ArrayLike, image_right: ArrayLike, rig: StereoRig, 
     candidates = {"left": find_candidates(image_left, scene=scene), "right": find_candidates(image_right, scene=scene)}
     notes: list[str] = []
     matches = match_candidates(rig, candidates["left"], candidates["right"], s)
+    if scene == "parlour" and s.recover_min_score is not None and len(matches) < 4:
+        found = look_again(rig, {"left": image_left, "right": image_right}, candidates, matches, s)
+        if found is not None:
+            candidates = found
+            matches = match_candidates(rig, candidates["left"], candidates["right"], s)
+    if scene == "parlour":
+        matches, tip_px = parlour_tips(rig, T, candidates, matches)
+    else:   # the lab's candidates are the tips
+        tip_px = {side: np.array([c.pixel for c in candidates[side]]).reshape(-1, 2) for side in SIDES}
     if len(matches) > MAX_POINTS:
         notes.append(f"{len(matches)} stereo matches: the {MAX_POINTS} best kept")
         matches = sorted(matches, key=lambda m: -m.score * candidates["left"][m.left].score
@@ -250,8 +341,13 @@ def detect_teats(image_left: ArrayLike, image_right: ArrayLike, rig: StereoRig, 
     for teat in range(4):
         if index[teat] >= 0:
             m = matches[index[teat]]
-            pixels["left"][teat] = candidates["left"][m.left].pixel
-            pixels["right"][teat] = candidates["right"][m.right].pixel
+            if scene == "parlour":   # the 3-D tip's own projections: the selection triangulates them back to it
+                where = _project(rig, T_camera_robot, points_robot[index[teat]])
+                pixels["left"][teat] = where["left"] if where["left"] is not None else tip_px["left"][m.left]
+                pixels["right"][teat] = where["right"] if where["right"] is not None else tip_px["right"][m.right]
+            else:
+                pixels["left"][teat] = tip_px["left"][m.left]
+                pixels["right"][teat] = tip_px["right"][m.right]
     # a teat without a stereo point: with her pattern, its candidate in one image near where the pattern puts it
     if pattern is not None and T_robot_cluster is not None and np.any(index < 0):
         taken = {"left": {matches[i].left for i in index if i >= 0},
@@ -266,12 +362,12 @@ def detect_teats(image_left: ArrayLike, image_right: ArrayLike, rig: StereoRig, 
                 for k, cand in enumerate(candidates[side]):
                     if k in taken[side]:
                         continue
-                    d = float(np.hypot(*(cand.pixel - where[side])))
+                    d = float(np.hypot(*(tip_px[side][k] - where[side])))
                     if d < best_d:
                         best, best_d = k, d
                 if best is not None:
                     taken[side].add(best)
-                    pixels[side][teat] = candidates[side][best].pixel
+                    pixels[side][teat] = tip_px[side][best]
                     single_score[teat] = max(single_score[teat], candidates[side][best].score
                                              * math.exp(-0.5 * (best_d / (0.5 * s.pattern_search_px)) ** 2))
 

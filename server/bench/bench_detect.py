@@ -1,48 +1,62 @@
 """Benchmark: automatic teat identification (issue 17; core/vision/teat_detect.py) on rendered pairs.
 
-Per scene kind (only "lab" so far: the dummy teat rig and the simulated herd's holed teats; a
-parlour scene plugs in as another entry of `SCENES`): ≥ 300 held-out stereo pairs (`--quick`: 30)
-rendered by the simulated floor cameras (drivers/cameras/sim_camera.py, config/world.toml's lab,
-noise, blur and glints on), detected with the console's calibration (config/default.toml's
-[calibration] file) and no prediction, then scored against the world's truth (used for scoring and
-for setting the scene only, never by the detector).
+Per scene kind (`SCENES`): "lab" — the dummy teat rig and the simulated herd's holed teats; and
+"parlour" — the parlour scene's real-looking rounded teats with no hole (drivers/sim/parlour_cow.py).
+Each on ≥ 300 held-out stereo pairs (`--quick`: 30) rendered by the simulated floor cameras
+(drivers/cameras/sim_camera.py, config/world.toml's lab, noise and blur on; the lab's glints, the
+parlour's own lighting, exposure and motion smear), detected as that scene (`detect_teats(scene=)`,
+what the console's `detect_scene` setting picks) with the console's calibration
+(config/default.toml's [calibration] file) and no prediction, then scored against the world's truth
+(used for scoring and for setting the scene only, never by the detector). The figures of a scene
+other than the lab are named with its kind in front: `parlour_recall`, `parlour_error_mm_p95`, ...
 
-Held-out seeds: pair k uses herd cow HELD_OUT_FIRST_COW + k (cows 1000…1299) and scenario stream
-rng([HELD_OUT_SCENARIO_SEED, k]); `mothership bench --seed S` shifts both by 10 000·S. The detector
-was tuned on cows 0–599 with scenario streams rng([7, k]), k < 400 (and the tests use cows below
-100), so nothing here was seen while tuning.
+Held-out seeds. Lab: pair k uses herd cow HELD_OUT_FIRST_COW + k (cows 1000…1299) and scenario
+stream rng([HELD_OUT_SCENARIO_SEED, k]); the lab finder was tuned on cows 0–599 with scenario
+streams rng([7, k]), k < 400. Parlour: cow PARLOUR_HELD_OUT_FIRST_COW + k (cows 3000…3299) drawn in
+the parlour scene, scenario stream rng([PARLOUR_HELD_OUT_SCENARIO_SEED, k]) = rng([27, k]); the
+parlour finder and its stereo gates were tuned on cows 0–399 with streams rng([7, k]), k < 400 (the
+bench's own scene set-up, `rendered_pairs`). `mothership bench --seed S` shifts cows and streams by
+10 000·S. The tests use cows below 100: nothing here was seen while tuning.
 
-Scenarios, drawn per pair (`_scenario`):
-- "clear" (25 %): the cow at the stall's place, the effector out of view;
-- "effector" (30 %): the effector with its four cups (picked from the stand) and the calibration
-  marker (a white post with a dark dot) under her udder, 50–300 mm below the placement pose and
-  up to 70 mm forward or back, 90 mm to either side — cups, chassis and marker in view, a teat
-  often hidden by them in one image;
-- "marker" (10 %): the effector placed so that the calibration marker's dot is in both images at
-  about the teats' depth, beside them (a candidate in each image that must not become a teat);
-- "out_of_view" (20 %): she stepped sideways or forward (a sudden movement of 100–240 mm that
-  has ended) so one or more tips leave an image; half of these with the effector in view too;
-- "rig" (15 %): the dummy teat rig of thesis §2.1.6 with its teats moved about on their joints.
+Scenarios, drawn per pair (`_scenario`; lab / parlour chances):
+- "clear" (25 / 35 %): the cow at the stall's place, the effector out of view;
+- "effector" (30 / 35 %): the effector with its four cups (picked from the stand) and the
+  calibration marker (a white post with a dark dot) under her udder, 50–300 mm below the placement
+  pose and up to 70 mm forward or back, 90 mm to either side — cups, chassis and marker in view, a
+  teat often hidden by them in one image;
+- "marker" (10 / 10 %): the effector placed so that the calibration marker's dot is in both images
+  at about the teats' depth, beside them (a candidate in each image that must not become a teat);
+- "out_of_view" (20 / 20 %): she stepped sideways or forward (a sudden movement of 100–240 mm
+  that has ended) so one or more tips leave an image; half of these with the effector in view too;
+- "rig" (15 % lab only): the dummy teat rig of thesis §2.1.6 with its teats moved about on its joints.
 Every pair also has the lab's clutter, the doorframe corner, the hose-nozzle distractor with its
-dark bore, the cow's sway at a random instant and glints on the hole rims (15 % per tip, §5.2).
-Her stored pattern (as the console would have it: 20 earlier 1 px selections folded in,
-server/bench/bench_executor.py's `_stored_pattern` way) is given in half of the pairs.
+dark bore and the cow's sway at a random instant; the lab's glints on the hole rims (15 % per tip,
+§5.2); in the parlour the cow's udder, legs, belly and her tail (hanging into view for 45 % of the
+cows), her dirt, hair, lamp and exposure. Her stored pattern (as the console would have it: 20
+earlier 1 px selections folded in, server/bench/bench_executor.py's `_stored_pattern` way) is given
+in half of the pairs.
 
-Truth: a tip is visible in an image when its whole hole lies inside the image (a hole cut by the
-border has no centre to find) and the depth the renderer drew there (a clean render of the same
+Truth, lab: a tip is visible in an image when its whole hole lies inside the image (a hole cut by
+the border has no centre to find) and the depth the renderer drew there (a clean render of the same
 scene) is the tip face's own at the hole's centre and at four points just inside its rim and four
-just outside (0.8 and 1.6 hole radii) — not hidden by a cup, the chassis or another teat, nor
-right against the edge of one (the hole then merges with the occluder's dark edge: no rim of face
-to find its centre by).
+just outside (0.8 and 1.6 hole radii) — not hidden by a cup, the chassis or another teat, nor right
+against the edge of one (the hole then merges with the occluder's dark edge: no rim of face to find
+its centre by). Parlour (`_parlour_visibility`): the tip (the lowest point of the rounded end) and
+the lower part of the end's outline (±75° about the teat's axis as seen) inside the image, the
+drawn depth the end's own at the tip and just inside that outline, and nothing nearer than the end
+just outside it (an end whose outline a cup, the tail or another teat crosses has no outline to
+find it by).
 
 Figures (per scene): `recall` — of the visible tips that can be reported (seen in both images, or
-in one with her pattern given), the fraction reported within 2 px of the true projection (any
-label); `label_accuracy` — of the reported teats near a true tip, the fraction with its id;
-`false_teats_per_image` — reported pixels farther than 3 px from every true tip, per image;
-`error_mm_median` / `error_mm_p95` — 3-D error of the teats reported seen in both images against
-the world's true tips (robot frame); `pattern_error_mm_median` for teats placed from the pattern
-(no target); `ms_per_pair_median` — the detector's wall time per pair with OpenCV on one thread (one
-core). `MOTHERSHIP_BENCH_DETECT_DUMP=FILE` writes every pair's record (JSON) there.
+in one with her pattern given), the fraction reported within FOUND_PX of the true projection (any
+label; lab 2 px, parlour 10 px ≈ 3 mm: a parlour tip is not a point on the image to click but
+inside the end's outline); `label_accuracy` — of the reported teats near a true tip, the fraction
+with its id; `false_teats_per_image` — reported pixels farther than FALSE_PX from every true tip,
+per image (lab 3 px, parlour 15 px); `error_mm_median` / `error_mm_p95` — 3-D error of the teats
+reported seen in both images against the world's true tips (robot frame); `pattern_error_mm_median`
+for teats placed from the pattern (no target); `ms_per_pair_median` — the detector's wall time per
+pair with OpenCV on one thread (one core). `MOTHERSHIP_BENCH_DETECT_DUMP=FILE` writes every pair's
+record (JSON) there.
 """
 
 from __future__ import annotations
@@ -51,6 +65,7 @@ import json
 import os
 import sys
 import time
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -77,6 +92,17 @@ FOUND_PX = 2.0          # a reported pixel this near a true projection found tha
 FALSE_PX = 3.0          # ... farther than this from every true tip is a false teat
 TARGETS = {"recall": 0.995, "label_accuracy": 0.995, "false_teats_per_image": 0.01, "error_mm_median": 0.5,
            "error_mm_p95": 1.5, "ms_per_pair_median": 150.0}
+# Scenario kinds of a scene and the cumulative chance of each (module docstring)
+LAB_KINDS = (("clear", 0.25), ("effector", 0.55), ("marker", 0.65), ("out_of_view", 0.85), ("rig", 1.0))
+PARLOUR_KINDS = (("clear", 0.35), ("effector", 0.70), ("marker", 0.80), ("out_of_view", 1.0))
+PARLOUR_HELD_OUT_FIRST_COW = 3000
+PARLOUR_HELD_OUT_SCENARIO_SEED = 27
+# A parlour tip has no hole to put a click on to the pixel: found within 10 px (~3 mm at the teats'
+# ~750 mm), a false teat farther than 15 px from every true tip (off the smallest teat's end).
+PARLOUR_FOUND_PX = 10.0
+PARLOUR_FALSE_PX = 15.0
+PARLOUR_TARGETS = {"recall": 0.99, "label_accuracy": 0.995, "false_teats_per_image": 0.02, "error_mm_median": 1.5,
+                   "error_mm_p95": 4.0, "ms_per_pair_median": 150.0}
 PATTERN_MILKINGS = 20
 CLICK_SIGMA_PX = 1.0
 
@@ -119,10 +145,9 @@ def _lab_scene(seed: int) -> LabScene:
     return LabScene(world, pair, source, load_stereo_rig(calibration), constants, world.rig.geometry().tips_mm.copy())
 
 
-def _scenario(rng: np.random.Generator) -> dict[str, Any]:
+def _scenario(rng: np.random.Generator, kinds: tuple[tuple[str, float], ...] = LAB_KINDS) -> dict[str, Any]:
     roll = rng.random()
-    kind = ("clear" if roll < 0.25 else "effector" if roll < 0.55 else "marker" if roll < 0.65
-            else "out_of_view" if roll < 0.85 else "rig")
+    kind = next((name for name, upto in kinds if roll < upto), kinds[-1][0])
     out: dict[str, Any] = {"kind": kind, "pattern": bool(rng.random() < 0.5), "effector_drop_mm": None,
                            "step_mm": None, "t_offset_s": float(rng.uniform(0.0, 6.0)),
                            "marker_seed": int(rng.integers(0, 2**31))}
@@ -141,15 +166,16 @@ def _scenario(rng: np.random.Generator) -> dict[str, Any]:
     return out
 
 
-def _set_scene(lab: LabScene, cow: int, scenario: dict[str, Any]) -> float:
-    """Put the cow (or the rig) and the effector where the scenario says; the instant to render."""
+def _set_scene(lab: LabScene, cow: int, scenario: dict[str, Any], scene: str = "lab") -> float:
+    """Put the cow (drawn in `scene`) or the rig and the effector where the scenario says; the
+    instant to render."""
     world = lab.world
     lab.t_s += 9.0 + scenario["t_offset_s"]
     t = lab.t_s
     if scenario["kind"] == "rig":
         world.set_teats(lab.rig_tips + np.asarray(scenario["rig_offsets_mm"]))
     else:
-        world.new_cow(cow)
+        world.new_cow(cow, scene=scene)
         if scenario["step_mm"] is not None:
             world.move_cow("step", scenario["step_mm"], 0.3, t - 1.0)
     x_L, theta = folded_joints(lab.constants)
@@ -247,6 +273,58 @@ def _visibility(lab: LabScene, t: float, frame_id: int) -> dict[str, np.ndarray]
     return out
 
 
+def _parlour_visibility(lab: LabScene, t: float, frame_id: int) -> dict[str, np.ndarray]:
+    """(4,) bool per side: the teat's end in view (module docstring): its tip and the lower part of
+    its end's outline (±75° about the teat's axis, seen from the camera) inside the image, the
+    drawn depth the end sphere's own just inside that outline and at the tip, and nothing nearer
+    than the end just outside it (an occluder against the outline hides where it runs)."""
+    world = lab.world
+    scene = world.scene(t, frame_id)
+    geometry = world.teat_geometry(t)
+    radii = np.asarray(world.parlour_cow.end_radius_mm, dtype=np.float64)
+    phi = np.radians(np.linspace(-75.0, 75.0, 7))
+    out = {}
+    for side, T_robot_camera in zip(("left", "right"), world.camera_poses(t)):
+        T_camera_robot = invert_transform(T_robot_camera)
+        _, depth = lab.pair.renderer(side).render_clean(T_camera_robot, scene)
+        model = world.camera_model(side)
+        R = T_camera_robot[:3, :3]
+        visible = np.zeros(4, dtype=bool)
+        for i in range(4):
+            r = float(radii[i])
+            C = transform_points(T_camera_robot, (geometry.tips_mm[i] + [0.0, 0.0, r])[None, :])[0]
+            distance = float(np.linalg.norm(C))
+            d = C / distance
+            if C[2] <= r + 1.0:
+                continue
+            # the end sphere's outline: the circle of its points whose tangent plane holds the eye
+            centre = C - (r * r / distance) * d
+            rho = r * np.sqrt(1.0 - (r / distance) ** 2)
+            a = R @ geometry.axes[i]
+            w = -(a - (a @ d) * d)
+            w /= np.linalg.norm(w)
+            outline = centre + rho * (np.cos(phi)[:, None] * w + np.sin(phi)[:, None] * np.cross(d, w))
+            inside, outside = C + 0.8 * (outline - C), C + 1.25 * (outline - C)
+            tip = transform_points(T_camera_robot, geometry.tips_mm[i][None, :])
+            probes = np.vstack([tip, inside, outside])
+            pixels = model.project(probes)
+            if not (np.all(pixels >= 1.0) and np.all(pixels[:, 0] <= model.width_px - 2.0)
+                    and np.all(pixels[:, 1] <= model.height_px - 2.0)):
+                continue
+            cols = np.round(pixels[:, 0]).astype(int)
+            rows = np.round(pixels[:, 1]).astype(int)
+            drawn = depth[rows, cols].astype(np.float64)
+            # the near side of the end sphere along each inside probe's ray
+            q = inside / np.linalg.norm(inside, axis=1)[:, None]
+            b = q @ C
+            near = (b - np.sqrt(np.maximum(b * b - distance**2 + r * r, 0.0))) * q[:, 2]
+            on_end = np.abs(drawn[1:8] - near) < 2.0
+            visible[i] = bool(abs(drawn[0] - tip[0, 2]) < 2.0 and np.all(on_end)
+                              and np.all(drawn[8:] > C[2] - r - 3.0))
+        out[side] = visible
+    return out
+
+
 def _marker_in_view(lab: LabScene, t: float) -> bool:
     """Whether the calibration marker's dot is inside both images (it may still be hidden)."""
     world = lab.world
@@ -261,7 +339,8 @@ def _marker_in_view(lab: LabScene, t: float) -> bool:
 
 
 def _score_pair(detection: Any, truth_px: dict[str, np.ndarray], visible: dict[str, np.ndarray],
-                truth_tips: np.ndarray, pattern_given: bool) -> dict[str, Any]:
+                truth_tips: np.ndarray, pattern_given: bool, found_px: float = FOUND_PX,
+                false_px: float = FALSE_PX) -> dict[str, Any]:
     # fewer than two tips seen in both images: nothing can be placed (the selection needs two), not scored
     placeable = int(np.sum(visible["left"] & visible["right"])) >= 2
     record: dict[str, Any] = {"placeable": placeable, "findable": 0, "found": 0, "labelled": 0, "label_right": 0,
@@ -276,7 +355,7 @@ def _score_pair(detection: Any, truth_px: dict[str, np.ndarray], visible: dict[s
                 continue
             record["findable"] += 1
             near = np.hypot(*(reported - true_px[k]).T)
-            if np.nanmin(np.where(np.isnan(near), np.inf, near)) <= FOUND_PX:
+            if np.nanmin(np.where(np.isnan(near), np.inf, near)) <= found_px:
                 record["found"] += 1
             else:
                 record["missed"].append([side, k + 1])
@@ -286,10 +365,10 @@ def _score_pair(detection: Any, truth_px: dict[str, np.ndarray], visible: dict[s
             distance = np.hypot(*(true_px - reported[k]).T)
             distance = np.where(np.isnan(distance), np.inf, distance)
             nearest = int(np.argmin(distance))
-            if distance[nearest] > FALSE_PX:
+            if distance[nearest] > false_px:
                 record["false"] += 1
                 record["false_at"].append([side, k + 1, np.round(reported[k], 1).tolist()])
-            elif distance[nearest] <= FOUND_PX:
+            elif distance[nearest] <= found_px:
                 record["labelled"] += 1
                 if nearest == k:
                     record["label_right"] += 1
@@ -303,48 +382,96 @@ def _score_pair(detection: Any, truth_px: dict[str, np.ndarray], visible: dict[s
     return record
 
 
-def _run_lab(ctx: BenchContext, count: int) -> tuple[list[dict[str, Any]], list[float]]:
+@dataclass(frozen=True)
+class SceneBench:
+    """How one scene kind is benched: its scenario kinds, held-out cows and scenario streams, when
+    a reported pixel found a tip or is a false teat, which tips count as visible, its targets."""
+
+    kinds: tuple[tuple[str, float], ...]
+    first_cow: int
+    scenario_seed: int
+    found_px: float
+    false_px: float
+    visibility: Callable[[LabScene, float, int], dict[str, np.ndarray]]
+    targets: dict[str, float]
+
+
+@dataclass
+class RenderedPair:
+    """One bench pair: the scenario, the images, the truth (for scoring only) and her pattern."""
+
+    k: int
+    cow: int | None
+    scenario: dict[str, Any]
+    t_s: float
+    left: np.ndarray
+    right: np.ndarray
+    visible: dict[str, np.ndarray]
+    pattern: TeatPattern | None
+    true_px: dict[str, np.ndarray]
+    true_tips: np.ndarray
+
+
+def rendered_pairs(lab: LabScene, scene: str, spec: SceneBench, count: int, *, first_cow: int,
+                   scenario_seed: int, start: int = 0) -> Iterator[RenderedPair]:
+    """Pairs k = start … start + count − 1 of a scene: cow first_cow + k, scenario rng([scenario_seed, k])
+    (the bench's held-out ones, or a tuning set's)."""
+    for k in range(start, start + count):
+        cow = first_cow + k
+        rng = np.random.default_rng([scenario_seed, k])
+        scenario = _scenario(rng, spec.kinds)
+        t = _set_scene(lab, cow, scenario, scene)
+        lab.frame_id += 1
+        left, right = lab.pair.render_pair_at(lab.frame_id, t)
+        visible = spec.visibility(lab, t, lab.frame_id)
+        pattern = _stored_pattern(lab.world, lab.rig, rng, t) if scenario["pattern"] else None
+        yield RenderedPair(k, cow if scenario["kind"] != "rig" else None, scenario, t, left.image, right.image,
+                           visible, pattern, lab.world.true_pixels(t), lab.world.true_tips_robot(t))
+
+
+def _run_scene(ctx: BenchContext, count: int, scene: str) -> tuple[list[dict[str, Any]], list[float]]:
+    spec = SCENES[scene]
     lab = _lab_scene(ctx.seed)
     records, times = [], []
     threads = cv2.getNumThreads()
     with lab.pair.left, lab.pair.right:
-        for k in range(count):
-            cow = HELD_OUT_FIRST_COW + 10_000 * ctx.seed + k
-            rng = np.random.default_rng([HELD_OUT_SCENARIO_SEED + 10_000 * ctx.seed, k])
-            scenario = _scenario(rng)
-            t = _set_scene(lab, cow, scenario)
-            lab.frame_id += 1
-            left, right = lab.pair.render_pair_at(lab.frame_id, t)
-            visible = _visibility(lab, t, lab.frame_id)
-            pattern = _stored_pattern(lab.world, lab.rig, rng, t) if scenario["pattern"] else None
+        for pair in rendered_pairs(lab, scene, spec, count, first_cow=spec.first_cow + 10_000 * ctx.seed,
+                                   scenario_seed=spec.scenario_seed + 10_000 * ctx.seed):
             cv2.setNumThreads(1)   # one core
             try:
                 started = time.perf_counter()  # wall time: the figure
-                detection = detect_teats(left.image, right.image, lab.rig, pattern=pattern)
+                detection = detect_teats(pair.left, pair.right, lab.rig, pattern=pair.pattern, scene=scene)
                 times.append((time.perf_counter() - started) * 1e3)
             finally:
                 cv2.setNumThreads(threads)
-            record = _score_pair(detection, lab.world.true_pixels(t), visible, lab.world.true_tips_robot(t),
-                                 pattern is not None)
-            record.update(pair=k, cow=cow if scenario["kind"] != "rig" else None, scenario=scenario,
-                          marker_in_view=_marker_in_view(lab, t),
-                          visible={side: visible[side].tolist() for side in visible},
+            record = _score_pair(detection, pair.true_px, pair.visible, pair.true_tips, pair.pattern is not None,
+                                 spec.found_px, spec.false_px)
+            record.update(pair=pair.k, cow=pair.cow, scenario=pair.scenario,
+                          marker_in_view=_marker_in_view(lab, pair.t_s),
+                          visible={side: pair.visible[side].tolist() for side in pair.visible},
                           candidates={side: len(detection.candidates[side]) for side in ("left", "right")},
                           sources=[teat.source for teat in detection.teats],
                           scores=[round(teat.score, 3) for teat in detection.teats], ms=round(times[-1], 2),
                           notes=list(detection.notes))
+            if scene == "parlour":
+                record["tail_in_view"] = bool(lab.world.parlour_cow.tail_in_view)
             records.append(record)
             if record["missed"] or record["false"] or record["wrong_labels"]:
-                _log(f"  detect pair {k} ({scenario['kind']}, cow {cow}): missed {record['missed']} "
-                     f"false {record['false_at']} wrong labels {record['wrong_labels']}")
+                _log(f"  detect {scene} pair {pair.k} ({pair.scenario['kind']}, cow {pair.cow}): missed "
+                     f"{record['missed']} false {record['false_at']} wrong labels {record['wrong_labels']}")
     return records, times
 
 
-# Scene kind → (its pairs' runner, its targets). A parlour scene adds its own runner here.
-SCENES = {"lab": (_run_lab, TARGETS)}
+# Scene kind → how it is benched.
+SCENES = {
+    "lab": SceneBench(LAB_KINDS, HELD_OUT_FIRST_COW, HELD_OUT_SCENARIO_SEED, FOUND_PX, FALSE_PX, _visibility, TARGETS),
+    "parlour": SceneBench(PARLOUR_KINDS, PARLOUR_HELD_OUT_FIRST_COW, PARLOUR_HELD_OUT_SCENARIO_SEED, PARLOUR_FOUND_PX,
+                          PARLOUR_FALSE_PX, _parlour_visibility, PARLOUR_TARGETS),
+}
 
 
-def _figures(scene: str, records: list[dict[str, Any]], times: list[float], targets: dict[str, float]) -> list[Figure]:
+def _figures(scene: str, records: list[dict[str, Any]], times: list[float], targets: dict[str, float],
+             found_px: float = FOUND_PX, false_px: float = FALSE_PX) -> list[Figure]:
     pairs = len(records)
     findable = sum(r["findable"] for r in records)
     found = sum(r["found"] for r in records)
@@ -359,6 +486,8 @@ def _figures(scene: str, records: list[dict[str, Any]], times: list[float], targ
     extra = {"pairs": pairs, "scenarios": kinds, "marker_in_view": sum(r["marker_in_view"] for r in records),
              "unplaceable_pairs": sum(not r["placeable"] for r in records),
              "pattern_given": sum(r["scenario"]["pattern"] for r in records)}
+    if any("tail_in_view" in r for r in records):
+        extra["tail_in_view"] = sum(bool(r.get("tail_in_view")) for r in records)
     recall = found / findable if findable else float("nan")
     label_accuracy = right / labelled if labelled else float("nan")
     false_rate = false / (2 * pairs) if pairs else float("nan")
@@ -374,11 +503,11 @@ def _figures(scene: str, records: list[dict[str, Any]], times: list[float], targ
 
     name = f"{scene}_" if scene != "lab" else ""
     rows = [
-        ("recall", recall, "", findable, "visible tips reported within 2 px of their true projection (seen in both "
-         "images, or in one with her pattern given)", at_least(recall, "recall")),
+        ("recall", recall, "", findable, f"visible tips reported within {found_px:g} px of their true projection "
+         "(seen in both images, or in one with her pattern given)", at_least(recall, "recall")),
         ("label_accuracy", label_accuracy, "", labelled, "reported tips near a true tip carrying its id (1–4)",
          at_least(label_accuracy, "label_accuracy")),
-        ("false_teats_per_image", false_rate, "1/image", 2 * pairs, "reported pixels > 3 px from every true tip",
+        ("false_teats_per_image", false_rate, "1/image", 2 * pairs, f"reported pixels > {false_px:g} px from every true tip",
          at_most(false_rate, "false_teats_per_image")),
         ("error_mm_median", median, "mm", len(errors), "3-D error of the teats seen in both images, robot frame",
          at_most(median, "error_mm_median")),
@@ -401,11 +530,11 @@ def run(ctx: BenchContext) -> list[Figure]:
     count = QUICK_PAIRS if ctx.quick else PAIRS
     figures: list[Figure] = []
     dump: dict[str, Any] = {}
-    for scene, (runner, targets) in SCENES.items():
+    for scene, spec in SCENES.items():
         started = time.perf_counter()
-        records, times = runner(ctx, count)
+        records, times = _run_scene(ctx, count, scene)
         _log(f"  detect {scene}: {len(records)} pairs in {time.perf_counter() - started:.1f} s")
-        figures += _figures(scene, records, times, targets)
+        figures += _figures(scene, records, times, spec.targets, spec.found_px, spec.false_px)
         dump[scene] = records
     path = os.environ.get("MOTHERSHIP_BENCH_DETECT_DUMP")
     if path:

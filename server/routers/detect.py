@@ -1,10 +1,14 @@
 """POST /api/v1/teats/detect — find the four teat tips in a buffered stereo pair with no clicks
 (issue 17; core/vision/teat_detect.py).
 
-Body `{"frame_id": int}` (optional: the newest pair when absent). The pair is found as the
-selection finds its frame (the camera hub's recent-frames buffer: 422 naming `frame_id` when it is
-not buffered); the detection uses the active calibration, the selection's triangulation method and
-click σ, and the stored pattern of the cow in the stall when she has one. Answer:
+Body `{"frame_id": int, "scene": "lab" | "parlour" | "auto"}`, both optional: the newest pair when
+`frame_id` is absent; `scene` picks what is looked for (core/vision/teat_candidates.py: "lab" the
+dummy rig's and the lab herd's holed tips, "parlour" real-looking rounded teats with no hole, "auto"
+both and the answer whose teats score more), the console's `detect_scene` setting when absent —
+never the simulated world's own scene, which is truth. The pair is found as the selection finds its
+frame (the camera hub's recent-frames buffer: 422 naming `frame_id` when it is not buffered); the
+detection uses the active calibration, the selection's triangulation method and click σ, and the
+stored pattern of the cow in the stall when she has one. Answer:
 
     {"frame_id", "scene", "teats": [{"id", "left": [u, v] | null, "right": [u, v] | null,
       "robot_mm": [x, y, z] | null, "sigma_mm": [sx, sy, sz] | null, "score", "source"} × 4],
@@ -13,16 +17,15 @@ click σ, and the stored pattern of the cow in the stall when she has one. Answe
 `left`/`right` go into `POST /api/v1/selection` as they are (null: not found in that image) and give
 the selection the operator's eight clicks at those pixels would; `source` says how a teat was placed
 ("stereo", "pattern": seen in one image or none and placed from her pattern, "missing": not placed).
-Nothing is selected or recorded here: the operator confirms by sending the selection. The scene
-kind is the lab's ("lab": holed tips, core/vision/teat_candidates.py); a parlour console would pass
-its own to `detect_teats(scene=...)`.
+Nothing is selected or recorded here: the operator confirms by sending the selection. `scene` in
+the answer is the scene the teats were found as (with "auto": the one kept).
 """
 
 from __future__ import annotations
 
 import math
 import time
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from fastapi import APIRouter
@@ -39,6 +42,8 @@ router = APIRouter(prefix="/teats", tags=["selection"])
 class DetectRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
     frame_id: int | None = Field(default=None, ge=0)
+    scene: Literal["lab", "parlour", "auto"] | None = Field(default=None, description=(
+        "what to look for; the console's detect_scene setting when absent"))
 
 
 def _round(values: Any, digits: int) -> list[float] | None:
@@ -52,8 +57,9 @@ def _pixel(values: Any) -> list[float] | None:
     return None if values is None else [float(v) for v in np.asarray(values, dtype=np.float64)]
 
 
-def detect(services: Services, frame_id: int | None) -> dict[str, Any]:
-    """The detection of pair `frame_id` as JSON (BadInput for a frame not buffered or no calibration)."""
+def detect(services: Services, frame_id: int | None, scene: str | None = None) -> dict[str, Any]:
+    """The detection of pair `frame_id` as JSON, as `scene` (None: the console's detect_scene setting)
+    (BadInput for a frame not buffered or no calibration)."""
     from core.vision.teat_detect import detect_teats  # noqa: PLC0415 - OpenCV work, only when asked
 
     started = time.perf_counter()  # wall time: the answer's elapsed_ms, a report
@@ -65,7 +71,8 @@ def detect(services: Services, frame_id: int | None) -> dict[str, Any]:
     settings = services.settings
     try:
         result = detect_teats(pair.left.image, pair.right.image, rig, pattern=pattern,
-                              method=settings.selection_method, sigma_px=settings.sigma_px)
+                              scene=scene or settings.detect_scene, method=settings.selection_method,
+                              sigma_px=settings.sigma_px)
     except ValueError as error:  # e.g. a calibration without T_robot_camera
         field_name, _, message = str(error).partition(": ")
         raise BadInput(field_name if message else "detection", message or str(error)) from None
@@ -81,4 +88,5 @@ def detect(services: Services, frame_id: int | None) -> dict[str, Any]:
 
 @router.post("/detect")
 async def detect_route(principal: Operator, services: ServicesDep, body: DetectRequest | None = None) -> dict[str, Any]:
-    return await run_in_threadpool(detect, services, None if body is None else body.frame_id)
+    return await run_in_threadpool(detect, services, None if body is None else body.frame_id,
+                                   None if body is None else body.scene)

@@ -129,3 +129,90 @@ def test_a_bad_body_is_422(console, body):
 def test_the_operator_role_is_required(console, role, status):
     answer = detect(console, {}, role=role)
     assert answer.status_code == status, answer.text
+
+
+# --- the parlour scene: rounded teats with no hole (the tip inside the end's outline) ---------------
+
+PARLOUR_FOUND_PX = 10.0   # server/bench/bench_detect.py's: ~3 mm at the teats' depth
+PARLOUR_TIP_MM = 6.0
+
+
+def parlour_frame(console: Console, cow: int) -> int:
+    """Cow `cow` drawn in the parlour, arrived under a tag of her own (no stored pattern), a frame of her frozen."""
+    arrived = request(console, "POST", f"/api/v1/cows/PARLOUR-{cow}/arrive", "operator")
+    assert arrived.status_code == 200, arrived.text
+    before = console.frame_id()
+    answer = request(console, "POST", "/api/v1/sim/cow", "operator", {"seed": cow, "scene": "parlour"})
+    assert answer.status_code == 200, answer.text
+    assert answer.json()["scene"] == "parlour"
+    return frozen_frame(console, newer_than=before)
+
+
+@pytest.mark.parametrize("cow", [3, 21])
+def test_parlour_detected_pixels_make_the_selection_the_true_clicks_make(console, cow):
+    """scene "parlour": the four teats, each reported at its own true tip's projection within 10 px;
+    the selection of those pixels computes what the detection reported, and what clicking the true
+    projections gives within a few mm (the same placement, reachability and usability)."""
+    try:
+        frame_id = parlour_frame(console, cow)
+        found = detect(console, {"frame_id": frame_id, "scene": "parlour"})
+        assert found.status_code == 200, found.text
+        detection = found.json()
+        assert detection["scene"] == "parlour" and detection["frame_id"] == frame_id
+        assert [t["source"] for t in detection["teats"]] == ["stereo"] * 4, detection
+        truth = true_selection(console, frame_id)
+        for side in ("left", "right"):
+            for teat, true_px in zip(detection["teats"], truth[side]):
+                assert np.hypot(*(np.array(teat[side]) - true_px)) < PARLOUR_FOUND_PX, (side, teat, true_px)
+        detected = request(console, "POST", "/api/v1/selection", "operator", selection_from(detection))
+        assert detected.status_code == 200, detected.text
+        clicked = request(console, "POST", "/api/v1/selection", "operator", truth)
+        assert clicked.status_code == 200, clicked.text
+        detected, clicked = detected.json(), clicked.json()
+        for teat, selected in zip(detection["teats"], detected["teats"]):
+            assert np.allclose(teat["robot_mm"], selected["robot_mm"], atol=2e-3), (teat, selected)
+        errors = [np.linalg.norm(np.subtract(a["robot_mm"], b["robot_mm"]))
+                  for a, b in zip(detected["teats"], clicked["teats"])]
+        assert max(errors) < PARLOUR_TIP_MM and float(np.median(errors)) < 2.0, errors
+        assert detected["usable"] == clicked["usable"]
+        assert detected["placement"]["reachable"] == clicked["placement"]["reachable"]
+        assert np.linalg.norm(np.subtract(detected["placement"]["centroid_mm"], clicked["placement"]["centroid_mm"])) < 3.0
+        assert abs(detected["placement"]["phi_deg"] - clicked["placement"]["phi_deg"]) < 2.0
+    finally:
+        request(console, "POST", "/api/v1/cameras/freeze", "operator", {"frozen": False})
+
+
+def test_the_scene_comes_from_the_request_else_the_console_setting_never_the_world(console):
+    """The world draws her in the parlour; a request naming no scene looks as the console's
+    detect_scene setting says (the lab's by default: no holed tips here), "auto" finds her teats."""
+    settings = console.services.settings
+    try:
+        frame_id = parlour_frame(console, 21)
+        assert settings.detect_scene == "lab"
+        default = detect(console, {"frame_id": frame_id}).json()
+        assert default["scene"] == "lab"
+        assert [t["source"] for t in default["teats"]] == ["missing"] * 4
+        auto = detect(console, {"frame_id": frame_id, "scene": "auto"}).json()
+        assert auto["scene"] == "parlour" and [t["source"] for t in auto["teats"]] == ["stereo"] * 4
+        settings.detect_scene = "parlour"
+        assert detect(console, {"frame_id": frame_id}).json()["scene"] == "parlour"
+    finally:
+        settings.detect_scene = "lab"
+        request(console, "POST", "/api/v1/cameras/freeze", "operator", {"frozen": False})
+
+
+@pytest.mark.parametrize("scene", ["barn", "", 3])
+def test_an_unknown_scene_is_422(console, scene):
+    answer = detect(console, {"scene": scene})
+    assert answer.status_code == 422 and "scene" in answer.text, answer.text
+
+
+def test_the_detect_scene_setting_is_checked(tmp_path):
+    from pydantic import ValidationError  # noqa: PLC0415
+
+    from server.settings import Settings  # noqa: PLC0415
+
+    assert Settings(data_dir=tmp_path).detect_scene == "lab"
+    assert Settings(data_dir=tmp_path, detect_scene="parlour").detect_scene == "parlour"
+    with pytest.raises(ValidationError, match="detect_scene"):
+        Settings(data_dir=tmp_path, detect_scene="auto")
