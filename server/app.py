@@ -21,6 +21,7 @@ from fastapi.staticfiles import StaticFiles
 
 from server.auth import TokenStore, ensure_admin_token
 from server.camera_hub import CameraHub
+from server.control import ControlRefused
 from server.events import EventBus, jsonable
 from server.recording import Recorder
 from server.services import BadInput, NoExecutorError, Services, StateMonitor
@@ -209,6 +210,14 @@ def create_app(settings: Settings | None = None, *, lab: Any = None, executor: A
 
     app.add_middleware(BodyLimitMiddleware)
     app.add_middleware(ServerTimingMiddleware)
+    from server.security_headers import SecurityHeadersMiddleware  # noqa: PLC0415
+
+    def viser_port() -> int | None:  # the 3D view the operator page embeds (its frame-src)
+        services = getattr(app.state, "services", None)
+        scene = None if services is None else services.scene3d
+        return None if scene is None else getattr(scene, "port", None)
+
+    app.add_middleware(SecurityHeadersMiddleware, viser_port=viser_port)
 
     @app.exception_handler(RequestValidationError)
     async def validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
@@ -221,6 +230,11 @@ def create_app(settings: Settings | None = None, *, lab: Any = None, executor: A
         return JSONResponse(status_code=422, content={
             "detail": [{"loc": [exc.field], "msg": exc.message, "type": "value_error"}],
             "message": f"{exc.field}: {exc.message}"})
+
+    @app.exception_handler(ControlRefused)
+    async def control_refused(request: Request, exc: ControlRefused) -> JSONResponse:
+        return JSONResponse(status_code=409, content={"detail": str(exc), "message": str(exc),
+                                                      "control": {"holder": exc.holder.as_json()}})
 
     @app.exception_handler(NoExecutorError)
     async def no_executor(request: Request, exc: NoExecutorError) -> JSONResponse:
@@ -253,6 +267,9 @@ def create_app(settings: Settings | None = None, *, lab: Any = None, executor: A
         app.include_router(module.router, prefix=API_PREFIX)
     from server.routers import auto_apply  # noqa: PLC0415 - issue 17: detect and apply with no operator, opt-in
     app.include_router(auto_apply.router, prefix=API_PREFIX)
+    from server.routers import audit, control  # noqa: PLC0415 - issue 18: who holds control, who did what
+    for module in (control, audit):
+        app.include_router(module.router, prefix=API_PREFIX)
 
     from drivers.config_files import web_dir  # noqa: PLC0415
 

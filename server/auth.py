@@ -4,6 +4,12 @@ A token is 32 random bytes (URL-safe base64, prefixed `ms_`); the database keeps
 (a random 256-bit secret needs no salt or slow hash: there is nothing to guess). A request carries
 it as `Authorization: Bearer <token>` or in the HttpOnly cookie set by `POST /api/v1/auth/signin`;
 a WebSocket may also give `?token=`. No valid token → 401; a role too low → 403.
+
+CSRF (issue 18): a request signed in by the cookie (no Bearer header) with a method that changes
+something (POST, PUT, PATCH, DELETE) must also carry the header `X-Mothership-Request` (any value;
+the pages send `1`), else 403 naming it. Another site can make a browser send the cookie (were
+SameSite=Strict not honoured) but not a custom header without this server's CORS consent, which it
+never gives. Bearer-token clients are not affected: a header token is never sent by a browser on its own.
 """
 
 from __future__ import annotations
@@ -24,10 +30,12 @@ from fastapi import Depends, HTTPException, Request, WebSocket, status
 from server.storage.database import Database
 
 __all__ = ["ROLES", "Principal", "TokenStore", "require_role", "ensure_admin_token", "token_from_request",
-           "ADMIN_TOKEN_FILE", "Viewer", "Operator", "Admin"]
+           "ADMIN_TOKEN_FILE", "CSRF_HEADER", "Viewer", "Operator", "Admin"]
 
 ROLES = ("viewer", "operator", "admin")  # ascending
 ADMIN_TOKEN_FILE = "admin-token"
+CSRF_HEADER = "X-Mothership-Request"
+SAFE_METHODS = ("GET", "HEAD", "OPTIONS")
 
 
 @dataclass(frozen=True)
@@ -103,6 +111,12 @@ class TokenStore:
                                   (datetime.now(UTC).isoformat(timespec="seconds"), int(token_id)))
         return cursor.rowcount > 0
 
+    def get(self, token_id: int) -> dict | None:
+        """One token's record (id, name, role, created_at, revoked_at; never its hash), or None."""
+        row = self.db.connection().execute(
+            "SELECT id, name, role, created_at, revoked_at FROM access_tokens WHERE id = ?", (int(token_id),)).fetchone()
+        return None if row is None else dict(row)
+
     def count(self) -> int:
         return int(self.db.connection().execute("SELECT COUNT(*) FROM access_tokens").fetchone()[0])
 
@@ -130,27 +144,40 @@ def ensure_admin_token(store: TokenStore, data_dir: Path) -> Path | None:
     return path
 
 
-def token_from_request(request: Request | WebSocket, cookie_name: str) -> str | None:
+def token_and_source(request: Request | WebSocket, cookie_name: str) -> tuple[str | None, str | None]:
+    """(the token, where it came from: "bearer", "cookie" or "query"), or (None, None)."""
     header = request.headers.get("authorization", "")
     scheme, _, value = header.partition(" ")
     if scheme.lower() == "bearer" and value.strip():
-        return value.strip()
+        return value.strip(), "bearer"
     cookie = request.cookies.get(cookie_name)
     if cookie:
-        return cookie
+        return cookie, "cookie"
     if isinstance(request, WebSocket):
-        return request.query_params.get("token")
-    return None
+        token = request.query_params.get("token")
+        if token:
+            return token, "query"
+    return None, None
+
+
+def token_from_request(request: Request | WebSocket, cookie_name: str) -> str | None:
+    return token_and_source(request, cookie_name)[0]
 
 
 async def current_principal(request: Request) -> Principal:
     # async: runs on the event loop, not the thread pool (a cached hash look-up, no I/O usually)
     services = request.app.state.services
-    principal = services.tokens.verify(token_from_request(request, services.settings.cookie_name))
+    token, source = token_and_source(request, services.settings.cookie_name)
+    principal = services.tokens.verify(token)
     if principal is None:
         raise HTTPException(status.HTTP_401_UNAUTHORIZED, "sign in: give a valid token (Authorization: Bearer "
                             "<token>, or the cookie from POST /api/v1/auth/signin)",
                             headers={"WWW-Authenticate": "Bearer"})
+    if source == "cookie" and request.method not in SAFE_METHODS and not request.headers.get(CSRF_HEADER, "").strip():
+        raise HTTPException(status.HTTP_403_FORBIDDEN,
+                            f"{CSRF_HEADER}: a {request.method} signed in by the cookie must carry the header "
+                            f"{CSRF_HEADER}: 1 (the console's pages send it; API clients sign in with "
+                            "Authorization: Bearer)")
     return principal
 
 

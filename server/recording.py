@@ -6,6 +6,9 @@ transaction before the caller goes on, so a crash loses nothing already done. Ki
 "command" (a device command), "job" (started / step / outcome), "fault", "estop", "reset",
 "cow", "pattern". The thesis kept its data in spreadsheets, so the export is CSV: one row per
 teat for a selection (pixels and points in columns), one row with a JSON `detail` otherwise.
+The session's audit entries (server/audit.py: who applied, stopped, reset, activated, created or
+revoked a token, changed a setting, took control) are in the export too, in time order among the
+records: kind "audit", record_id "audit-<id>", detail {action, target, token_id, role, detail}.
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ import threading
 from datetime import UTC, datetime
 from typing import Any
 
+from server.audit import audit_rows
 from server.events import jsonable
 from server.storage.database import Database
 
@@ -119,7 +123,21 @@ def export_session_csv(db: Database, session_id: int, out: io.TextIOBase | None 
     rows = db.connection().execute(
         "SELECT id, at, kind, frame_id, job_id, actor, data_json FROM session_records WHERE session_id = ?"
         " ORDER BY id", (int(session_id),)).fetchall()
+    audits = audit_rows(db, session_id)
+    next_audit = 0
+
+    def write_audits_until(at: str | None) -> None:
+        nonlocal next_audit
+        while next_audit < len(audits) and (at is None or audits[next_audit]["at"] < at):
+            entry = audits[next_audit]
+            next_audit += 1
+            detail = {k: entry[k] for k in ("action", "target", "token_id", "role", "detail")}
+            writer.writerow({"record_id": f"audit-{entry['id']}", "at": entry["at"], "kind": "audit", "frame_id": "",
+                             "job_id": entry["target"] if entry["action"] == "apply" else "",
+                             "actor": entry["actor"] or "", "detail": json.dumps(detail, allow_nan=False)})
+
     for record in rows:
+        write_audits_until(record["at"])
         base = {"record_id": record["id"], "at": record["at"], "kind": record["kind"],
                 "frame_id": "" if record["frame_id"] is None else record["frame_id"],
                 "job_id": record["job_id"] or "", "actor": record["actor"] or ""}
@@ -129,6 +147,7 @@ def export_session_csv(db: Database, session_id: int, out: io.TextIOBase | None 
                 writer.writerow(row)
         else:
             writer.writerow(dict(base, detail=record["data_json"]))
+    write_audits_until(None)
     text = buffer.getvalue()
     if out is not None:
         out.write(text)

@@ -21,10 +21,13 @@ from typing import Any
 
 import numpy as np
 
+from server.audit import AuditLog
 from server.auth import TokenStore
 from server.camera_hub import SIDES, CameraHub, FrameNotBufferedError
+from server.control import Control
 from server.events import EventBus, as_plain, jsonable
 from server.executor.latch import EstopLatch
+from server.rate_limit import FailureLimit
 from server.recording import Recorder
 from server.settings import Settings
 from server.timing import Phases
@@ -88,7 +91,17 @@ class Services:
     # automatic apply (server/routers/auto_apply.py): off at every start until an operator switches it on
     auto_apply: dict[str, Any] = field(default_factory=lambda: {"enabled": False, "min_score": 0.9,
                                                                 "changed_by": None, "changed_at": None})
+    # access (issue 18): who holds control of the robot, the audit log, the sign-in limit per client
+    control: Control = field(default_factory=Control)
+    audit: AuditLog | None = None             # made from db and the recorder's session if not given
+    signin_limit: FailureLimit | None = None  # made from the settings if not given
     _lock: threading.RLock = field(default_factory=threading.RLock)
+
+    def __post_init__(self) -> None:
+        if self.audit is None:
+            self.audit = AuditLog(self.db, session_id=getattr(self.recorder, "session_id", None))
+        if self.signin_limit is None:
+            self.signin_limit = FailureLimit(self.settings.signin_max_failures, self.settings.signin_window_s)
 
     @property
     def is_sim(self) -> bool:
@@ -607,6 +620,7 @@ class StateMonitor:
         state["faults"] = list(s.faults)[-10:]
         state["estop"] = s.estop_state(executor_state)
         state["cow"] = s.cow_tag
+        state["control"] = s.control.as_json()  # who holds control of the robot (server/control.py)
         state["tracker"] = s.tracker.as_json() if s.tracker is not None else None
         state["tracking"] = s.live.as_json() if s.live is not None else None
         state["platform"] = s.platform.as_json() if s.platform is not None else {"kind": "static"}

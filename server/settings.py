@@ -8,8 +8,9 @@ from __future__ import annotations
 
 from pathlib import Path
 from typing import Literal
+from urllib.parse import urlsplit
 
-from pydantic import Field
+from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 __all__ = ["Settings"]
@@ -68,3 +69,23 @@ class Settings(BaseSettings):
 
     cookie_name: str = "mothership_token"
     cookie_secure: bool = False  # loopback HTTP by default; set True behind TLS
+
+    # access (issue 18)
+    signin_max_failures: int = Field(default=10, ge=1, le=10_000, description="failed sign-ins a client may "
+                                     "make in signin_window_s before it is refused (429 with Retry-After)")
+    signin_window_s: float = Field(default=60.0, gt=0, le=86_400, description="the sign-in limit's window")
+    ws_allowed_origins: list[str] = Field(default_factory=list, description=(
+        "origins (scheme://host[:port]) besides the console's own whose pages may open its WebSockets; "
+        "a WebSocket with any other Origin header is closed (1008)"))
+
+    @field_validator("ws_allowed_origins")
+    @classmethod
+    def _origins(cls, value: list[str]) -> list[str]:
+        origins = []
+        for index, origin in enumerate(value):
+            parsed = urlsplit(origin.strip())
+            if parsed.scheme not in ("http", "https") or not parsed.hostname or parsed.path not in ("", "/") \
+                    or parsed.query or parsed.fragment or parsed.username:
+                raise ValueError(f"[{index}] {origin!r}: expected an origin like https://console.example:8443")
+            origins.append(f"{parsed.scheme}://{parsed.netloc.lower()}")
+        return origins

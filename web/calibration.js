@@ -367,7 +367,7 @@ async function importFile() {
   const name = document.getElementById("import-name").value.trim() || (file ? file.name.replace(/\.[^.]+$/, "") : "");
   if (!file) { say("import-status", "choose a .mat or .yaml file first", "bad"); return; }
   const response = await fetch(`${API}/calibration/import?name=${encodeURIComponent(name)}&filename=${encodeURIComponent(file.name)}`,
-    { method: "POST", credentials: "same-origin", headers: { "Content-Type": "application/octet-stream" }, body: file });
+    { method: "POST", credentials: "same-origin", headers: { ...REQUEST_HEADERS, "Content-Type": "application/octet-stream" }, body: file });
   const data = await response.json().catch(() => null);
   if (response.ok) { say("import-status", `imported as ${data.name}`, "good"); loadStatus(); }
   else say("import-status", `not imported: ${ApiError.text(data)}`, "bad");

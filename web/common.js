@@ -5,6 +5,9 @@
 "use strict";
 
 const API = "/api/v1";
+// Every request carries this header: the server refuses a cookie-signed request that changes something
+// without it (CSRF defence beside SameSite=Strict; server/auth.py). Another site cannot add it.
+const REQUEST_HEADERS = Object.freeze({ "X-Mothership-Request": "1" });
 
 class ApiError extends Error {
   constructor(status, detail) {
@@ -34,7 +37,7 @@ function goToSignIn() {
 
 // fetch JSON from the API. 401 sends the browser to the sign-in page; other errors throw ApiError.
 async function api(method, path, body) {
-  const options = { method, headers: {}, credentials: "same-origin" };
+  const options = { method, headers: { ...REQUEST_HEADERS }, credentials: "same-origin" };
   if (body !== undefined) {
     options.headers["Content-Type"] = "application/json";
     options.body = JSON.stringify(body);

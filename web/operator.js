@@ -1226,6 +1226,52 @@ function renderCups(cups) {
   }
 }
 
+// --- control of the robot (issue 18) ----------------------------------------------------------
+// One operator in control at a time: the pill in the top bar says who (GET /control at start, then
+// `control` of each state and the "control" event). Another holder's name means this session's
+// selections and Apply are refused until Take control (POST /control/take, in the audit log).
+
+const control = { you: null, holder: null };
+
+function renderControl() {
+  const pill = document.getElementById("control");
+  const take = document.getElementById("take-control");
+  if (!pill || !take) return;
+  const holder = control.holder;
+  const mine = Boolean(holder && control.you && holder.token_id === control.you.token_id);
+  pill.textContent = !holder ? "control: free" : mine ? "control: you" : `control: ${holder.name}`;
+  pill.className = `pill ${!holder ? "" : mine ? "good" : "busy"}`;
+  pill.title = holder ? `${holder.name} (${holder.role}) holds control of the robot since ${holder.since}`
+    : "no one holds control: the first operator to select or apply takes it";
+  take.hidden = !isOperator() || !holder || mine;
+}
+
+function noteControl(value) {
+  if (!value || typeof value !== "object" || !("holder" in value)) return;
+  control.holder = value.holder;
+  renderControl();
+}
+
+async function takeControl() {
+  try {
+    const answer = await api("POST", "/control/take");
+    control.you = answer.you;
+    noteControl(answer);
+  } catch (e) { setHint(`take control failed: ${e.message}`, true); }
+}
+
+async function showControl() {
+  document.getElementById("role").after(
+    el("span", { id: "control", class: "pill", role: "status" }, "control: …"),
+    el("button", { id: "take-control", type: "button", hidden: "", title: "Hold control of the robot from now (recorded)" }, "Take control"));
+  document.getElementById("take-control").addEventListener("click", takeControl);
+  try {
+    const answer = await api("GET", "/control");
+    control.you = answer.you;
+    noteControl(answer);
+  } catch (e) { /* shown from the state once it comes */ }
+}
+
 // --- state and events -----------------------------------------------------------------------
 
 const estop = wireEstop(() => refreshState());
@@ -1242,6 +1288,7 @@ function onState(s) {
   if (s.job && typeof s.job === "object") mergeJob(s.job);
   if ("tracking" in s) renderTracking(s.tracking);
   if ("cow" in s) noteCow(s.cow);
+  if ("control" in s) noteControl(s.control);
   if (s.frozen !== undefined || (s.cameras && s.cameras.frozen !== undefined)) {
     const frozen = s.frozen ?? s.cameras.frozen;
     const frameId = s.frozen_frame_id ?? (s.cameras && s.cameras.frozen_frame_id);
@@ -1279,7 +1326,7 @@ function onEvent(message) {
     renderJob();
     pollJob();
   } else if (type === "hello") {
-    if (data && data.role) { state.role = data.role; document.getElementById("role").textContent = `role: ${data.role}`; renderApply(); renderDetect(); }
+    if (data && data.role) { state.role = data.role; document.getElementById("role").textContent = `role: ${data.role}`; renderApply(); renderDetect(); renderControl(); }
     if (data && data.state) onState(data.state);
   } else if (type === "estop") {
     estop.show(true);
@@ -1288,6 +1335,8 @@ function onEvent(message) {
   } else if (type === "reset") {
     estop.show(false);
     refreshState();
+  } else if (type === "control") {
+    noteControl(data); // taken or released, here or by another operator
   } else if (type === "auto_apply") {
     showAutoApply(data); // switched here or by another operator
   } else if (type === "fault") {
@@ -1373,6 +1422,7 @@ async function start() {
   state.health = bar.health;
   state.role = (bar.me && bar.me.role) || state.role;
   document.getElementById("role").textContent = state.role ? `role: ${state.role}` : "";
+  await showControl();
   try {
     const cameras = await api("GET", "/cameras");
     const list = Array.isArray(cameras) ? cameras : cameras.cameras || Object.entries(cameras).map(([name, c]) => Object.assign({ name }, c));

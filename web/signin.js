@@ -11,7 +11,7 @@ document.getElementById("signin-form").addEventListener("submit", async (event) 
     const response = await fetch(`${API}/auth/signin`, {
       method: "POST",
       credentials: "same-origin",
-      headers: { "Content-Type": "application/json" },
+      headers: { ...REQUEST_HEADERS, "Content-Type": "application/json" },
       body: JSON.stringify({ token }),
     });
     const data = await response.json().catch(() => ({}));

@@ -28,6 +28,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from starlette.concurrency import run_in_threadpool
 
 from server.auth import Operator, Viewer
+from server.control import require_control
 from server.routers.deps import ServicesDep
 from server.services import BadInput, Services
 
@@ -68,6 +69,9 @@ def set_auto_apply(body: AutoApply, principal: Operator, services: ServicesDep) 
     services.recorder.record("auto_apply", {"enabled": after["enabled"], "min_score": after["min_score"],
                                             "was": {"enabled": before["enabled"], "min_score": before["min_score"]}},
                              actor=principal.name)
+    services.audit.record(principal, "settings_change", target="auto_apply",
+                          detail={"enabled": after["enabled"], "min_score": after["min_score"],
+                                  "was": {"enabled": before["enabled"], "min_score": before["min_score"]}})
     services.bus.publish("auto_apply", after)
     return after
 
@@ -78,6 +82,7 @@ async def detect_and_apply_route(principal: Operator, services: ServicesDep) -> 
 
 
 def detect_and_apply(principal: Any, services: Services) -> Any:
+    require_control(services, principal, "detect_and_apply")  # 409 naming the holder (server/control.py)
     if not _ONE_AT_A_TIME.acquire(blocking=False):
         raise HTTPException(409, "another detect_and_apply is running; try again when it has answered")
     try:

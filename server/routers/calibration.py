@@ -152,8 +152,10 @@ def save(body: SaveBody, principal: Admin, calibration: CalibrationDep) -> dict:
 
 
 @router.post("/saved/{name}/activate")
-def activate(name: str, principal: Admin, calibration: CalibrationDep) -> dict:
-    return _call(calibration.activate, name, principal.name)
+def activate(name: str, principal: Admin, calibration: CalibrationDep, services: ServicesDep) -> dict:
+    answer = _call(calibration.activate, name, principal.name)
+    services.audit.record(principal, "calibration_activate", target=name, detail={"stale": answer.get("stale")})
+    return answer
 
 
 @router.get("/saved/{name}/export.yaml", response_class=Response)
@@ -198,5 +200,8 @@ def refit(principal: Operator, calibration: CalibrationDep, body: RefitBody | No
 
 
 @router.post("/camera-robot/keep")
-def keep(principal: Admin, calibration: CalibrationDep) -> dict:
-    return _call(calibration.keep_transform, principal.name)
+def keep(principal: Admin, calibration: CalibrationDep, services: ServicesDep) -> dict:
+    answer = _call(calibration.keep_transform, principal.name)
+    services.audit.record(principal, "calibration_keep", target=calibration.active_name,
+                          detail={"stale": answer.get("stale")})
+    return answer

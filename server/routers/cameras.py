@@ -21,7 +21,7 @@ from starlette.concurrency import run_in_threadpool
 
 from server.auth import Operator, Viewer
 from server.routers.deps import ServicesDep
-from server.routers.ws import authenticate_ws
+from server.routers.ws import authenticate_ws, close_when_revoked
 
 router = APIRouter(prefix="/cameras", tags=["cameras"])
 BOUNDARY = "mothershipframe"
@@ -122,8 +122,9 @@ async def stream_ws(websocket: WebSocket, cam: str) -> None:
     hub = services.hub
     last_id = None
     receiver = asyncio.create_task(_drain(websocket))
+    watcher = asyncio.create_task(close_when_revoked(websocket, services))  # a revoked token: closed (4401)
     try:
-        while not receiver.done():
+        while not receiver.done() and not watcher.done():
             pair = await hub.next_pair(last_id)
             if pair is None:
                 break
@@ -134,6 +135,7 @@ async def stream_ws(websocket: WebSocket, cam: str) -> None:
         pass
     finally:
         receiver.cancel()
+        watcher.cancel()
 
 
 async def _drain(websocket: WebSocket) -> None:

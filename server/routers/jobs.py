@@ -12,6 +12,7 @@ from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field
 
 from server.auth import Operator, Viewer
+from server.control import require_control
 from server.events import jsonable
 from server.routers.deps import ServicesDep
 from server.services import BadInput, NoExecutorError, Services
@@ -50,8 +51,10 @@ def apply(principal: Operator, services: ServicesDep, body: Apply | None = None)
 def start_apply(principal: Any, services: Services, body: Apply | None = None, *,
                 record: dict[str, Any] | None = None) -> dict | JSONResponse:
     """POST /apply's work, for other routers too (server/routers/auto_apply.py): every check, then the
-    job; `record` is added to the job's "requested" record (e.g. `automatic` and the detection's scores)."""
+    job; `record` is added to the job's "requested" record (e.g. `automatic` and the detection's scores).
+    Refused (409 naming the holder) when another operator holds control of the robot (server/control.py)."""
     executor = _executor(services)
+    require_control(services, principal, "apply")
     from server.readiness import apply_blockers, refusal  # noqa: PLC0415
 
     blockers = apply_blockers(services)  # no calibration, stale transform, a device not connected, not homed
@@ -106,6 +109,9 @@ def start_apply(principal: Any, services: Services, body: Apply | None = None, *
                                      "teats_tracked": watch is not None,
                                      "platform": platform_json(predict), **(record or {})},
                              job_id=str(job_id), actor=principal.name, frame_id=selection.get("frame_id"))
+    services.audit.record(principal, "apply", target=job_id,
+                          detail={"selection_id": selection.get("selection_id"), "cow": services.cow_tag,
+                                  "automatic": bool((record or {}).get("automatic", False))})
     return {"job_id": job_id, "selection_id": selection.get("selection_id"), "teats_tracked": watch is not None,
             "platform": platform_json(predict)}
 
@@ -136,6 +142,8 @@ def _apply_before_selection(principal: Any, services: Services, executor: Any) -
         services.waiting_job_id = job_id
     services.recorder.record("job", {"event": "requested", "waiting_for_selection": True}, job_id=str(job_id),
                              actor=principal.name)
+    services.audit.record(principal, "apply", target=job_id,
+                          detail={"waiting_for_selection": True, "cow": services.cow_tag, "automatic": False})
     return {"job_id": job_id, "selection_id": None, "teats_tracked": live is not None,
             "waiting_for_selection": True, "platform": None}
 

@@ -28,6 +28,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 from starlette.concurrency import run_in_threadpool
 
 from server.auth import Operator, Viewer
+from server.control import require_control
 from server.routers.deps import ServicesDep
 from server.services import BadInput
 from server.timing import Phases
@@ -93,6 +94,7 @@ class Selection(BaseModel):
 
 @router.post("/selection")
 async def select(body: Selection, principal: Operator, services: ServicesDep) -> JSONResponse:
+    require_control(services, principal, "selection")  # 409 naming the holder if another operator holds control
     sigma_px = body.sigma_px
     if body.covariance_px2 is not None:
         sigma_px = float(math.sqrt(np.linalg.eigvalsh(np.asarray(body.covariance_px2)).max()))

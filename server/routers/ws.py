@@ -1,7 +1,11 @@
 """WS /api/v1/ws — the event stream: JSON `{"type", "data", "t"}` messages (server/events.py).
 
 Sign in with the cookie, `Authorization: Bearer`, or `?token=`; a connection without a valid token
-is closed with code 4401 (4403: role too low). The first message is "hello" with who you are,
+is closed with code 4401 (4403: role too low). A browser's `Origin` header must be this server's
+own origin (the Host it was asked for) or one of `Settings.ws_allowed_origins`, else the connection
+is closed with 1008 (policy violation): another site's page cannot open the console's sockets with
+the operator's cookie. A token revoked while its socket is open closes it (4401) within
+`REVERIFY_S`. The first message is "hello" with who you are,
 the current state and the recent events; then state (≥ 10 Hz while a job runs), job steps,
 selections, faults, E-stop. Messages from the client are ignored, except {"type": "ping"} → "pong".
 """
@@ -10,6 +14,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+from urllib.parse import urlsplit
 
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 
@@ -17,20 +22,71 @@ from server.auth import Principal, token_from_request
 
 router = APIRouter(tags=["events"])
 
+REVERIFY_S = 1.0  # wall time between checks that an open socket's token is still valid (revocation)
+POLICY_VIOLATION = 1008
+DEFAULT_PORTS = {"http": 80, "https": 443, "ws": 80, "wss": 443}
+
+
+def _origin_key(scheme: str, netloc: str) -> tuple[str, int | None] | None:
+    """(hostname, port) of `netloc` with the scheme's default port filled in; None if malformed."""
+    try:
+        parsed = urlsplit(f"//{netloc}")
+        return (parsed.hostname or "").lower(), parsed.port or DEFAULT_PORTS.get(scheme)
+    except ValueError:
+        return None
+
+
+def origin_allowed(origin: str | None, host: str | None, scheme: str, allowed: list[str]) -> bool:
+    """No Origin (not a browser) is allowed; a browser's must be the Host it asked (same origin, so the
+    console behind a reverse proxy that keeps the Host works) or in `allowed` (normalised origins)."""
+    if origin is None:
+        return True
+    origin = origin.strip().lower()
+    if origin in allowed:
+        return True
+    parsed = urlsplit(origin)
+    if parsed.scheme not in ("http", "https") or not parsed.netloc or not host:
+        return False  # "null" (a sandboxed or file page) and anything not an origin
+    mine = _origin_key(parsed.scheme, host)
+    return mine is not None and mine[0] != "" and _origin_key(parsed.scheme, parsed.netloc) == mine
+
 
 async def authenticate_ws(websocket: WebSocket, role: str) -> tuple[Principal | None, object]:
     services = getattr(websocket.app.state, "services", None)
     if services is None:
         await websocket.close(code=1013, reason="the console is starting or stopping")
         return None, None
-    principal = services.tokens.verify(token_from_request(websocket, services.settings.cookie_name))
+    origin = websocket.headers.get("origin")
+    if not origin_allowed(origin, websocket.headers.get("host"), websocket.url.scheme,
+                          services.settings.ws_allowed_origins):
+        await websocket.close(code=POLICY_VIOLATION, reason=f"Origin {origin[:100]!r} is not this console's origin "
+                                                            "(nor in ws_allowed_origins)")
+        return None, services
+    token = token_from_request(websocket, services.settings.cookie_name)
+    principal = services.tokens.verify(token)
     if principal is None:
         await websocket.close(code=4401, reason="sign in: give a valid token")
         return None, services
     if not principal.has(role):
         await websocket.close(code=4403, reason=f"this needs the {role} role")
         return None, services
+    websocket.state.token = token  # for close_when_revoked
     return principal, services
+
+
+async def close_when_revoked(websocket: WebSocket, services) -> None:
+    """Runs beside a socket's loop: once its token no longer verifies (revoked: TokenStore.revoke clears
+    the cache, so the next check reads the database), close it with 4401. The loop then ends on its
+    next send or receive."""
+    token = websocket.state.token
+    while True:
+        await asyncio.sleep(REVERIFY_S)
+        if services.tokens.verify(token) is None:
+            try:
+                await websocket.close(code=4401, reason="your token was revoked: sign in again")
+            except Exception:  # noqa: BLE001 - closed already, or the client went meanwhile
+                pass
+            return
 
 
 @router.websocket("/ws")
@@ -56,14 +112,16 @@ async def events(websocket: WebSocket) -> None:
                 pongs.put_nowait(json.dumps({"type": "pong", "data": message.get("data")}))
 
     receiver = asyncio.create_task(receive())
+    watcher = asyncio.create_task(close_when_revoked(websocket, services))
     try:
         await websocket.send_text(json.dumps(hello, allow_nan=False))
-        while not receiver.done():
+        while not receiver.done() and not watcher.done():
             getter = asyncio.create_task(subscription.get())
             ponger = asyncio.create_task(pongs.get())
-            done, pending = await asyncio.wait({getter, ponger, receiver}, return_when=asyncio.FIRST_COMPLETED)
+            done, pending = await asyncio.wait({getter, ponger, receiver, watcher},
+                                               return_when=asyncio.FIRST_COMPLETED)
             for task in (getter, ponger):
-                if task in done:
+                if task in done and not watcher.done():
                     await websocket.send_text(task.result())
                 else:
                     task.cancel()
@@ -71,4 +129,5 @@ async def events(websocket: WebSocket) -> None:
         pass
     finally:
         receiver.cancel()
+        watcher.cancel()
         subscription.close()

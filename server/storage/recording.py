@@ -1,4 +1,5 @@
-"""The console's tables: access tokens, sessions and the session record (issue 6, "Recording").
+"""The console's tables: access tokens, sessions and the session record (issue 6, "Recording"),
+the audit log of who did what (issue 18, "Access").
 
 Added to the project database as migrations after `server.storage.database.MIGRATIONS`; open the
 database with `SERVER_MIGRATIONS` (`open_database(path)` does). Versions start at 101 so the
@@ -65,6 +66,24 @@ CONSOLE_MIGRATIONS: tuple[Migration, ...] = (
             actor                     TEXT,
             reason                    TEXT
         );
+        """,
+    ),
+    Migration(
+        104,
+        "the audit log: who did what (apply, E-stop, reset, calibration, tokens, settings, control; issue 18)",
+        """
+        CREATE TABLE audit_log (
+            id           INTEGER PRIMARY KEY AUTOINCREMENT,
+            at           TEXT NOT NULL,
+            session_id   INTEGER REFERENCES console_sessions(id) ON DELETE SET NULL,
+            token_id     INTEGER,
+            actor        TEXT,
+            role         TEXT,
+            action       TEXT NOT NULL,
+            target       TEXT,
+            detail_json  TEXT NOT NULL
+        );
+        CREATE INDEX audit_log_by_session ON audit_log(session_id, id);
         """,
     ),
 )

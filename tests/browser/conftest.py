@@ -98,14 +98,19 @@ def browser():
             chromium.close()
 
 
-def sign_in(browser, console: Console, token: str, page_name: str = "index.html", *, scene: bool = False):
+def sign_in(browser, console: Console, token: str, page_name: str = "index.html", *, scene: bool = False,
+            csp: bool = False):
     """A new browser context signed in through the sign-in page; returns (context, page) on `page_name`.
 
     scene=False starts the operator page with its 3D view switched off (the page remembers the
     choice): the viser client renders WebGL continuously, in software here, and would starve the
     rest of the test of CPU. The 3D-view test switches it on.
+
+    csp=False bypasses the pages' Content-Security-Policy (server/security_headers.py): Playwright's
+    `wait_for_function` evaluates its string predicate with eval, which the policy forbids. The
+    policy itself is tested with csp=True (tests/browser/test_access_pages.py).
     """
-    context = browser.new_context(viewport=VIEWPORT)
+    context = browser.new_context(viewport=VIEWPORT, bypass_csp=not csp)
     if not scene:
         context.add_init_script("try { localStorage.setItem('mothership.scene', 'off'); } catch (e) {}")
     page = context.new_page()

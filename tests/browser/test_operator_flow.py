@@ -115,7 +115,7 @@ def test_sign_in_gives_an_httponly_strict_cookie(browser, console):
 
 
 def test_a_wrong_token_is_refused_on_the_sign_in_page(browser, console):
-    context = browser.new_context()
+    context = browser.new_context(bypass_csp=True)  # wait_for_function's eval (tests/browser/conftest.py sign_in)
     try:
         page = context.new_page()
         page.goto(f"{console.base_url}/signin.html")

@@ -80,7 +80,8 @@ def test_role_endpoint_matrix(console, method, path, body, minimum, role):
         assert response.status_code not in (401, 403), response.text
         assert response.status_code < 500, response.text
     if path == "/api/v1/estop" and response.status_code == 200:
-        reset = console.client.post("/api/v1/reset", headers=console.headers("admin"))
+        # the operator's token: it holds control of the robot (its selection took it); an admin's reset is refused
+        reset = console.client.post("/api/v1/reset", headers=console.headers("operator"))
         assert reset.status_code == 200, reset.text
 
 
