@@ -35,7 +35,7 @@ __all__ = ["TeatTrack", "WATCH_PERIOD_S", "REFERENCE_S", "MOVEMENT_SAMPLES"]
 WATCH_PERIOD_S = 0.05      # clock seconds between watch reads (a 20 Hz tracker)
 REFERENCE_S = 0.4          # clock seconds either side of the click: the udder's offset there (local fit)
 SHAPE_S = 1.0              # clock seconds after the click over which each teat's offset from the udder is averaged
-HISTORY_S = 6.0            # clock seconds of samples kept (the sway fit's window)
+HISTORY_S = 10.0           # clock seconds of samples kept (the sway fit's window: two periods of most sways)
 FIT_S = 0.35               # constant-velocity fit window (≈ 7 samples)
 MOVEMENT_SAMPLES = 3       # reads averaged for the movement abort (0.15 s: a 0.3 s step still shows)
 # A camera tracker slower than 20 Hz (the console's, a few Hz while it renders full frames): the fits
@@ -44,13 +44,16 @@ MAX_EXTRAPOLATION_S = 0.3  # clock seconds the fitted velocity is carried on onc
 SLOW_SHAPE_S = 2.0
 SLOW_FIT_S = 1.0
 # The sway fit (core/tracking/sway.py) predicts once its samples fit it this closely and pin its
-# prediction 2 s ahead down to this 1σ (a clean stereo track needs ~2 s of a 5 s sway, a noisy one
-# more: offline, 2.2 s at 0.03 mm noise predicts 2.5 s ahead to p95 1.8 mm, constant velocity 7 mm);
-# otherwise the constant velocity below does.
+# prediction 2 s ahead down to this 1σ (its trial periods' spread included); otherwise the constant
+# velocity below does. Replayed on the executor bench's traced tracks (120 cows × 2 schedules, seed
+# 1; /work/scratch/replay.py), the aim's error at the top of the rise: p95 2.61 mm with 6 s kept and
+# the best period alone (gate 0.4 mm), 1.88 mm with 10 s, the periods averaged and the gate at 1 mm
+# (a refused fit's constant velocity is worse than an uncertain fit's average).
 SWAY_MIN_SPAN_PERIODS = 0.1
 SWAY_MAX_RMS_MM = 1.0
-SWAY_MAX_PREDICT_SIGMA_MM = 0.4
+SWAY_MAX_PREDICT_SIGMA_MM = 1.0
 SWAY_SIGMA_FLOOR_MM = 0.05   # a tip's σ below this weighs no more (a filter's σ can shrink far below the truth)
+TEAT_DISAGREES_MM = 2.0      # a teat moved this far from the teats' median motion is mistaken (`_udder_motion`)
 
 
 class TeatTrack:
@@ -232,18 +235,18 @@ class TeatTrack:
         """The common displacement since HISTORY_S ago, fitted with one sinusoid per axis
         (core/tracking/sway.py); None while too few samples are kept."""
         bias = self._common_bias()
+        # Each teat's own offset from the udder's mean (the clicks' error per teat, up to a few mm) comes
+        # off before the teats are averaged: their weights change as the effector hides one view of a
+        # tip (its σ grows twentyfold), and a weighted mean of offsets that differ would step by a mm
+        # or two there, which the fit would take for sway (or refuse as a residual).
+        shape = self._bias - self._bias.mean(axis=0) if self._bias is not None else np.zeros((4, 3))
         rows = []
         for t, w in self._samples:
             r = self._residual(t, w)
             if r is None:
                 continue
-            sigma = self._sigmas.get(t)
-            if sigma is None:  # a watch without σ: the four teats' mean, every sample alike
-                rows.append((t, r.mean(axis=0) - bias, np.ones(3)))
-            else:  # the teats' inverse-variance mean per axis: a tip seen in one image counts less
-                weight = 1.0 / np.maximum(sigma, SWAY_SIGMA_FLOOR_MM) ** 2
-                total = weight.sum(axis=0)
-                rows.append((t, (weight * r).sum(axis=0) / total - bias, total))
+            value, total = _udder_motion(r - shape, self._sigmas.get(t))
+            rows.append((t, value - bias, total))
         if len(rows) < 8:
             return None
         ts = np.array([t for t, _, _ in rows])
@@ -350,6 +353,26 @@ class TeatTrack:
     def velocity_mm_s(self) -> NDArray[np.float64] | None:
         with self._lock:
             return None if self._model is None else self._model[1].copy()
+
+
+def _udder_motion(motions_mm: NDArray[np.float64], sigma_mm: NDArray[np.float64] | None
+                  ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The udder's displacement (3,) from its four teats' (4, 3), and its weight per axis (3,).
+
+    The teats move as one body, so a teat whose displacement is more than TEAT_DISAGREES_MM from the
+    teats' median is not the udder moving but its tip mistaken (a tracker locked onto a cup's rim
+    beside it as the effector comes under the udder): it is left out, while two or more agree. The
+    rest are averaged by their inverse variance per axis (a tip seen in one image counts less); a
+    watch without σ weighs every teat and every sample alike."""
+    median = np.median(motions_mm, axis=0)
+    agree = np.linalg.norm(motions_mm - median, axis=1) <= TEAT_DISAGREES_MM
+    if np.count_nonzero(agree) < 2:
+        agree = np.ones(len(motions_mm), dtype=bool)
+    if sigma_mm is None:
+        return motions_mm[agree].mean(axis=0), np.ones(3)
+    weight = 1.0 / np.maximum(sigma_mm[agree], SWAY_SIGMA_FLOOR_MM) ** 2
+    total = weight.sum(axis=0)
+    return (weight * motions_mm[agree]).sum(axis=0) / total, total
 
 
 def _slope(ts: NDArray[np.float64], values: NDArray[np.float64]) -> NDArray[np.float64]:

@@ -105,3 +105,32 @@ def test_per_axis_fits_stack_into_one_and_a_refused_axis_refuses_the_whole():
     step = np.where(t < 3.0, 0.0, 12.0)
     refused = SwayFit.stacked([fit_sway(t, x), fit_sway(t, step)])
     assert not refused.valid and "not a sway" in refused.why
+
+
+def test_a_period_the_samples_do_not_pin_down_shows_as_an_uncertain_prediction():
+    """Two seconds of a 6 s sway fit many periods about as well (module docstring): the prediction
+    2 s ahead is their average, said to be uncertain; eight seconds of it pin the period down."""
+    rng = np.random.default_rng(3)
+    short_t, short_v = _samples(2.0, 6.0, 0.4, 0.0, 50.0, span_s=2.0)
+    long_t, long_v = _samples(2.0, 6.0, 0.4, 0.0, 44.0, span_s=8.0)
+    short = fit_sway(short_t, short_v + rng.normal(0, 0.05, short_v.shape), max_rms_mm=1.0, min_span_periods=0.1)
+    long = fit_sway(long_t, long_v + rng.normal(0, 0.05, long_v.shape), max_rms_mm=1.0, min_span_periods=0.1)
+    ahead = 52.0 + 2.0
+    assert short.predict_sigma_mm(ahead)[0] > 4.0 * long.predict_sigma_mm(ahead)[0]
+    assert len(short.members[0][0]) > len(long.members[0][0])           # more periods share the weight
+    assert abs(long.predict_mm(ahead)[0] - _truth(2.0, 6.0, 0.4, 0.0, ahead)) < 0.1
+    # and the uncertainty is honest: the truth lies within a few of its σ
+    assert abs(short.predict_mm(ahead)[0] - _truth(2.0, 6.0, 0.4, 0.0, ahead)) < 3.0 * short.predict_sigma_mm(ahead)[0]
+    for fit in (short, long):
+        assert all(abs(weights.sum() - 1.0) < 1e-9 for _, _, _, weights in fit.members)
+
+
+@pytest.mark.parametrize("step_at_s", [3.0, 6.0, 8.5])
+def test_a_step_of_the_udder_is_refused_as_a_sway_whenever_in_the_window(step_at_s):
+    """The udder shifted 4 mm once (the cow moved her weight): a long sinusoid bends through the step
+    and would carry on bending; the single step fits better, so the fit is refused."""
+    rng = np.random.default_rng(int(step_at_s * 10))
+    t = np.arange(0.0, 10.0, 1 / 20)
+    v = np.where(t < step_at_s, 0.0, 4.0) + rng.normal(0, 0.3, t.shape)
+    fit = fit_sway(t, v, max_rms_mm=1.0, max_predict_sigma_mm=1.0, min_span_periods=0.1)
+    assert not fit.valid, fit.why   # (by whichever check comes first: a line or a step fits as well)

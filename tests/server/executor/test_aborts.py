@@ -1,5 +1,6 @@
 """Each abort cause stops the job and retracts safely (down, fold, out to neutral); cups stay accounted for."""
 
+import json
 import numpy as np
 
 from core.effector import folded_joints
@@ -92,7 +93,7 @@ def test_a_small_shift_of_the_udder_is_followed_by_the_arms_not_the_robot(rig):
     assert follow["refused"] == 0, follow
     # the front cups (small device errors) land within the capture radius of the moved teats
     errors = {e["cup"]: e["horizontal_mm"] for e in job["placement_error_mm"]}
-    assert errors[2] < 3.0 and errors[4] < 3.0, errors
+    assert errors[2] < 3.0 and errors[4] < 3.0, (errors, json.dumps(job["planned"].get("teat_watch")))
     recorder.check_cups_always_accounted()
 
 
