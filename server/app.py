@@ -162,7 +162,9 @@ def create_app(settings: Settings | None = None, *, lab: Any = None, executor: A
                                          search_radius_px=settings.tracking_search_radius_px,
                                          lost_limit_s=settings.tracking_lost_limit_s,
                                          on_update=services.draw_tracked_tips,
-                                         carry=None if services.platform is None else services.platform.carry)
+                                         carry=None if services.platform is None else services.platform.carry,
+                                         # the tips' kind as the detector's: asked at each selection
+                                         scene=lambda: services.settings.detect_scene)
             services.monitor = StateMonitor(services)
             if services.executor is not None and settings.bring_up:
                 bring_up_when_connected(services)  # at once, or when the last motion device connects

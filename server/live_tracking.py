@@ -3,7 +3,8 @@
 A selection starts it from the clicked (or snapped) tips with their covariance, at the instant of
 the pair they were clicked on. From then a thread takes each newer pair from the camera hub (the
 newest one: a slow step skips frames, nothing queues; frozen feeds do not stop it) and runs the
-stereo tip tracker (core/vision/tip_tracking.py) on it. What it knows is:
+stereo tip tracker (core/vision/tip_tracking.py) on it, for the scene the console's detector looks at
+(`detect_scene`: each tip's hole in the lab, each teat's rounded end in the parlour). What it knows is:
 
 - `as_json()`: the tracked tips with their 1σ, each tip's age and whether this pair measured it,
   why the others were not, the rate (pairs per second, wall) and the latency (frame instant →
@@ -53,9 +54,13 @@ class LiveTracking:
 
     def __init__(self, hub: Any, rig: Callable[[], Any], clock: Any, *, search_radius_px: float = 10.0,
                  lost_limit_s: float = 0.5, on_update: Callable[[dict[str, Any]], None] | None = None,
-                 carry: Callable[..., NDArray[np.float64]] | None = None) -> None:
+                 carry: Callable[..., NDArray[np.float64]] | None = None,
+                 scene: str | Callable[[], str] = "lab") -> None:
         self.hub, self.rig, self.clock = hub, rig, clock
         self.carry = carry   # a moving platform's motion (core/vision/tip_tracking.py), None: a standing stall
+        # what a tip is measured by: "lab" its hole, "parlour" its rounded end (core/vision/tip_tracking.py);
+        # a callable is asked at each selection (the console's detect_scene setting may change)
+        self.scene = scene
         self.search_radius_px = float(search_radius_px)
         self.lost_limit_s = float(lost_limit_s)
         self.on_update = on_update
@@ -95,8 +100,9 @@ class LiveTracking:
     def follow(self, tips_robot_mm: ArrayLike, covariances_mm2: ArrayLike, time_s: float, frame_id: int,
                cow: str | None) -> None:
         """Start (again) from a selection: its tips (4, 3), covariances (4, 3, 3), its pair's instant and id."""
+        scene = self.scene() if callable(self.scene) else self.scene
         tracker = StereoTipTracker(self.rig(), search_radius_px=self.search_radius_px, lost_limit_s=self.lost_limit_s,
-                                   carry=self.carry)
+                                   carry=self.carry, scene=scene)
         tracker.start(tips_robot_mm, covariances_mm2, time_s)
         # The pairs grabbed after the selection, not one already in the buffer: the tracker measures
         # each new pair once, so selections made faster than the camera rate (an automation client)
@@ -115,7 +121,8 @@ class LiveTracking:
 
     @contextmanager
     def held(self) -> Iterator[None]:
-        """While this is held the tracker pauses between a pair's tips (within one hole match, ~1 ms). A
+        """While this is held the tracker pauses between a pair's tips (within one tip's measurement: a
+        hole's ~1 ms, a parlour end's ~10 ms). A
         selection holds it from its request's arrival: it restarts the tracker anyway (the pair under way
         is then given up), and on a 2-core machine a pair's measurement would compete with the operator's
         request for the interpreter. Never longer than HOLD_MAX_S at a time."""
@@ -162,7 +169,8 @@ class LiveTracking:
             latencies = list(self._latencies_s)
             body: dict[str, Any] = {"following": tracker is not None and self._error is None, "cow": self._cow,
                                     "stopped": self._stopped_reason, "error": self._error,
-                                    "pairs": 0 if tracker is None else tracker.pairs}
+                                    "pairs": 0 if tracker is None else tracker.pairs,
+                                    "scene": None if tracker is None else tracker.scene}
         body["rate_hz"] = round((len(walls) - 1) / (walls[-1] - walls[0]), 2) if len(walls) > 1 and walls[-1] > walls[0] \
             else None
         body["latency_ms"] = round(1000.0 * float(np.median(latencies)), 1) if latencies else None

@@ -3,9 +3,9 @@
 `mothership serve` tracks in a thread (server/live_tracking.py): the camera hub grabs pairs at the
 cameras' rate and the tracker measures each new one. A benchmark runs its lab on a virtual clock
 (drivers/virtual_clock.py), where a thread of its own would make time depend on the host's speed.
-So here the same `LiveTracking` — the same `StereoTipTracker`, the same hole matching on the same
-rendered frames, the same calibrated rig, the same "three tips measured" rule for the executor's
-watch — is fed by the watch's reader instead:
+So here the same `LiveTracking` — the same `StereoTipTracker`, the same hole (in the parlour: rounded
+end) measurement on the same rendered frames, the same calibrated rig, the same "three tips
+measured" rule for the executor's watch — is fed by the watch's reader instead:
 
 - a call of `watch()` (the executor's teat track reads it at 20 Hz) first takes a camera instant
   when one is due, from the simulated stereo pair (`SimStereoPair.render_pair_at`: both images as
@@ -48,12 +48,13 @@ class RenderedPair:
 
 class OnDemandTracking:
     """See the module docstring. `stereo`: a SimStereoPair; `rig()`: the calibrated rig in use; `carry`: a
-    rotary platform's motion from its encoder (`RotaryPlatform.carry`), for a stall that moves."""
+    rotary platform's motion from its encoder (`RotaryPlatform.carry`), for a stall that moves; `scene`: what
+    a tip is measured by ("lab" its hole, "parlour" its rounded end: core/vision/tip_tracking.py)."""
 
     def __init__(self, stereo: Any, rig: Any, clock: Any, *, period_s: float = 1.0 / 15.0, latency_s: float = 0.08,
                  search_radius_px: float = 10.0, lost_limit_s: float = 0.5,
                  wanted: Callable[[], bool] | None = None,
-                 carry: Callable[..., NDArray[np.float64]] | None = None) -> None:
+                 carry: Callable[..., NDArray[np.float64]] | None = None, scene: str = "lab") -> None:
         if not (math.isfinite(period_s) and period_s > 0):
             raise ValueError(f"period_s: expected a camera period > 0 s, got {period_s!r}")
         if not (math.isfinite(latency_s) and latency_s >= 0):
@@ -61,13 +62,15 @@ class OnDemandTracking:
         self.stereo, self.clock, self.wanted = stereo, clock, wanted
         self.period_s, self.latency_s = float(period_s), float(latency_s)
         self.live = LiveTracking(None, rig if callable(rig) else (lambda: rig), clock,
-                                 search_radius_px=search_radius_px, lost_limit_s=lost_limit_s, carry=carry)
+                                 search_radius_px=search_radius_px, lost_limit_s=lost_limit_s, carry=carry,
+                                 scene=scene)
         self._next_s = math.inf
         self._frame_id = FRAME_ID_BASE
         self._pending: list[tuple[float, tuple[NDArray[np.float64], float, NDArray[np.float64]]]] = []   # (ready at, sample)
         self._ready: tuple[NDArray[np.float64], float, NDArray[np.float64]] | None = None
         self.pairs_rendered = 0
-        self.pairs: list[tuple[float, NDArray[np.float64], NDArray[np.bool_], list[str]]] = []  # (t, tips, measured, views)
+        # (t, tips, measured, views, σ per axis)
+        self.pairs: list[tuple[float, NDArray[np.float64], NDArray[np.bool_], list[str], NDArray[np.float64]]] = []
         self._lock = threading.Lock()
 
     def follow(self, tips_robot_mm: ArrayLike, covariances_mm2: ArrayLike, time_s: float, cow: str | None = None) -> None:
@@ -96,7 +99,8 @@ class OnDemandTracking:
             tracked = self.live.measure(pair)
             if tracked is not None:
                 # what each pair gave (a bench scores it against the truth; nothing here reads it)
-                self.pairs.append((t, tracked.tips_mm.copy(), tracked.measured.copy(), list(tracked.views)))
+                self.pairs.append((t, tracked.tips_mm.copy(), tracked.measured.copy(), list(tracked.views),
+                                   tracked.sigma_mm.copy()))
             if tracked is not None:
                 sample = self.live.watch()
                 if sample is not None and sample[1] == t:

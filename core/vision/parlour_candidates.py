@@ -43,6 +43,10 @@ Things that pass as a teat's end here and are refused later on their stereo geom
 (teat_detect.py): the cups' flat bottoms (22 mm: too big for a teat end), the tail's switch
 (35 mm), a corner of the lab's boxes; the labelling leaves out any that do not fit an udder.
 
+The live tracker (core/vision/end_match.py) rounds an end from a seed where its prediction puts it
+(`find_parlour_candidates_near`: steps 2–5), or from the U it had in the previous frame
+(`find_parlour_ends_from`: steps 3–5, no search).
+
 Pure computation on numpy images: no I/O, no state (the RANSAC's random numbers are seeded per
 proposal from its place, so an image gives the same candidates every time).
 """
@@ -59,7 +63,8 @@ from numpy.typing import ArrayLike, NDArray
 from core.vision.end_outline import N_RAYS, THETA, Gradients, parallels, ray_edges, side_offsets, snap, u_fit, u_scores
 from core.vision.teat_candidates import TipCandidate, as_gray
 
-__all__ = ["ParlourCandidateSettings", "find_parlour_candidates", "find_parlour_candidates_near"]
+__all__ = ["ParlourCandidateSettings", "find_parlour_candidates", "find_parlour_candidates_near",
+           "find_parlour_ends_from"]
 
 
 @dataclass(frozen=True)
@@ -235,6 +240,12 @@ def _refine(g: Gradients, u0: float, v0: float, radius0: float, s: ParlourCandid
     th, first_score = _best_u(g, circles, s)
     if first_score < s.min_hypothesis_score:
         return None
+    return _round_end(g, th, s)
+
+
+def _round_end(g: Gradients, th: NDArray[np.float64], s: ParlourCandidateSettings) -> dict[str, float] | None:
+    """The end whose U was first guessed as th (steps 3–5: the U fitted, its parallel readings, its
+    score), or None."""
     centre, R = th[:2], th[2]
     points, _ = ray_edges(g, centre, np.arange(0.5 * R, 2.4 * R, 0.5), np.arange(0, N_RAYS, s.fit_ray_stride), s,
                           per_ray=s.fit_edges_per_ray)
@@ -332,15 +343,36 @@ def find_parlour_candidates_near(image: ArrayLike, seeds: list[tuple[float, floa
     return _candidates(gray, Gradients(gray), seeds, s)
 
 
+def find_parlour_ends_from(image: ArrayLike, outlines: list[ArrayLike],
+                           settings: ParlourCandidateSettings | None = None) -> list[TipCandidate]:
+    """The teat-end candidates of a parlour image rounded from given first guesses of their U
+    (u, v, R, axis, taper_l, taper_r; end_outline.py), each checked on the image (its U's score at
+    least `min_hypothesis_score`) and then fitted, read and scored as the finder does its own (steps
+    3–5) without the search for it (steps 1–2): for a tracker that knows each end's outline from the
+    previous frame, so the same image gives the same outline whatever the prediction."""
+    s = settings or ParlourCandidateSettings()
+    gray = as_gray(image)
+    g = Gradients(gray)
+    guesses = []
+    for outline in outlines:
+        th = np.asarray(outline, dtype=np.float64).reshape(6)
+        score, _, _ = u_scores(g, th[None, :2], th[2:3], th[3:4], th[4:5], th[5:6], s)
+        guesses.append(th if float(score[0]) >= s.min_hypothesis_score else None)
+    return _candidates(gray, g, [(float(th[0]), float(th[1]), float(th[2])) for th in guesses if th is not None], s,
+                       first_guesses=[th for th in guesses if th is not None])
+
+
 def _candidates(gray: NDArray[np.uint8], g: Gradients, seeds: list[tuple[float, float, float]],
-                s: ParlourCandidateSettings) -> list[TipCandidate]:
-    """Each seed (u, v, R) rounded into an end (steps 2–5), the ends kept as candidates."""
+                s: ParlourCandidateSettings, first_guesses: list[NDArray[np.float64]] | None = None
+                ) -> list[TipCandidate]:
+    """Each seed (u, v, R) rounded into an end (steps 2–5; from its U's first guess instead of the
+    search when `first_guesses` are given, one per seed), the ends kept as candidates."""
     found: list[dict[str, float]] = []
-    for u0, v0, radius0 in seeds:
+    for k, (u0, v0, radius0) in enumerate(seeds):
         # a proposal inside an end already found is that end again (its highlight, its rim)
         if any(math.hypot(u0 - e["u"], v0 - e["v"]) < s.skip_inside * e["R"] for e in found):
             continue
-        end = _refine(g, u0, v0, radius0, s)
+        end = _refine(g, u0, v0, radius0, s) if first_guesses is None else _round_end(g, first_guesses[k], s)
         if end is not None and end["score"] >= s.min_score and not _has_hole(gray, end["u"], end["v"], end["R"], s):
             found.append(end)
     found.sort(key=lambda e: -e["score"])

@@ -109,6 +109,10 @@ WATCH = os.environ.get("MOTHERSHIP_BENCH_EXECUTOR_WATCH", "vision")
 TEATS = os.environ.get("MOTHERSHIP_BENCH_EXECUTOR_TEATS", "clicks")
 SCENE = os.environ.get("MOTHERSHIP_BENCH_EXECUTOR_SCENE", "lab")
 DETECT_FRAME_ID = 3_000_000_000
+# MOTHERSHIP_BENCH_EXECUTOR_TRACE=1: each record (in the dump) also keeps what the tracker gave per
+# pair and the world's tips on a 20 Hz grid over the job, for replaying the teat track's prediction
+# offline (scoring data only: nothing in a job reads it).
+TRACE = bool(os.environ.get("MOTHERSHIP_BENCH_EXECUTOR_TRACE"))
 CAMERA_PERIOD_S = 1.0 / 15.0      # the console's camera rate (15 fps)
 TRACKER_LATENCY_S = 0.08          # exposure + transfer + the tracker's ~10 ms (as the truth watch's 80 ms)
 # The job states whose decisions read the watch (server/executor/safety.py: fresh teats while
@@ -238,7 +242,7 @@ def _run_cow(lab: Any, executor: JobExecutor, limits: MotionLimits, schedule: st
     if WATCH == "vision":  # the console's live tracker on frames rendered on this lab's clock
         tracking = OnDemandTracking(lab.stereo, lambda: lab.rig, lab.clock, period_s=CAMERA_PERIOD_S,
                                     latency_s=TRACKER_LATENCY_S,
-                                    wanted=lambda: executor.state()["job_state"] in WATCHED_PHASES)
+                                    wanted=lambda: executor.state()["job_state"] in WATCHED_PHASES, scene=SCENE)
         watch = tracking.watch
     else:  # MOTHERSHIP_BENCH_EXECUTOR_WATCH=truth: the world's tips 80 ms late + 0.5 mm (the old bench)
         tracking, watch = None, sim_teat_watch(world, lab.clock, sigma_mm=0.5, seed=cow)
@@ -280,6 +284,8 @@ def _run_cow(lab: Any, executor: JobExecutor, limits: MotionLimits, schedule: st
                   seen_at_s=round(seen_at, 4), **_cow_motion(world.cow, start, steps, planned.get("reattach")))
     if tracking is not None:
         record["tracker"] = _tracker_against_truth(world, tracking, steps)
+        if TRACE:
+            record["trace"] = _trace(world, tracking, job["steps"], start)
     if job["state"] != "done" and executor.state()["latched_by"]:
         _recover(lab, executor, limits)
     return record
@@ -293,7 +299,7 @@ def _tracker_against_truth(world: Any, tracking: Any, steps: dict[str, dict[str,
     errors: list[list[float]] = []
     views: list[str] = []
     lost = seen = 0
-    for t, tips, measured, tip_views in tracking.pairs:
+    for t, tips, measured, tip_views, _sigma in tracking.pairs:
         truth = world.true_tips_robot(t)
         for i in range(4):
             if measured[i]:
@@ -305,6 +311,17 @@ def _tracker_against_truth(world: Any, tracking: Any, steps: dict[str, dict[str,
     span = (tracking.pairs[-1][0] - tracking.pairs[0][0]) if len(tracking.pairs) > 1 else 0.0
     return {"errors_mm": errors, "views": views, "lost_before_approach": lost, "tips_before_approach": seen,
             "pairs": len(tracking.pairs), "span_s": round(span, 3)}
+
+
+def _trace(world: Any, tracking: Any, job_steps: list[dict[str, Any]], start_s: float) -> dict[str, Any]:
+    """Scoring data for offline replays (TRACE): each pair's (t, tips, σ, measured) and the true tips on a grid."""
+    ends = [s.get("ended_s") for s in job_steps if s.get("ended_s") is not None]
+    end_s = max(ends) if ends else start_s
+    grid = np.arange(start_s, end_s + 1e-9, 0.05)
+    return {"pairs": [[round(t, 4), np.round(tips, 4).tolist(), np.round(sigma, 4).tolist(), measured.tolist()]
+                      for t, tips, measured, _views, sigma in tracking.pairs],
+            "truth": [[round(float(t), 4), np.round(world.true_tips_robot(float(t)), 4).tolist()] for t in grid],
+            "steps": [[s["name"], s.get("started_s"), s.get("ended_s")] for s in job_steps]}
 
 
 def _tracker_figures(rows: list[dict[str, Any]]) -> list[Figure]:

@@ -262,3 +262,35 @@ def test_a_tip_hidden_from_the_start_is_carried_by_the_other_three():
     only_two.start(TIPS_CAMERA_MM, START_COV, 0.0)
     out = _follow(only_two, path[:10], hide={k: {"left": [2, 3], "right": [2, 3]} for k in range(10)})[-1]
     np.testing.assert_allclose(out.tips_mm, TIPS_CAMERA_MM, atol=1e-9)  # two are not enough to start: held
+
+
+def test_two_tips_outside_one_image_start_from_the_two_in_both_and_the_other_two_lines_of_sight():
+    """A cow standing with two tips outside the right image from the start (the operator clicked them
+    in the left one only): the filter starts from the two stereo tips and the other two's lines of
+    sight, and follows all four; with those two seen nowhere it does not start."""
+    path = _sway(30)
+    tracker = StereoTipTracker(RIG)
+    tracker.start(TIPS_CAMERA_MM, START_COV, 0.0)
+    outputs = _follow(tracker, path, hide={k: {"right": [2, 3]} for k in range(30)})
+    assert tracker.filter_started
+    last = outputs[-1]
+    assert last.measured.all() and last.views == ["stereo", "stereo", "left", "left"], last.lost_reasons
+    error = last.tips_mm - path[-1]
+    assert np.abs(error[:2]).max() < 0.3, error
+    # the two seen in one image: across its lines of sight as well as stereo, the depth near the start's
+    assert np.linalg.norm(error[2:], axis=1).max() < 1.7, error
+    nowhere = StereoTipTracker(RIG)
+    nowhere.start(TIPS_CAMERA_MM, START_COV, 0.0)
+    _follow(nowhere, path[:10], hide={k: {"left": [2, 3], "right": [2, 3]} for k in range(10)})
+    assert nowhere.started and not nowhere.filter_started
+
+
+def test_tips_each_seen_by_one_camera_follow_the_sway_in_depth_too_by_the_udders_shift():
+    """The same approach as above: the four lines of sight together fix the udder's shift in all three
+    axes (core/vision/udder_shift.py), so the depth follows the sway too, not only the sideways."""
+    path = _sway(45)
+    tracker = StereoTipTracker(RIG, lost_limit_s=0.5)
+    tracker.start(TIPS_CAMERA_MM, START_COV, 0.0)
+    outputs = _follow(tracker, path, hide={k: {"left": [2, 3], "right": [0, 1]} for k in range(15, 45)})
+    worst = max(float(np.linalg.norm(outputs[k].tips_mm - path[k], axis=1).max()) for k in range(20, 45))
+    assert worst < 0.6, worst   # held depth alone: 1.55 mm at the sway's peak

@@ -24,8 +24,8 @@ def _tracking_of(console, selection: dict, what: str) -> dict:
                     timeout_s=60.0, what=what, poll_s=0.1)
 
 
-def _select_true_tips(console, seed: int, tag: str) -> dict:
-    assert call(console, "POST", "/api/v1/sim/cow", body={"seed": seed}).status_code == 200
+def _select_true_tips(console, seed: int, tag: str, scene: str = "lab") -> dict:
+    assert call(console, "POST", "/api/v1/sim/cow", body={"seed": seed, "scene": scene}).status_code == 200
     assert call(console, "POST", f"/api/v1/cows/{tag}/arrive").status_code == 200
     before = console.frame_id()  # rendered, perhaps, before she came in: click on a pair of her
     frame_id = wait_for(lambda: console.frame_id() > before + 1 and console.frame_id(), timeout_s=30.0,
@@ -56,6 +56,27 @@ def test_after_a_selection_every_new_pair_is_measured_on_the_holes(console):
     assert np.all(np.array(first["sigma_mm"]) < 1.0) and first["age_s"] == [0.0] * 4
     assert later["rate_hz"] > 0 and later["latency_ms"] > 0 and later["time_s"] > first["time_s"]
     assert first["time_s"] > selection["timestamp_s"]  # newer pairs than the clicked one
+
+
+def test_in_the_parlour_every_new_pair_is_measured_on_the_rounded_ends(console):
+    """The console's detect_scene "parlour" and a cow drawn in the parlour (teats with no hole): the
+    tracker started by the selection measures each teat's rounded end, within a few pixels of the
+    true tip (the detector's parlour tips are within 10 px; the hole's 1 px does not apply)."""
+    settings = console.services.settings
+    try:
+        settings.detect_scene = "parlour"
+        selection = _select_true_tips(console, 21, "TRACK-PARLOUR", scene="parlour")
+        first = _tracking_of(console, selection, "a tracked parlour pair with all four tips measured")
+        truth = call(console, "GET", f"/api/v1/sim/projections?frame_id={first['frame_id']}", "viewer").json()
+    finally:   # the lab's scene and a lab cow again, for the tests after this one
+        settings.detect_scene = "lab"
+        assert call(console, "POST", "/api/v1/sim/cow", body={"seed": 3, "scene": "lab"}).status_code == 200
+    assert first["scene"] == "parlour" and first["views"] == ["stereo"] * 4, first["lost_reasons"]
+    error_px = np.concatenate([np.linalg.norm(np.array(first["pixels"][side]) - np.array(truth[side]), axis=1)
+                               for side in ("left", "right")])
+    assert np.all(error_px < 6.0), error_px
+    # an end's tip is less sure than a hole's: its σ is wider than the lab's 1 mm bound, not unbounded
+    assert np.all(np.array(first["sigma_mm"]) < 3.0)
 
 
 def test_the_3d_view_draws_the_tracked_tips(console):
