@@ -6,6 +6,11 @@ calibration's T_robot_camera, check the four tips against the cow's stored patte
 (core/misid/pattern_check.py — repair one misidentified teat, refuse two), then place the
 effector (core/placement.py). Pure computation on its inputs; no devices, no I/O.
 
+`SelectionResult.teats` are the measurements, `SelectionResult.estimates` the final estimate of
+each teat (what the placement used): a teat the pattern check repaired is its pattern prediction
+there (`source == "repaired"`, its measurement kept in `measured_robot_mm`), a relabelled one the
+measurement that turned out to be that teat.
+
 A teat not visible in one image (outside it, or hidden by a leg) is a row of NaN in that
 image's pixels. With the cow's stored pattern the pattern's pose is fitted to every click made
 (core/pattern_fit.py) and that teat is placed from it (`TeatEstimate.source == "pattern"`, its
@@ -18,7 +23,7 @@ click σ) are refused as a misidentification would be.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -45,8 +50,11 @@ PATTERN_FIT_MAX_RMS_SIGMA = 4.0
 class TeatEstimate:
     """One teat: camera_mm / robot_mm (3,), sigma_mm (3,) 1σ per robot axis, covariance_robot_mm2
     (3, 3), residual_px (2,) reprojection error in the left and right image (NaN where it was not
-    clicked); source: "stereo" (clicked in both images, triangulated) or "pattern" (placed from
-    the cow's stored pattern fitted to the clicks)."""
+    clicked; for a repaired teat, how far its clicks are from where the repair puts it);
+    source: "stereo" (clicked in both images, triangulated), "pattern" (placed from the cow's
+    stored pattern fitted to the clicks) or "repaired" (measured, but the pattern check found it
+    misidentified and replaced it with her pattern's prediction);
+    measured_robot_mm (3,): where the triangulation put it (None: not triangulated, "pattern")."""
 
     teat: int
     camera_mm: NDArray[np.float64]
@@ -55,13 +63,16 @@ class TeatEstimate:
     covariance_robot_mm2: NDArray[np.float64]
     residual_px: NDArray[np.float64]
     source: str = "stereo"
+    measured_robot_mm: NDArray[np.float64] | None = None
 
 
 @dataclass(frozen=True, eq=False)
 class SelectionResult:
-    """teats: the four measured estimates; tips_robot_mm (4, 3): what the placement used (the
-    measured tips, relabelled or with one teat repaired when the verdict says so); misid: the
-    verdict, or None when the cow has no stored pattern; placement: reachable or not and why."""
+    """teats: the four measured estimates, in the order clicked; tips_robot_mm (4, 3): what the
+    placement used (the measured tips, relabelled or with one teat repaired when the verdict says
+    so); estimates: the final estimate of each teat 1–4, `estimates[i].robot_mm == tips_robot_mm[i]`
+    with its covariance (module docstring); misid: the verdict, or None when the cow has no stored
+    pattern; placement: reachable or not and why."""
 
     frame_id: int | None
     teats: tuple[TeatEstimate, ...]
@@ -73,6 +84,7 @@ class SelectionResult:
     # Where the tips used (after any relabelling or repair) fall in each image: (4, 2) per side,
     # NaN for a tip behind a camera. The console draws them back onto both feeds.
     reprojected_px: dict[str, NDArray[np.float64]]
+    estimates: tuple[TeatEstimate, ...]
 
     @property
     def usable(self) -> bool:
@@ -108,7 +120,7 @@ def estimate_selection(rig: StereoRig, effector: EffectorConstants, pixels_left:
     covariance_robot = np.einsum("ij,njk,lk->nil", R, result.covariance_mm2, R)
     teats = tuple(
         TeatEstimate(teat, result.points_mm[i].copy(), robot[i].copy(), np.sqrt(np.diag(covariance_robot[i])),
-                     covariance_robot[i].copy(), result.residual_px[i].copy())
+                     covariance_robot[i].copy(), result.residual_px[i].copy(), "stereo", robot[i].copy())
         for i, teat in enumerate(TEAT_IDS)
     )
     verdict = None
@@ -118,8 +130,38 @@ def estimate_selection(rig: StereoRig, effector: EffectorConstants, pixels_left:
         if verdict.tips_mm is not None:
             tips = np.asarray(verdict.tips_mm, dtype=np.float64)
     placement = plan_placement(tips, effector, clearance_mm=clearance_mm)
+    reprojected = reproject_tips(rig, tips)
+    estimates = final_estimates(teats, tips, verdict, T, {"left": left, "right": right}, reprojected)
     return SelectionResult(frame_id, teats, tips.copy(), verdict, placement, method, float(sigma_px),
-                           reproject_tips(rig, tips))
+                           reprojected, estimates)
+
+
+def final_estimates(measured: tuple[TeatEstimate, ...], tips_robot_mm: NDArray[np.float64],
+                    verdict: MisidVerdict | None, T_robot_camera: NDArray[np.float64],
+                    clicks: dict[str, NDArray[np.float64]],
+                    reprojected_px: dict[str, NDArray[np.float64]]) -> tuple[TeatEstimate, ...]:
+    """Each teat's final estimate from the four measurements and the pattern check's verdict:
+    teat i is measurement `verdict.permutation[i]` (relabelled), or, for the repaired teat, her
+    pattern's prediction with the verdict's covariance (its residual: its clicks against where
+    the repair reprojects). No verdict, or a rejection: the measurements as they are."""
+    if verdict is None or verdict.tips_mm is None:
+        return measured
+    T_camera_robot = np.linalg.inv(T_robot_camera)
+    out = []
+    for i, teat in enumerate(TEAT_IDS):
+        source = measured[int(verdict.permutation[i])]
+        if verdict.status == "repaired" and verdict.repaired_teat == teat:
+            tip = np.asarray(tips_robot_mm[i], dtype=np.float64).copy()
+            cov = (source.covariance_robot_mm2 if verdict.repaired_cov_mm2 is None
+                   else np.asarray(verdict.repaired_cov_mm2, dtype=np.float64))
+            k = int(verdict.permutation[i])
+            residual = np.array([float(np.linalg.norm(reprojected_px[side][i] - clicks[side][k]))
+                                 for side in ("left", "right")])
+            out.append(TeatEstimate(teat, transform_points(T_camera_robot, tip[None])[0], tip, np.sqrt(np.diag(cov)),
+                                    cov.copy(), residual, "repaired", source.measured_robot_mm))
+        else:
+            out.append(replace(source, teat=teat))
+    return tuple(out)
 
 
 def _clicks(name: str, pixels: ArrayLike) -> NDArray[np.float64]:
@@ -161,7 +203,7 @@ def _estimate_with_pattern(rig: StereoRig, effector: EffectorConstants, left: ND
             cov = R @ stereo.covariance_mm2[n] @ R.T
             tips[i] = stereo_robot[n]
             teats.append(TeatEstimate(teat, stereo.points_mm[n].copy(), stereo_robot[n].copy(), np.sqrt(np.diag(cov)),
-                                      cov, stereo.residual_px[n].copy(), "stereo"))
+                                      cov, stereo.residual_px[n].copy(), "stereo", stereo_robot[n].copy()))
         else:
             cov = np.asarray(fit.covariance_robot_mm2[i], dtype=np.float64) + PATTERN_SIGMA_MM**2 * np.eye(3)
             residual = np.array([fit.residual_px["left"][i], fit.residual_px["right"][i]], dtype=np.float64)
@@ -180,8 +222,9 @@ def _estimate_with_pattern(rig: StereoRig, effector: EffectorConstants, left: ND
                                      f"(RMS {fit.rms_px:.2f} px)", tips.copy(),
                                T_robot_cluster=np.asarray(fit.T_robot_cluster, dtype=np.float64))
     placement = plan_placement(tips, effector, clearance_mm=clearance_mm)
+    # the fit is the pattern check of this path: the teats as estimated are the final ones
     return SelectionResult(frame_id, tuple(teats), tips.copy(), verdict, placement, method, float(sigma_px),
-                           reproject_tips(rig, tips))
+                           reproject_tips(rig, tips), tuple(teats))
 
 
 def reproject_tips(rig: StereoRig, tips_robot_mm: ArrayLike) -> dict[str, NDArray[np.float64]]:
@@ -240,19 +283,24 @@ def placement_to_json(placement: Placement) -> dict[str, Any]:
 
 
 def selection_to_json(result: SelectionResult) -> dict[str, Any]:
+    """Each teat: its final estimate (`robot_mm`, `sigma_mm`, `camera_mm`; equal to `tips_robot_mm`),
+    its raw measurement (`measured_robot_mm`, null when not triangulated) and `source`."""
     # each quantity of the four teats rounded as one array (a rounding per value costs more than the rest)
-    camera = _list([t.camera_mm for t in result.teats])
-    robot = _list([t.robot_mm for t in result.teats])
-    sigma = _list([t.sigma_mm for t in result.teats], 4)
+    final = result.estimates
+    camera = _list([t.camera_mm for t in final])
+    robot = _list([t.robot_mm for t in final])
+    sigma = _list([t.sigma_mm for t in final], 4)
+    measured = [None if t.measured_robot_mm is None else _list(t.measured_robot_mm) for t in final]
     return {
         "frame_id": result.frame_id,
         "method": result.method,
         "sigma_px": result.sigma_px,
         "teats": [
-            {"id": t.teat, "camera_mm": camera[i], "robot_mm": robot[i], "sigma_mm": sigma[i],
+            {"id": t.teat, "camera_mm": camera[i], "robot_mm": robot[i], "measured_robot_mm": measured[i],
+             "sigma_mm": sigma[i],
              "residual_px": [None if not math.isfinite(r) else round(r, 4) for r in t.residual_px.tolist()],
              "source": t.source}
-            for i, t in enumerate(result.teats)
+            for i, t in enumerate(final)
         ],
         "tips_robot_mm": _list(result.tips_robot_mm),
         "misidentification": verdict_to_json(result.misid),

@@ -1,10 +1,12 @@
-"""Fan-out of console events to WebSocket clients: `{"type": ..., "data": ...}` (issue 6).
+"""Fan-out of console events to WebSocket clients: `{"type": ..., "data": ..., "t": ...}` (issue 6).
 
 Types: "state" (device state: ≥ 10 Hz while a job runs), "job" (job started/step/finished),
-"selection", "fault", "estop", "reset", "cow", "frozen", "hello". Publishers may be any thread (the executor's, the
-grabber's); each subscriber has a small bounded queue on the server's event loop. A client that
-cannot keep up loses its *oldest* queued messages (state is superseded by the next one anyway),
-so the server never accumulates memory for a slow client. The last events are kept for the
+"selection", "fault", "estop", "reset", "cow", "frozen", "control", "auto_apply", "device",
+"calibration", "experiment", "hello", "pong" — each message and its data defined once in
+server/schemas.py (`WS_MESSAGES`; a type not defined there is refused). Publishers may be any
+thread (the executor's, the grabber's); each subscriber has a small bounded queue on the server's
+event loop. A client that cannot keep up loses its *oldest* queued messages (state is superseded
+by the next one anyway), so the server never accumulates memory for a slow client. The last events are kept for the
 dashboard's event log (`recent()`).
 """
 
@@ -19,6 +21,8 @@ from collections import deque
 from typing import Any
 
 import numpy as np
+
+from server.schemas import ws_message
 
 __all__ = ["EventBus", "Subscription", "as_plain", "jsonable"]
 
@@ -100,7 +104,7 @@ class EventBus:
     def publish(self, type_: str, data: Any, *, keep: bool = True, plain: bool = False) -> None:
         """Send to every subscriber (from any thread). `keep`: remember it in `recent()` (state is not kept);
         `plain`: data is already plain JSON types."""
-        message = {"type": type_, "data": data if plain else jsonable(data), "t": time.time()}
+        message = ws_message(type_, data if plain else jsonable(data), time.time())
         text = json.dumps(message, allow_nan=False)
         with self._lock:
             if keep:

@@ -31,6 +31,7 @@ CSV_COLUMNS = (
     "u_left_raw", "v_left_raw", "u_left", "v_left", "u_right_raw", "v_right_raw", "u_right", "v_right",
     "x_camera_mm", "y_camera_mm", "z_camera_mm", "x_robot_mm", "y_robot_mm", "z_robot_mm",
     "sigma_x_mm", "sigma_y_mm", "sigma_z_mm", "residual_left_px", "residual_right_px",
+    "source", "x_measured_robot_mm", "y_measured_robot_mm", "z_measured_robot_mm",
     "misidentification", "reachable", "detail",
 )
 
@@ -103,7 +104,10 @@ def _selection_rows(base: dict[str, Any], data: dict[str, Any]) -> list[dict[str
         row["u_left"], row["v_left"] = _pixel(left.get("used"), index)
         row["u_right_raw"], row["v_right_raw"] = _pixel(right.get("raw"), index)
         row["u_right"], row["v_right"] = _pixel(right.get("used"), index)
-        for prefix, key in (("camera", "camera_mm"), ("robot", "robot_mm")):
+        # robot_mm: the final estimate (a repaired teat where her pattern puts it); measured_robot_mm: the
+        # triangulation (blank for a teat placed from her pattern); source: stereo | pattern | repaired
+        row["source"] = teat.get("source", "")
+        for prefix, key in (("camera", "camera_mm"), ("robot", "robot_mm"), ("measured_robot", "measured_robot_mm")):
             values = teat.get(key) or ["", "", ""]
             for axis, value in zip("xyz", values):
                 row[f"{axis}_{prefix}_mm"] = value

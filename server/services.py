@@ -129,8 +129,10 @@ class Services:
         if tracker.cow_tag != tag:
             tracker.restart(tag)
         try:
-            return jsonable(tracker.update(np.asarray([t.robot_mm for t in result.teats]),
-                                           np.asarray([t.covariance_robot_mm2 for t in result.teats]), float(time_s)))
+            # the final estimates (a repaired teat where her pattern puts it, not the wrong pick)
+            return jsonable(tracker.update(np.asarray([t.robot_mm for t in result.estimates]),
+                                           np.asarray([t.covariance_robot_mm2 for t in result.estimates]),
+                                           float(time_s)))
         except ValueError as error:  # a degenerate measurement must not fail the selection itself
             log.warning("teat tracker refused the selection: %s", error)
             return None
@@ -144,6 +146,7 @@ class Services:
         """The executor's callback (its thread): record at once, then fan out."""
         data = jsonable(event if isinstance(event, dict) else getattr(event, "__dict__", {"event": str(event)}))
         kind = str(data.get("type") or data.get("kind") or "job")
+        _check_executor_event(kind, data)
         job_id = data.get("job_id")
         if kind == "state":  # the job's state changed; the monitor's state messages carry it
             self.monitor_nudge()
@@ -281,7 +284,7 @@ class Services:
         if self.live is not None:
             try:  # from now on the tips are measured again in every new pair (server/live_tracking.py)
                 with phases("follow"):
-                    self.live.follow(result.tips_robot_mm, [t.covariance_robot_mm2 for t in result.teats],
+                    self.live.follow(result.tips_robot_mm, [t.covariance_robot_mm2 for t in result.estimates],
                                      float(pair.left.timestamp_s), pair.frame_id, tag)
             except ValueError as error:
                 self.live.stop_following(f"cannot track this selection: {error}")
@@ -294,8 +297,8 @@ class Services:
             self.bus.publish("selection", body, plain=True)
         if self.scene3d is not None:
             try:  # drawn on the scene's own thread: the request does not wait for viser
-                self.scene3d.post_teat_estimates(np.asarray([t.robot_mm for t in result.teats]),
-                                                 [t.covariance_robot_mm2 for t in result.teats])
+                self.scene3d.post_teat_estimates(np.asarray([t.robot_mm for t in result.estimates]),
+                                                 [t.covariance_robot_mm2 for t in result.estimates])
             except Exception:  # noqa: BLE001 - the 3D view must never break a selection
                 log.exception("scene3d could not draw the estimates")
         return body
@@ -401,6 +404,25 @@ class Services:
             except Exception:  # noqa: BLE001
                 pass
         return state
+
+
+def _check_executor_event(kind: str, data: dict[str, Any]) -> None:
+    """The boundary with the executor: its event against its definition (server/schemas.py
+    `ExecutorEvent`). A mismatch is logged, once per kind, and the event still goes out as it came:
+    what the executor says is never dropped."""
+    from pydantic import ValidationError  # noqa: PLC0415
+
+    from server.schemas import EXECUTOR_EVENT  # noqa: PLC0415
+
+    try:
+        EXECUTOR_EVENT.validate_python(data)
+    except ValidationError as error:
+        if kind not in _MISMATCHED_EVENTS:
+            _MISMATCHED_EVENTS.add(kind)
+            log.warning("executor event %r does not match its definition in server/schemas.py: %s", kind, error)
+
+
+_MISMATCHED_EVENTS: set[str] = set()
 
 
 class StateMonitor:

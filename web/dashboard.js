@@ -270,7 +270,9 @@ async function devicesAction(path, label) {
 function summarise(type, data) {
   if (data == null) return "";
   if (type === "selection") {
-    const tips = (data.teats || []).map((t) => `${t.id}: ${(t.robot_mm || []).map((x) => fmt(x, 1)).join(", ")}`).join(" | ");
+    // robot_mm is each teat's final estimate; a teat not triangulated as clicked says why (pattern, repaired)
+    const tips = (data.teats || []).map((t) => `${t.id}${t.source && t.source !== "stereo" ? ` (${t.source})` : ""}: `
+      + `${(t.robot_mm || []).map((x) => fmt(x, 1)).join(", ")}`).join(" | ");
     return `frame ${data.frame_id} · ${tips} · ${data.usable ? "usable" : "no valid plan"}`;
   }
   if (type === "job") {

@@ -473,7 +473,8 @@ function drawOverlay(cam) {
     }
     if (est) {
       const r = 9 * px;
-      const fromPattern = sourceOf(i) === "pattern";
+      // placed from her pattern, or repaired from it (the click was misidentified): not where a click put it
+      const fromPattern = ["pattern", "repaired"].includes(sourceOf(i));
       const g = svg("g", { class: `estimate t${i + 1}${fromPattern ? " pattern" : ""}` });
       // A teat placed from the stored pattern: dashed, in the warning colour (nothing was clicked for it here).
       g.append(svg("rect", { x: est[0] - r, y: est[1] - r, width: 2 * r, height: 2 * r, fill: "none",
@@ -521,7 +522,7 @@ function residualOf(i, cam) {
   return Number.isFinite(r) ? r : null;
 }
 
-// "stereo" or "pattern" for teat index i in the last selection (null before one).
+// "stereo", "pattern" or "repaired" for teat index i in the last selection (null before one).
 function sourceOf(i) {
   const teats = (state.selection && state.selection.teats) || [];
   const teat = teats.find((t) => (t.id || t.teat) === i + 1);
@@ -627,6 +628,7 @@ function renderSelection(response) {
   body.replaceChildren();
   const placement = response.placement || null;
   const patternTeats = [];
+  const repairedTeats = [];
   for (const teat of response.teats || []) {
     const id = teat.id || teat.teat;
     const p = teat.robot_mm || [];
@@ -644,8 +646,13 @@ function renderSelection(response) {
     if (source === "pattern") {
       sourceCell.title = `placed from her stored teat pattern${unseen.length ? ` (not visible in the ${unseen.join(" and ")} image)` : ""}`;
       patternTeats.push(`teat ${id}${unseen.length ? ` (not visible in the ${unseen.join(" and ")} image)` : ""}`);
+    } else if (source === "repaired") {
+      // robot_mm is where her pattern puts it; measured_robot_mm is where the (misidentified) clicks put it
+      const measured = Array.isArray(teat.measured_robot_mm) ? teat.measured_robot_mm.map((x) => fmt(x, 1)).join(", ") : "?";
+      sourceCell.title = `misidentified: the clicks measured (${measured}) mm; replaced by her stored pattern's prediction`;
+      repairedTeats.push(`teat ${id} (measured at ${measured} mm)`);
     }
-    body.append(el("tr", { class: `t${id}${source === "pattern" ? " from-pattern" : ""}` },
+    body.append(el("tr", { class: `t${id}${source === "pattern" || source === "repaired" ? " from-pattern" : ""}` },
       el("td", { text: String(id) }),
       el("td", { class: "num", text: p.map((x) => fmt(x, 1)).join(", ") }),
       el("td", { class: "num", text: sigmaText(teat.sigma_mm) }),
@@ -654,9 +661,11 @@ function renderSelection(response) {
       el("td", { class: reachClass, text: reach })));
   }
   const sourcesNode = document.getElementById("sources");
-  sourcesNode.textContent = patternTeats.length
-    ? `Placed from her stored pattern, not triangulated: ${patternTeats.join(", ")}.` : "";
-  sourcesNode.className = `status${patternTeats.length ? " warn" : ""}`;
+  sourcesNode.textContent = [
+    patternTeats.length ? `Placed from her stored pattern, not triangulated: ${patternTeats.join(", ")}.` : "",
+    repairedTeats.length ? `Repaired from her stored pattern (misidentified): ${repairedTeats.join(", ")}.` : "",
+  ].filter(Boolean).join(" ");
+  sourcesNode.className = `status${patternTeats.length || repairedTeats.length ? " warn" : ""}`;
   const misid = response.misid || response.misidentification || response.verdict;
   const misidNode = document.getElementById("misid");
   if (misid == null) {

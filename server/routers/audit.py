@@ -8,34 +8,15 @@ control_take, control_release), its target and details. A session's entries are 
 
 from __future__ import annotations
 
-from typing import Annotated, Any
+from typing import Annotated
 
 from fastapi import APIRouter, Query
-from pydantic import BaseModel, Field
 
 from server.auth import Admin
 from server.routers.deps import ServicesDep
+from server.schemas import AuditEntry, AuditPage
 
 router = APIRouter(tags=["audit"])
-
-
-class AuditEntry(BaseModel):
-    id: int
-    at: str = Field(description="ISO 8601 UTC")
-    session_id: int | None
-    token_id: int | None
-    actor: str | None
-    role: str | None
-    action: str
-    target: str | None
-    detail: dict[str, Any]
-
-
-class AuditPage(BaseModel):
-    total: int
-    limit: int
-    offset: int
-    entries: list[AuditEntry]
 
 
 @router.get("/audit")

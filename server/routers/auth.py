@@ -13,46 +13,16 @@ Creations and revocations are in the audit log.
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Annotated
 
 from fastapi import APIRouter, HTTPException, Path, Request, Response
-from pydantic import BaseModel, ConfigDict, Field
 
 from server.auth import Admin, Viewer
 from server.control import announce
 from server.routers.deps import ServicesDep
+from server.schemas import CreatedToken, Me, NewToken, Revoked, SignedOut, SignIn, TokenInfo, TokenList
 
 router = APIRouter(prefix="/auth", tags=["auth"])
-
-
-class SignIn(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    token: str = Field(min_length=1, max_length=200)
-
-
-class NewToken(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    role: Literal["viewer", "operator", "admin"]
-    name: str | None = Field(default=None, max_length=64)
-
-
-class TokenInfo(BaseModel):
-    id: int
-    name: str
-    role: Literal["viewer", "operator", "admin"]
-    created_at: str
-    revoked_at: str | None
-    active: bool
-
-
-class TokenList(BaseModel):
-    tokens: list[TokenInfo]
-
-
-class Revoked(BaseModel):
-    token: TokenInfo
-    revoked_now: bool = Field(description="false: it was revoked already")
-    lost_control: bool = Field(description="it held control of the robot, now no one does")
 
 
 def _info(row: dict) -> TokenInfo:
@@ -65,7 +35,7 @@ def _client(request: Request) -> str:
     return request.client.host if request.client is not None else "unknown"
 
 
-@router.post("/signin")
+@router.post("/signin", response_model=Me)
 def signin(body: SignIn, request: Request, response: Response, services: ServicesDep) -> dict:
     limit, client = services.signin_limit, _client(request)
     wait_s = limit.retry_after_s(client)
@@ -82,18 +52,18 @@ def signin(body: SignIn, request: Request, response: Response, services: Service
     return {"name": principal.name, "role": principal.role}
 
 
-@router.post("/signout")
+@router.post("/signout", response_model=SignedOut)
 def signout(response: Response, services: ServicesDep) -> dict:
     response.delete_cookie(services.settings.cookie_name, path="/", httponly=True, samesite="strict")
     return {"signed_out": True}
 
 
-@router.get("/me")
+@router.get("/me", response_model=Me)
 def me(principal: Viewer) -> dict:
     return {"name": principal.name, "role": principal.role}
 
 
-@router.post("/tokens", status_code=201)
+@router.post("/tokens", status_code=201, response_model=CreatedToken)
 def create_token(body: NewToken, principal: Admin, services: ServicesDep) -> dict:
     token, created = services.tokens.create(body.role, body.name)
     services.recorder.record("token", {"created": created.name, "role": created.role}, actor=principal.name)

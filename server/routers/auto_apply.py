@@ -20,16 +20,16 @@ from __future__ import annotations
 
 import threading
 from datetime import UTC, datetime
-from typing import Annotated, Any
+from typing import Any
 
 from fastapi import APIRouter, HTTPException
 from fastapi.responses import JSONResponse
-from pydantic import BaseModel, ConfigDict, Field
 from starlette.concurrency import run_in_threadpool
 
 from server.auth import Operator, Viewer
 from server.control import require_control
 from server.routers.deps import ServicesDep
+from server.schemas import AutoApplied, AutoApply, AutoApplySetting
 from server.services import BadInput, Services
 
 router = APIRouter(prefix="/teats", tags=["selection"])
@@ -40,24 +40,17 @@ NEW_PAIR_TIMEOUT_S = 10.0  # wall time: the grabber's own pace, when the cameras
 _ONE_AT_A_TIME = threading.Lock()
 
 
-class AutoApply(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    enabled: bool
-    min_score: Annotated[float | None, Field(gt=0, le=1, allow_inf_nan=False, description=(
-        "apply only when every teat's detection score is at least this (absent: keep the current one)"))] = None
-
-
 def _setting(services: Services) -> dict[str, Any]:
     with services._lock:
         return dict(services.auto_apply)
 
 
-@router.get("/auto_apply")
+@router.get("/auto_apply", response_model=AutoApplySetting)
 def get_auto_apply(principal: Viewer, services: ServicesDep) -> dict[str, Any]:
     return _setting(services)
 
 
-@router.post("/auto_apply")
+@router.post("/auto_apply", response_model=AutoApplySetting)
 def set_auto_apply(body: AutoApply, principal: Operator, services: ServicesDep) -> dict[str, Any]:
     with services._lock:
         before = dict(services.auto_apply)
@@ -76,7 +69,7 @@ def set_auto_apply(body: AutoApply, principal: Operator, services: ServicesDep) 
     return after
 
 
-@router.post("/detect_and_apply", status_code=202)
+@router.post("/detect_and_apply", status_code=202, response_model=AutoApplied)
 async def detect_and_apply_route(principal: Operator, services: ServicesDep) -> Any:
     return await run_in_threadpool(detect_and_apply, principal, services)
 

@@ -12,11 +12,13 @@ from typing import Annotated
 
 from fastapi import APIRouter, Depends, HTTPException, Query, Request
 from fastapi.responses import Response
-from pydantic import BaseModel, ConfigDict, Field
 
 from server.auth import Admin, Operator, Viewer
 from server.calibration_service import Busy, CalibrationService, NotFound, calibration_service
 from server.routers.deps import ServicesDep
+from server.schemas import (AutoCapture, BoardDetection, CalibrationCapture, CalibrationCaptures,
+                            CalibrationComparison, CalibrationOverview, CalibrationStatus, CalibrationTask, CaptureBody,
+                            Deleted, RefitBody, RunBody, Saved, SavedList, SaveBody, file_answer)
 
 router = APIRouter(prefix="/calibration", tags=["calibration"])
 
@@ -40,137 +42,98 @@ def _call(fn, *args, **kwargs):
         raise HTTPException(409, str(error)) from None
 
 
-class CaptureBody(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    frame_id: int | None = Field(default=None, ge=0, description="a buffered frame pair; default the latest")
-
-
-class AutoCapture(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    n_pairs: int = Field(default=20, ge=1, le=40)
-    seed: int = Field(default=0, ge=0, le=2**31 - 1)
-
-
-class RunBody(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    capture_ids: list[int] | None = Field(default=None, description="default: every capture")
-    drop_outliers: bool = False
-
-
-class SaveBody(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    run_id: int = Field(ge=1)
-    name: str = Field(min_length=1, max_length=64)
-    overwrite: bool = Field(default=False, description="replace an existing calibration of that name")
-
-
-class MarkerClick(BaseModel):
-    """The operator's click on the marker's dot in BOTH images (pixels, u right, v down)."""
-
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
-    left: tuple[float, float] = Field(description="(u, v) in the left image")
-    right: tuple[float, float] = Field(description="(u, v) in the right image")
-
-
-class RefitBody(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    points: int = Field(default=48, ge=6, le=72, description="robot positions spread through the working volume")
-    visits: int = Field(default=2, ge=1, le=4, description="passes through the cloud (averages the robot's "
-                        "per-move error)")
-    seed: int = Field(default=0, ge=0, le=2**31 - 1)
-    click: MarkerClick | None = Field(default=None, description="the marker's first position, clicked in both "
-                                      "images at the robot's current pose: needed when no camera→robot transform "
-                                      "is current (hardware bring-up); checked to lie inside the images")
-
-
-@router.get("")
+@router.get("", response_model=CalibrationOverview)
 def status(principal: Viewer, calibration: CalibrationDep) -> dict:
     return {**calibration.status(), "saved": calibration.saved(), "runs": calibration.tasks()}
 
 
-@router.get("/detect")
+@router.get("/detect", response_model=BoardDetection)
 def detect(principal: Viewer, calibration: CalibrationDep, cam: Annotated[str, Query()] = "left") -> dict:
     return _call(calibration.detect, cam)
 
 
-@router.get("/captures")
+@router.get("/captures", response_model=CalibrationCaptures)
 def captures(principal: Viewer, calibration: CalibrationDep) -> dict:
     return {"captures": calibration.captures()}
 
 
-@router.post("/captures", status_code=201)
+@router.post("/captures", status_code=201, response_model=CalibrationCapture)
 def capture(principal: Operator, calibration: CalibrationDep, body: CaptureBody | None = None) -> dict:
     return _call(calibration.capture_live, None if body is None else body.frame_id)
 
 
-@router.delete("/captures")
+@router.delete("/captures", response_model=Deleted)
 def clear_captures(principal: Operator, calibration: CalibrationDep) -> dict:
     return {"deleted": calibration.clear_captures()}
 
 
-@router.get("/captures/{capture_id}/thumb.jpg", response_class=Response)
+@router.get("/captures/{capture_id}/thumb.jpg", response_class=Response,
+            responses=file_answer("image/jpeg", "the thumbnail"))
 def thumbnail(capture_id: int, principal: Viewer, calibration: CalibrationDep) -> Response:
     return Response(_call(calibration.thumbnail, capture_id), media_type="image/jpeg",
                     headers={"Cache-Control": "private, max-age=3600"})
 
 
-@router.delete("/captures/{capture_id}")
+@router.delete("/captures/{capture_id}", response_model=Deleted)
 def delete_capture(capture_id: int, principal: Operator, calibration: CalibrationDep) -> dict:
     _call(calibration.delete_capture, capture_id)
     return {"deleted": capture_id}
 
 
-@router.post("/sim/auto-capture", status_code=202)
+@router.post("/sim/auto-capture", status_code=202, response_model=CalibrationTask)
 def auto_capture(body: AutoCapture, principal: Operator, calibration: CalibrationDep) -> dict:
     return _call(calibration.start_sim_capture, body.n_pairs, body.seed).as_dict()
 
 
-@router.post("/runs", status_code=202)
+@router.post("/runs", status_code=202, response_model=CalibrationTask)
 def start_run(principal: Operator, calibration: CalibrationDep, body: RunBody | None = None) -> dict:
     body = body or RunBody()
     return _call(calibration.start_run, body.capture_ids, body.drop_outliers).as_dict()
 
 
-@router.get("/runs/{run_id}")
+@router.get("/runs/{run_id}", response_model=CalibrationTask)
 def run(run_id: int, principal: Viewer, calibration: CalibrationDep) -> dict:
     return _call(calibration.task, run_id).as_dict()
 
 
-@router.get("/runs/{run_id}/plots/{figure}.png", response_class=Response)
+@router.get("/runs/{run_id}/plots/{figure}.png", response_class=Response,
+            responses=file_answer("image/png", "the figure"))
 def plot(run_id: int, figure: str, principal: Viewer, calibration: CalibrationDep) -> Response:
     return Response(_call(calibration.plot, run_id, figure), media_type="image/png")
 
 
-@router.get("/saved")
+@router.get("/saved", response_model=SavedList)
 def saved(principal: Viewer, calibration: CalibrationDep) -> dict:
     return {"saved": calibration.saved(), "active": calibration.active_name}
 
 
-@router.post("/saved", status_code=201)
+@router.post("/saved", status_code=201, response_model=Saved)
 def save(body: SaveBody, principal: Admin, calibration: CalibrationDep) -> dict:
     return _call(calibration.save_run, body.run_id, body.name, principal.name, body.overwrite)
 
 
-@router.post("/saved/{name}/activate")
+@router.post("/saved/{name}/activate", response_model=CalibrationStatus)
 def activate(name: str, principal: Admin, calibration: CalibrationDep, services: ServicesDep) -> dict:
     answer = _call(calibration.activate, name, principal.name)
     services.audit.record(principal, "calibration_activate", target=name, detail={"stale": answer.get("stale")})
     return answer
 
 
-@router.get("/saved/{name}/export.yaml", response_class=Response)
+@router.get("/saved/{name}/export.yaml", response_class=Response,
+            responses=file_answer("application/x-yaml", "OpenCV YAML"))
 def export_yaml(name: str, principal: Viewer, calibration: CalibrationDep) -> Response:
     return Response(_call(calibration.export_yaml, name), media_type="application/x-yaml",
                     headers={"Content-Disposition": f'attachment; filename="{name}.yaml"'})
 
 
-@router.get("/saved/{name}/export.mat", response_class=Response)
+@router.get("/saved/{name}/export.mat", response_class=Response,
+            responses=file_answer("application/x-matlab-data", "the toolbox's Calib_Results_stereo.mat"))
 def export_mat(name: str, principal: Viewer, calibration: CalibrationDep) -> Response:
     return Response(_call(calibration.export_mat, name), media_type="application/x-matlab-data",
                     headers={"Content-Disposition": f'attachment; filename="Calib_Results_stereo_{name}.mat"'})
 
 
-@router.post("/import", status_code=201)
+@router.post("/import", status_code=201, response_model=Saved)
 async def import_file(request: Request, principal: Admin, calibration: CalibrationDep,
                       name: Annotated[str, Query(min_length=1, max_length=64)],
                       filename: Annotated[str, Query(min_length=1, max_length=255,
@@ -186,20 +149,20 @@ async def import_file(request: Request, principal: Admin, calibration: Calibrati
     return _call(calibration.import_file, name, filename, data, overwrite)
 
 
-@router.get("/compare")
+@router.get("/compare", response_model=CalibrationComparison)
 def compare(principal: Viewer, calibration: CalibrationDep, a: Annotated[str, Query()],
             b: Annotated[str | None, Query(description="default: the active calibration")] = None) -> dict:
     return _call(calibration.compare, a, b or calibration.active_name)
 
 
-@router.post("/camera-robot", status_code=202)
+@router.post("/camera-robot", status_code=202, response_model=CalibrationTask)
 def refit(principal: Operator, calibration: CalibrationDep, body: RefitBody | None = None) -> dict:
     body = body or RefitBody()
     click = None if body.click is None else {"left": list(body.click.left), "right": list(body.click.right)}
     return _call(calibration.start_refit, body.points, body.seed, principal.name, body.visits, click).as_dict()
 
 
-@router.post("/camera-robot/keep")
+@router.post("/camera-robot/keep", response_model=CalibrationStatus)
 def keep(principal: Admin, calibration: CalibrationDep, services: ServicesDep) -> dict:
     answer = _call(calibration.keep_transform, principal.name)
     services.audit.record(principal, "calibration_keep", target=calibration.active_name,

@@ -16,22 +16,16 @@ from typing import Annotated
 
 from fastapi import APIRouter, Query, WebSocket, WebSocketDisconnect
 from fastapi.responses import Response, StreamingResponse
-from pydantic import BaseModel, ConfigDict, Field
 from starlette.concurrency import run_in_threadpool
 
 from server.auth import Operator, Viewer
 from server.routers.deps import ServicesDep
 from server.routers.ws import authenticate_ws, close_when_revoked
+from server.schemas import Cameras, Freeze, Frozen, file_answer
 
 router = APIRouter(prefix="/cameras", tags=["cameras"])
 BOUNDARY = "mothershipframe"
-
-
-class Freeze(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    frozen: bool
-    frame_id: int | None = Field(default=None, ge=0, description=(
-        "freeze on this buffered pair (e.g. the one a detection ran on) rather than the newest"))
+FRAME_HEADERS = "headers X-Frame-Id, X-Timestamp-S"
 
 
 def _frame_headers(pair, cam: str) -> dict[str, str]:
@@ -39,7 +33,7 @@ def _frame_headers(pair, cam: str) -> dict[str, str]:
     return {"X-Frame-Id": str(pair.frame_id), "X-Timestamp-S": f"{frame.timestamp_s:.6f}", "Cache-Control": "no-store"}
 
 
-@router.get("")
+@router.get("", response_model=Cameras)
 def cameras(principal: Viewer, services: ServicesDep) -> dict:
     latest = services.hub.latest()
     frozen = services.hub.frozen
@@ -54,7 +48,7 @@ def cameras(principal: Viewer, services: ServicesDep) -> dict:
             "buffered_frame_ids": services.hub.buffered_ids(), "fps": round(services.hub.fps(), 2)}
 
 
-@router.post("/freeze")
+@router.post("/freeze", response_model=Frozen)
 def freeze(body: Freeze, principal: Operator, services: ServicesDep) -> dict:
     try:
         pair = services.hub.freeze(body.frozen, body.frame_id)
@@ -69,7 +63,7 @@ def freeze(body: Freeze, principal: Operator, services: ServicesDep) -> dict:
     return {"frozen": body.frozen, "frame_id": frame_id}
 
 
-@router.get("/{cam}/frame.jpg", response_class=Response)
+@router.get("/{cam}/frame.jpg", response_class=Response, responses=file_answer("image/jpeg", FRAME_HEADERS))
 def frame_jpg(cam: str, principal: Viewer, services: ServicesDep,
               frame_id: Annotated[int | None, Query(ge=0)] = None) -> Response:
     services.camera(cam)
@@ -77,7 +71,7 @@ def frame_jpg(cam: str, principal: Viewer, services: ServicesDep,
     return Response(services.hub.encode_jpeg(pair, cam), media_type="image/jpeg", headers=_frame_headers(pair, cam))
 
 
-@router.get("/{cam}/frame.png", response_class=Response)
+@router.get("/{cam}/frame.png", response_class=Response, responses=file_answer("image/png", FRAME_HEADERS))
 def frame_png(cam: str, principal: Viewer, services: ServicesDep,
               frame_id: Annotated[int | None, Query(ge=0)] = None) -> Response:
     services.camera(cam)
@@ -85,7 +79,9 @@ def frame_png(cam: str, principal: Viewer, services: ServicesDep,
     return Response(pair.encoded(cam, "png"), media_type="image/png", headers=_frame_headers(pair, cam))
 
 
-@router.get("/{cam}/stream", response_class=StreamingResponse)
+@router.get("/{cam}/stream", response_class=StreamingResponse,
+            responses=file_answer(f"multipart/x-mixed-replace; boundary={BOUNDARY}",
+                                           "each part has X-Frame-Id"))
 async def stream(cam: str, principal: Viewer, services: ServicesDep,
                  max_frames: Annotated[int | None, Query(ge=1, le=1_000_000)] = None) -> StreamingResponse:
     """MJPEG (multipart/x-mixed-replace); `max_frames` ends the stream after that many (tests, curl)."""

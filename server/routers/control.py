@@ -9,47 +9,23 @@
 
 from __future__ import annotations
 
-from typing import Literal
-
 from fastapi import APIRouter
-from pydantic import BaseModel, Field
 
 from server.auth import Operator, Principal, Viewer
 from server.control import announce
 from server.routers.deps import ServicesDep
+from server.schemas import ControlState, Holder, You
 from server.services import Services
 
 router = APIRouter(prefix="/control", tags=["control"])
 
 
-class HolderModel(BaseModel):
-    token_id: int
-    name: str
-    role: Literal["viewer", "operator", "admin"]
-    since: str = Field(description="ISO 8601 UTC")
-    taken_by: str = Field(description='"take" (explicitly), or the action that took it: "selection", "apply", ...')
-
-
-class You(BaseModel):
-    token_id: int
-    name: str
-    role: Literal["viewer", "operator", "admin"]
-
-
-class ControlState(BaseModel):
-    holder: HolderModel | None
-    you: You
-    yours: bool = Field(description="you hold control")
-    previous: HolderModel | None = Field(default=None, description="take/release: whom it was taken from or "
-                                                                   "who released it")
-
-
 def _state(services: Services, principal: Principal, previous=None) -> ControlState:
     holder = services.control.holder
-    return ControlState(holder=None if holder is None else HolderModel(**holder.as_json()),
+    return ControlState(holder=None if holder is None else Holder(**holder.as_json()),
                         you=You(token_id=principal.token_id, name=principal.name, role=principal.role),
                         yours=holder is not None and holder.token_id == principal.token_id,
-                        previous=None if previous is None else HolderModel(**previous.as_json()))
+                        previous=None if previous is None else Holder(**previous.as_json()))
 
 
 @router.get("")

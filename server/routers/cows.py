@@ -4,42 +4,17 @@ in the stall now: her pattern feeds the misidentification check of the next sele
 
 from __future__ import annotations
 
-import math
-from typing import Any
-
 from fastapi import APIRouter, HTTPException
-from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from server.auth import Operator, Viewer
 from server.routers.deps import ServicesDep
+from server.schemas import Arrival, Cow, PatternBody, Tips, four_tips
 from server.services import BadInput, Services
 
 router = APIRouter(prefix="/cows", tags=["cows"])
 
 
-def four_tips(value: Any) -> list[list[float]]:
-    if not isinstance(value, (list, tuple)) or len(value) != 4:
-        count = len(value) if isinstance(value, (list, tuple)) else "not a list"
-        raise ValueError(f"expected four [x, y, z] tips in mm (teats 1–4), got {count}")
-    tips = []
-    for index, point in enumerate(value):
-        if not isinstance(point, (list, tuple)) or len(point) != 3:
-            raise ValueError(f"tip {index} (teat {index + 1}): expected [x, y, z]")
-        if any(isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(float(x)) for x in point):
-            raise ValueError(f"tip {index} (teat {index + 1}): coordinates must be finite numbers (mm)")
-        tips.append([float(x) for x in point])
-    return tips
-
-
-class Tips(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    tips_mm: list[list[float]]
-    _tips = field_validator("tips_mm", mode="before")(four_tips)
-
-
-class PatternBody(Tips):
-    method: str = "operator_verified"
-    note: str | None = None
+__all__ = ["router", "Tips", "PatternBody", "Arrival", "four_tips"]  # bodies: server/schemas.py
 
 
 def _tag(tag: str) -> str:
@@ -66,12 +41,12 @@ def cow_json(services: Services, tag: str) -> dict:
             "hock_width_mm": services.cow_hock_width_mm if services.cow_tag == record.tag_id else None}
 
 
-@router.get("/{tag}")
+@router.get("/{tag}", response_model=Cow)
 def get_cow(tag: str, principal: Viewer, services: ServicesDep) -> dict:
     return cow_json(services, _tag(tag))
 
 
-@router.put("/{tag}/pattern")
+@router.put("/{tag}/pattern", response_model=Cow)
 def put_pattern(tag: str, body: PatternBody, principal: Operator, services: ServicesDep) -> dict:
     tag = _tag(tag)
     try:
@@ -84,15 +59,7 @@ def put_pattern(tag: str, body: PatternBody, principal: Operator, services: Serv
     return cow_json(services, tag)
 
 
-class Arrival(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    # What the herd records know of her (Table 2.1: 184 ± 40 mm, 115–256 mm): the planner's band
-    # between her hind legs is hers instead of the worst case (on a rotary platform it sets how fast
-    # the robot can follow the stall in and out).
-    hock_width_mm: float | None = Field(default=None, gt=50.0, lt=400.0, allow_inf_nan=False)
-
-
-@router.post("/{tag}/arrive")
+@router.post("/{tag}/arrive", response_model=Cow)
 def arrive(tag: str, principal: Operator, services: ServicesDep, body: Arrival | None = None) -> dict:
     tag = _tag(tag)
     services.cows.register(tag)

@@ -25,25 +25,18 @@ from __future__ import annotations
 
 import math
 import time
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 from fastapi import APIRouter
-from pydantic import BaseModel, ConfigDict, Field
 from starlette.concurrency import run_in_threadpool
 
 from server.auth import Operator
 from server.routers.deps import ServicesDep
+from server.schemas import DetectRequest, Detection
 from server.services import BadInput, Services
 
 router = APIRouter(prefix="/teats", tags=["selection"])
-
-
-class DetectRequest(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    frame_id: int | None = Field(default=None, ge=0)
-    scene: Literal["lab", "parlour", "auto"] | None = Field(default=None, description=(
-        "what to look for; the console's detect_scene setting when absent"))
 
 
 def _round(values: Any, digits: int) -> list[float] | None:
@@ -86,7 +79,7 @@ def detect(services: Services, frame_id: int | None, scene: str | None = None) -
             "cow": tag, "notes": list(result.notes), "elapsed_ms": round(elapsed_ms, 2)}
 
 
-@router.post("/detect")
+@router.post("/detect", response_model=Detection)
 async def detect_route(principal: Operator, services: ServicesDep, body: DetectRequest | None = None) -> dict[str, Any]:
     return await run_in_threadpool(detect, services, None if body is None else body.frame_id,
                                    None if body is None else body.scene)

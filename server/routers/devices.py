@@ -9,6 +9,7 @@ from fastapi.responses import JSONResponse
 
 from server.auth import Operator, Viewer
 from server.routers.deps import ServicesDep
+from server.schemas import BringUp, Devices, Reconnected
 from server.services import Services
 
 router = APIRouter(tags=["devices"])
@@ -20,12 +21,12 @@ def _supervisor(services: Services):
     return services.devices
 
 
-@router.get("/devices")
+@router.get("/devices", response_model=Devices)
 def devices(principal: Viewer, services: ServicesDep) -> dict:
     return {"devices": _supervisor(services).as_json()}
 
 
-@router.post("/devices/{name}/reconnect")
+@router.post("/devices/{name}/reconnect", response_model=Reconnected)
 def reconnect(name: str, principal: Operator, services: ServicesDep) -> JSONResponse:
     """200 with the device's state when it connected; 503 with the reason (and the same body) when not."""
     from server.devices import CONNECTED, DeviceBusy, UnknownDevice  # noqa: PLC0415
@@ -46,7 +47,7 @@ def reconnect(name: str, principal: Operator, services: ServicesDep) -> JSONResp
     return JSONResponse(status_code=503, content={**body, "detail": message, "message": message})
 
 
-@router.post("/bringup", status_code=202)
+@router.post("/bringup", status_code=202, response_model=BringUp)
 def bringup(principal: Operator, services: ServicesDep) -> dict:
     from server.device_watch import BringUpRefused, home_again  # noqa: PLC0415
 

@@ -9,11 +9,12 @@ from fastapi import APIRouter, Query
 
 from server.auth import Viewer
 from server.routers.deps import ServicesDep
+from server.schemas import Epipolar
 
 router = APIRouter(tags=["selection"])
 
 
-@router.get("/epipolar")
+@router.get("/epipolar", response_model=Epipolar)
 def epipolar(principal: Viewer, services: ServicesDep, cam: str, u: Annotated[float, Query(allow_inf_nan=False)],
              v: Annotated[float, Query(allow_inf_nan=False)]) -> dict:
     return services.epipolar(cam, u, v)

@@ -9,18 +9,19 @@ from fastapi import APIRouter, HTTPException
 from server.auth import Operator, Viewer
 from server.control import require_control
 from server.routers.deps import ServicesDep
+from server.schemas import EstopAnswer, ResetAnswer
 
 router = APIRouter(tags=["estop"])
 
 
-@router.post("/estop")
+@router.post("/estop", response_model=EstopAnswer)
 def estop(principal: Viewer, services: ServicesDep) -> dict:
     entry = services.estop(f"{principal.role}:{principal.name}")
     services.audit.safely(principal, "estop", detail={"stopped": entry.get("stopped"), "errors": entry.get("errors")})
     return entry
 
 
-@router.post("/reset")
+@router.post("/reset", response_model=ResetAnswer)
 def reset(principal: Operator, services: ServicesDep) -> dict:
     require_control(services, principal, "reset")
     try:

@@ -12,28 +12,22 @@ from __future__ import annotations
 
 from fastapi import APIRouter, HTTPException
 from fastapi.responses import FileResponse
-from pydantic import BaseModel, ConfigDict, Field
 
 from server.auth import Operator, Viewer
 from server.experiment_runs import RunConflict, experiment_runs
 from server.routers.deps import ServicesDep
+from server.schemas import ExperimentRun, Experiments, StartRun, file_answer
 
 router = APIRouter(prefix="/experiments", tags=["experiments"])
 
 
-class StartRun(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    seed: int = Field(default=0, ge=0, le=2**31 - 1)
-    quick: bool = Field(default=True, description="fewer repetitions (a smoke run)")
-
-
-@router.get("")
+@router.get("", response_model=Experiments)
 def catalogue(principal: Viewer, services: ServicesDep) -> dict:
     runs = experiment_runs(services)
     return {"experiments": runs.catalogue(), "runs": runs.runs()}
 
 
-@router.post("/{name}/runs", status_code=202)
+@router.post("/{name}/runs", status_code=202, response_model=ExperimentRun)
 def start(name: str, principal: Operator, services: ServicesDep, body: StartRun | None = None) -> dict:
     body = body or StartRun()
     try:
@@ -47,7 +41,7 @@ def start(name: str, principal: Operator, services: ServicesDep, body: StartRun 
     return run.as_dict()
 
 
-@router.get("/{name}/runs/{run_id}")
+@router.get("/{name}/runs/{run_id}", response_model=ExperimentRun)
 def run(name: str, run_id: int, principal: Viewer, services: ServicesDep) -> dict:
     try:
         return experiment_runs(services).run(name, run_id).as_dict()
@@ -55,7 +49,8 @@ def run(name: str, run_id: int, principal: Viewer, services: ServicesDep) -> dic
         raise HTTPException(404, str(error.args[0])) from None
 
 
-@router.get("/{name}/runs/{run_id}/files/{file_name}")
+@router.get("/{name}/runs/{run_id}/files/{file_name}", response_class=FileResponse,
+            responses=file_answer(None, "report.md, summary.json, a CSV, a PNG or an SVG"))
 def report_file(name: str, run_id: int, file_name: str, principal: Viewer, services: ServicesDep) -> FileResponse:
     try:
         path, media_type = experiment_runs(services).report_file(name, run_id, file_name)

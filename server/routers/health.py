@@ -5,11 +5,12 @@ from __future__ import annotations
 from fastapi import APIRouter
 
 from server.routers.deps import ServicesDep
+from server.schemas import Health
 
 router = APIRouter(prefix="/health", tags=["health"])
 
 
-@router.get("")
+@router.get("", response_model=Health)
 def health(services: ServicesDep) -> dict:
     scene = services.scene3d
     return {"status": "ok", "version": services.version, "mode": services.lab.mode,

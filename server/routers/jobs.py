@@ -9,24 +9,16 @@ from typing import Any
 
 from fastapi import APIRouter, HTTPException
 from fastapi.responses import JSONResponse
-from pydantic import BaseModel, ConfigDict, Field
 
 from server.auth import Operator, Viewer
 from server.control import require_control
 from server.events import jsonable
 from server.routers.deps import ServicesDep
+from server.schemas import Applied, Apply, Job, Jobs
 from server.services import BadInput, NoExecutorError, Services
 from server.stall_prediction import PlatformUnreadable, platform_json, stall_prediction
 
 router = APIRouter(tags=["jobs"])
-
-
-class Apply(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    selection_id: int | None = Field(default=None, description="must be the latest selection if given")
-    wait_for_selection: bool = Field(default=False, description=(
-        "start the cups' retrieval now and take the teats from the next usable selection (the overlapped "
-        "schedule, thesis Fig. 2.10; on a rotary platform the cups must be ready before the stall passes)"))
 
 
 def _executor(services: Services) -> Any:
@@ -43,7 +35,7 @@ def _as_dict(job: Any) -> dict:
     return jsonable(job if isinstance(job, dict) else vars(job))
 
 
-@router.post("/apply", status_code=202)
+@router.post("/apply", status_code=202, response_model=Applied)
 def apply(principal: Operator, services: ServicesDep, body: Apply | None = None) -> dict:
     return start_apply(principal, services, body)
 
@@ -148,13 +140,13 @@ def _apply_before_selection(principal: Any, services: Services, executor: Any) -
             "waiting_for_selection": True, "platform": None}
 
 
-@router.get("/jobs")
+@router.get("/jobs", response_model=Jobs)
 def jobs(principal: Viewer, services: ServicesDep) -> dict:
     executor = _executor(services)
     return {"jobs": [_as_dict(job) for job in executor.jobs()]}
 
 
-@router.get("/jobs/{job_id}")
+@router.get("/jobs/{job_id}", response_model=Job)
 def job(job_id: str, principal: Viewer, services: ServicesDep) -> dict:
     executor = _executor(services)
     try:

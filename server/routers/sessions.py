@@ -8,16 +8,18 @@ from fastapi.responses import Response
 from server.auth import Viewer
 from server.recording import export_session_csv, list_sessions, session_exists
 from server.routers.deps import ServicesDep
+from server.schemas import Sessions, file_answer
 
 router = APIRouter(prefix="/sessions", tags=["sessions"])
 
 
-@router.get("")
+@router.get("", response_model=Sessions)
 def sessions(principal: Viewer, services: ServicesDep) -> dict:
     return {"current": services.recorder.session_id, "sessions": list_sessions(services.db)}
 
 
-@router.get("/{session_id}/export.csv")
+@router.get("/{session_id}/export.csv", response_class=Response,
+            responses=file_answer("text/csv", "one row per teat per selection, one row per other record"))
 def export(session_id: int, principal: Viewer, services: ServicesDep) -> Response:
     if not session_exists(services.db, session_id):
         raise HTTPException(404, f"session_id: no session {session_id}")

@@ -8,11 +8,12 @@ from fastapi import APIRouter
 
 from server.auth import Viewer
 from server.routers.deps import ServicesDep
+from server.schemas import Setup
 from server.setup_steps import setup_steps
 
 router = APIRouter(tags=["setup"])
 
 
-@router.get("/setup")
+@router.get("/setup", response_model=Setup)
 def setup(principal: Viewer, services: ServicesDep) -> dict:
     return setup_steps(services)

@@ -4,17 +4,16 @@ lab scene or the parlour scene), the true pixel projections of the tips in a buf
 
 from __future__ import annotations
 
-import math
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any
 
 import numpy as np
 from fastapi import APIRouter, Depends, HTTPException, Query
-from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from server.auth import Operator, Viewer
 from server.events import jsonable
-from server.routers.cows import Tips
 from server.routers.deps import ServicesDep, get_services
+from server.schemas import (SIM_MOVEMENT_MAX_MM, CowMovementBody, NewCow, SimCow, SimCups, SimMovement, SimNewCow,
+                            SimProjections, SimTips, SimTruth, Tips)
 from server.services import BadInput, Services
 
 
@@ -26,15 +25,7 @@ def require_sim(services: Annotated[Services, Depends(get_services)]) -> None:
 router = APIRouter(prefix="/sim", tags=["sim"], dependencies=[Depends(require_sim)])
 
 
-class NewCow(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    seed: int = Field(ge=0, le=2**31 - 1)
-    # how the cameras draw her: "lab" (teats with a tip hole) or "parlour" (drivers/sim/parlour_cow.py);
-    # default: the world's configured scene ([world] scene in config/world.toml)
-    scene: Literal["lab", "parlour"] | None = None
-    # on a turning carousel: how far (mm of arc) upstream of its origin her stall is now, coming in
-    # (default drivers/sim/world.py ARRIVE_UPSTREAM_MM); refused on a standing stall
-    upstream_mm: float | None = Field(default=None, ge=0.0, le=20000.0, allow_inf_nan=False)
+__all__ = ["router", "NewCow", "CowMovementBody", "SIM_MOVEMENT_MAX_MM"]  # bodies: server/schemas.py
 
 
 def _cow_json(world: Any) -> dict:
@@ -62,7 +53,7 @@ def _camera_json(model: Any, T_robot_camera: Any) -> dict:
             "T_robot_camera": np.round(np.asarray(T_robot_camera, dtype=float), 6).tolist()}
 
 
-@router.get("/truth")
+@router.get("/truth", response_model=SimTruth)
 def truth(principal: Viewer, services: ServicesDep) -> dict:
     world = services.lab.world
     state = world.state()
@@ -79,7 +70,7 @@ def truth(principal: Viewer, services: ServicesDep) -> dict:
 SIM_TEAT_MARGIN_MM = 500.0  # teats may sit this far outside the flange's workspace box, no further
 
 
-@router.put("/teats")
+@router.put("/teats", response_model=SimTips)
 def put_teats(body: Tips, principal: Operator, services: ServicesDep) -> dict:
     """Move the teat rig's tips (robot frame, mm). Tips far from the robot are refused: the renderer
     and the world are built for a cow in the stall, not for arbitrary points."""
@@ -99,7 +90,7 @@ def put_teats(body: Tips, principal: Operator, services: ServicesDep) -> dict:
     return {"tips_mm": np.round(services.lab.world.true_tips_robot(), 4).tolist()}
 
 
-@router.post("/cow")
+@router.post("/cow", response_model=SimNewCow)
 def new_cow(body: NewCow, principal: Operator, services: ServicesDep) -> dict:
     """Bring in cow `seed` of the herd, drawn in `scene` (default: the configured one)."""
     from drivers.sim.world import ARRIVE_UPSTREAM_MM  # noqa: PLC0415
@@ -117,32 +108,13 @@ def new_cow(body: NewCow, principal: Operator, services: ServicesDep) -> dict:
     return {**_cow_json(world), "tips_mm": np.round(world.true_tips_robot(), 4).tolist()}
 
 
-@router.get("/cow")
+@router.get("/cow", response_model=SimCow)
 def current_cow(principal: Viewer, services: ServicesDep) -> dict:
     """The cow in the stall (seed None: the teat rig is in use) and the scene the cameras draw."""
     return _cow_json(services.lab.world)
 
 
-class CowMovementBody(BaseModel):
-    """A sudden movement of the cow in the stall, starting now (thesis §2.2.1: the cow-movement sensor)."""
-    model_config = ConfigDict(extra="forbid")
-    kind: Literal["step", "kick"] = "step"   # a step shifts the udder and stays; a kick goes out and back
-    displacement_mm: list[float] = Field(min_length=3, max_length=3)
-    duration_s: float = Field(default=0.3, gt=0.0, le=5.0)
-
-    @field_validator("displacement_mm")
-    @classmethod
-    def _small(cls, value: list[float]) -> list[float]:
-        for axis, v in zip("xyz", value):
-            if not math.isfinite(v) or abs(v) > SIM_MOVEMENT_MAX_MM:
-                raise ValueError(f"displacement_mm {axis} = {v}: must be finite and within ±{SIM_MOVEMENT_MAX_MM:g} mm")
-        return value
-
-
-SIM_MOVEMENT_MAX_MM = 100.0  # a step or a kick of the udder, not a cow leaving the stall
-
-
-@router.post("/cow/movement")
+@router.post("/cow/movement", response_model=SimMovement)
 def cow_movement(body: CowMovementBody, principal: Operator, services: ServicesDep) -> dict:
     """The cow moves suddenly: her teats move and the cow-movement input is on while it lasts."""
     try:
@@ -154,7 +126,7 @@ def cow_movement(body: CowMovementBody, principal: Operator, services: ServicesD
             "duration_s": movement.duration_s}
 
 
-@router.get("/projections")
+@router.get("/projections", response_model=SimProjections)
 def projections(principal: Viewer, services: ServicesDep,
                 frame_id: Annotated[int | None, Query(ge=0)] = None) -> dict:
     pair = services.frame_pair(frame_id)
@@ -163,7 +135,7 @@ def projections(principal: Viewer, services: ServicesDep,
             "left": np.round(pixels["left"], 4).tolist(), "right": np.round(pixels["right"], 4).tolist()}
 
 
-@router.post("/cups/reset")
+@router.post("/cups/reset", response_model=SimCups)
 def cups_to_stand(principal: Operator, services: ServicesDep) -> dict:
     """Every cup back on the stand (the operator refills the stand after milking)."""
     from server.executor import return_cups_to_stand  # noqa: PLC0415

@@ -19,6 +19,7 @@ from urllib.parse import urlsplit
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 
 from server.auth import Principal, token_from_request
+from server.schemas import HelloData, HelloMessage, PongMessage
 
 router = APIRouter(tags=["events"])
 
@@ -96,9 +97,11 @@ async def events(websocket: WebSocket) -> None:
         return
     await websocket.accept()
     subscription = services.bus.subscribe()
-    hello = {"type": "hello", "data": {"name": principal.name, "role": principal.role,
-                                       "state": services.monitor.snapshot() if services.monitor else None,
-                                       "recent": services.bus.recent(50)}}
+    state = services.monitor.snapshot() if services.monitor else None
+    if state is not None and state.get("sampled") is False:
+        state = None  # the monitor has not composed its first snapshot yet: the next "state" message brings it
+    hello = HelloMessage(data=HelloData(name=principal.name, role=principal.role, state=state,
+                                        recent=services.bus.recent(50))).model_dump(mode="json")
     pongs: asyncio.Queue[str] = asyncio.Queue(maxsize=8)
 
     async def receive() -> None:
@@ -109,7 +112,7 @@ async def events(websocket: WebSocket) -> None:
             except ValueError:
                 continue
             if isinstance(message, dict) and message.get("type") == "ping" and not pongs.full():
-                pongs.put_nowait(json.dumps({"type": "pong", "data": message.get("data")}))
+                pongs.put_nowait(PongMessage(data=message.get("data")).model_dump_json())
 
     receiver = asyncio.create_task(receive())
     watcher = asyncio.create_task(close_when_revoked(websocket, services))

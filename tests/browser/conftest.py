@@ -9,8 +9,6 @@ from __future__ import annotations
 
 import json
 import os
-import threading
-import time
 import urllib.request
 from pathlib import Path
 
@@ -58,32 +56,11 @@ class Console:
 @pytest.fixture(scope="module")
 def console(tmp_path_factory):
     """The real server on 127.0.0.1 with free ports (HTTP and viser) and a fresh data directory."""
-    import uvicorn
-
-    from server.app import create_app
-    from server.settings import Settings
+    from tests.real_console import real_console  # shared with the Python client's test (tests/server/test_client.py)
 
     data_dir = tmp_path_factory.mktemp("console-data")
-    # Port 0 for both servers: the OS picks free ports (no race between choosing and binding).
-    settings = Settings(data_dir=data_dir, host="127.0.0.1", port=0, viser_port=0)
-    app = create_app(settings)
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=0, log_level="warning", lifespan="on"))
-    thread = threading.Thread(target=server.run, name="uvicorn", daemon=True)
-    thread.start()
-    deadline = time.monotonic() + 60
-    while not (server.started and (data_dir / "admin-token").exists()):
-        if not thread.is_alive() or time.monotonic() > deadline:
-            pytest.fail("the console did not start within 60 s")
-        time.sleep(0.1)
-    port = server.servers[0].sockets[0].getsockname()[1]
-    base_url = f"http://127.0.0.1:{port}"
-    with urllib.request.urlopen(f"{base_url}/api/v1/health", timeout=5) as response:
-        assert response.status == 200
-    try:
+    with real_console(data_dir, viser_port=0) as base_url:
         yield Console(base_url, data_dir)
-    finally:
-        server.should_exit = True
-        thread.join(20)
 
 
 @pytest.fixture(scope="module")

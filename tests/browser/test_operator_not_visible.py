@@ -42,6 +42,10 @@ def her_pattern_is_stored_and_she_arrives(page, console) -> None:
 def freeze(page, console) -> dict:
     """Freeze both feeds; the true tips' pixels in that frame pair (GET /sim/projections)."""
     if not page.evaluate("window.mothership.frozen"):
+        # a live frame on both feeds first: on a loaded host the first pair can come after the page is
+        # ready, and a freeze before it is refused ("no frame has been grabbed yet")
+        page.wait_for_function("['left', 'right'].every((cam) => "
+                               "document.querySelector(`#feed-${cam} img.frame`).naturalWidth > 0)", timeout=60000)
         page.keyboard.press("f")
         page.wait_for_function("window.mothership.frozen === true")
     for cam in ("left", "right"):

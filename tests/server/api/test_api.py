@@ -236,6 +236,42 @@ def test_cow_pattern_feeds_the_misidentification_check(console):
     assert request(console, "GET", "/api/v1/cows/BESSIE-7", "viewer").json()["tag"] == "BESSIE-7"
 
 
+def test_a_repaired_teat_answers_its_final_estimate_and_its_measurement(console):
+    """Teat 2 picked on the background in the right image, the cow's stored pattern repairs it: the
+    answer's teat carries the repaired estimate (what the placement uses), the wrong measurement
+    apart, and says so — in the answer, GET /teats, the record, the event and the CSV (issue 18)."""
+    tips = np.array(truth_tips(console))
+    request(console, "PUT", "/api/v1/cows/REPAIR-1/pattern", "operator", {"tips_mm": tips.tolist()})
+    request(console, "POST", "/api/v1/cows/REPAIR-1/arrive", "operator")
+    body = true_selection(console)
+    body["right"][1] = [body["right"][1][0] + 60.0, body["right"][1][1] - 25.0]
+    answer = request(console, "POST", "/api/v1/selection", "operator", body)
+    assert answer.status_code == 200, answer.text
+    result = answer.json()
+    verdict = result["misidentification"]
+    assert verdict["status"] == "repaired" and verdict["repaired_teat"] == 2, verdict
+    teats = result["teats"]
+    assert [t["source"] for t in teats] == ["stereo", "repaired", "stereo", "stereo"]
+    np.testing.assert_allclose([t["robot_mm"] for t in teats], result["tips_robot_mm"], atol=1e-3)
+    repaired = teats[1]
+    assert np.linalg.norm(np.array(repaired["robot_mm"]) - tips[1]) < 5.0
+    assert np.linalg.norm(np.array(repaired["measured_robot_mm"]) - tips[1]) > 10.0  # the wrong pick, kept
+    for teat in (teats[0], teats[2], teats[3]):
+        assert teat["measured_robot_mm"] == teat["robot_mm"]
+    assert request(console, "GET", "/api/v1/teats", "viewer").json()["teats"] == teats
+    row = console.services.db.connection().execute(
+        "SELECT data_json FROM session_records WHERE id = ?", (result["selection_id"],)).fetchone()
+    assert json.loads(row["data_json"])["teats"][1] == repaired
+    published = [e for e in console.services.bus.recent(50) if e["type"] == "selection"][-1]["data"]
+    assert published["selection_id"] == result["selection_id"] and published["teats"][1] == repaired
+    session = request(console, "GET", "/api/v1/sessions", "viewer").json()["current"]
+    text = request(console, "GET", f"/api/v1/sessions/{session}/export.csv", "viewer").text
+    rows = [r for r in csv.DictReader(io.StringIO(text)) if r["record_id"] == str(result["selection_id"])]
+    assert rows[1]["source"] == "repaired"
+    assert float(rows[1]["x_robot_mm"]) == pytest.approx(repaired["robot_mm"][0])
+    assert float(rows[1]["x_measured_robot_mm"]) == pytest.approx(repaired["measured_robot_mm"][0])
+
+
 def test_epipolar_curve_passes_through_the_true_match(console):
     body = true_selection(console)
     u, v = body["left"][2]

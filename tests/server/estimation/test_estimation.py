@@ -48,6 +48,53 @@ def test_a_misidentified_teat_is_repaired_from_her_pattern():
     assert np.linalg.norm(result.reprojected_px["right"][1] - true_right[1]) < 15.0
 
 
+def test_each_teat_carries_its_final_estimate_and_its_measurement():
+    """The repaired teat's estimate is her pattern's prediction (source "repaired"), its wrong
+    measurement kept apart; the answer's robot_mm is what the placement used (issue 18)."""
+    left, right = _pixels(TIPS)
+    right = right.copy()
+    right[1] += [60.0, -25.0]  # teat 2 picked on the background in the right image
+    result = estimate_selection(RIG, EFFECTOR, left, right, cow_pattern=TeatPattern.from_tips(TIPS))
+    assert result.misid.status == "repaired" and result.misid.repaired_teat == 2
+    final = result.estimates
+    assert [t.teat for t in final] == [1, 2, 3, 4]
+    assert [t.source for t in final] == ["stereo", "repaired", "stereo", "stereo"]
+    np.testing.assert_allclose([t.robot_mm for t in final], result.tips_robot_mm, atol=1e-9)
+    np.testing.assert_allclose(final[1].measured_robot_mm, result.teats[1].robot_mm)  # the wrong pick, kept
+    assert np.linalg.norm(final[1].measured_robot_mm - TIPS[1]) > 10.0
+    np.testing.assert_allclose(final[1].covariance_robot_mm2, result.misid.repaired_cov_mm2)
+    np.testing.assert_allclose(final[1].sigma_mm, np.sqrt(np.diag(result.misid.repaired_cov_mm2)))
+    # its camera-frame position is the same point, and its right residual says how far the wrong click was
+    np.testing.assert_allclose(transform_points(RIG.T_robot_camera, final[1].camera_mm[None])[0], final[1].robot_mm,
+                               atol=1e-6)
+    assert final[1].residual_px[1] > 30.0
+    data = json.loads(json.dumps(selection_to_json(result), allow_nan=False))
+    np.testing.assert_allclose([t["robot_mm"] for t in data["teats"]], data["tips_robot_mm"], atol=1e-3)
+    assert data["teats"][1]["source"] == "repaired"
+    np.testing.assert_allclose(data["teats"][1]["measured_robot_mm"], result.teats[1].robot_mm, atol=1e-3)
+    for teat in (data["teats"][0], data["teats"][2], data["teats"][3]):
+        assert teat["source"] == "stereo" and teat["measured_robot_mm"] == teat["robot_mm"]
+
+
+def test_a_relabelled_teat_carries_the_measurement_that_is_that_teat():
+    left, right = _pixels(TIPS)
+    order = [1, 0, 2, 3]  # teats 1 and 2 clicked in each other's places
+    result = estimate_selection(RIG, EFFECTOR, left[order], right[order], cow_pattern=TeatPattern.from_tips(TIPS))
+    assert result.misid.status == "ok" and result.misid.relabelled, result.misid.reason
+    np.testing.assert_allclose([t.robot_mm for t in result.estimates], TIPS, atol=1e-4)
+    np.testing.assert_allclose([t.measured_robot_mm for t in result.estimates], TIPS, atol=1e-4)
+    assert [t.teat for t in result.estimates] == [1, 2, 3, 4]
+    assert [t.source for t in result.estimates] == ["stereo"] * 4
+
+
+def test_not_visible_teats_have_no_measurement():
+    left, right = _pixels(TIPS)
+    result = estimate_selection(RIG, EFFECTOR, left, _hide(right, 0), cow_pattern=TeatPattern.from_tips(TIPS))
+    data = selection_to_json(result)
+    assert data["teats"][0]["source"] == "pattern" and data["teats"][0]["measured_robot_mm"] is None
+    assert data["teats"][1]["measured_robot_mm"] == data["teats"][1]["robot_mm"]
+
+
 def test_bad_pixels_name_the_field():
     left, right = _pixels(TIPS)
     with pytest.raises(ValueError, match=r"right\[2\]: pixel .* outside"):
