@@ -27,9 +27,12 @@ the effector blocks one view; the stereo pair stays the measurement. The depth i
 the udder moves as one body, so the lines of sight of two or more tips seen in one image each (the
 two cameras' from 30° apart; even one camera's, spread over the udder) fix its shift in all three
 axes since the tips were last seen in both (core/vision/udder_shift.py), and each tip is looked for
-along its line nearest its last stereo place moved by that shift. Without it, a sway along the
-lines went unseen: in the executor bench all four tips drifted up to 4 mm in depth over an
-approach. The filter's start (its
+along its line nearest its last stereo place moved by that shift (`udder_shift=True`). Without it,
+a sway along the lines goes unseen: in the executor bench all four tips drifted up to 4 mm in depth
+over an approach. It is OFF by default: in the full executor bench it ran away (one-image errors
+p95 7–20 mm, 60 of 400 jobs aborted on a false 10 mm udder movement) — the anchors are of
+different instants, and the weak along-line direction absorbed their disagreement; it needs the
+shift bounded by its own covariance before it can be on. The filter's start (its
 second measurement) needs three tips measured, at least two of them in both images: a cow standing
 with two tips outside one image (seen in the other only) starts from her two stereo tips and the
 other two's lines of sight, anchored where the selection put them (the clicks in the one image and
@@ -418,7 +421,7 @@ class StereoTipTracker:
     def __init__(self, rig: StereoRig, *, acceleration_mm_s2: float = 20.0, search_radius_px: float = 10.0,
                  sigma_px: float | None = None, max_residual_px: float | None = None, nis_gate: float = NIS_GATE_3DOF,
                  nis_gate_single_image: float = NIS_GATE_3DOF, single_image: bool = True,
-                 single_image_depth_sigma_mm: float = SINGLE_IMAGE_DEPTH_SIGMA_MM,
+                 single_image_depth_sigma_mm: float = SINGLE_IMAGE_DEPTH_SIGMA_MM, udder_shift: bool = False,
                  carry: Callable[[NDArray[np.float64], float, float], NDArray[np.float64]] | None = None,
                  lost_limit_s: float = 0.5, history_steps: int = 64, start_speed_mm_s: float = 15.0,
                  max_search_radius_px: float = 40.0, max_extrapolation_s: float = 0.3, scene: str = "lab") -> None:
@@ -439,6 +442,8 @@ class StereoTipTracker:
         self.nis_gate = as_finite_scalar("nis_gate", nis_gate, positive=True)
         self.nis_gate_single_image = as_finite_scalar("nis_gate_single_image", nis_gate_single_image, positive=True)
         self.single_image = bool(single_image)   # fold in tips seen in one image (module docstring)
+        # move one-image tips' anchors by the udder's shift (module docstring): off by default, see there
+        self.udder_shift = bool(udder_shift)
         self.single_image_depth_sigma_mm = as_finite_scalar("single_image_depth_sigma_mm",
                                                             single_image_depth_sigma_mm, positive=True)
         self.carry = carry   # a platform's motion (module docstring); None: the stall stands still
@@ -571,7 +576,7 @@ class StereoTipTracker:
         shift by more than SHIFT_OUTLIER_MM (a match on a cup's rim) is left out of it."""
         singles = [i for i, m in enumerate(measurements)
                    if not m.found and m.view in ("left", "right") and np.all(np.isfinite(anchors[i]))]
-        if len(singles) < MIN_LINES_FOR_SHIFT or not self.single_image:
+        if len(singles) < MIN_LINES_FOR_SHIFT or not self.single_image or not self.udder_shift:
             return anchors
         lines = {}
         for i in singles:

@@ -287,9 +287,10 @@ def test_two_tips_outside_one_image_start_from_the_two_in_both_and_the_other_two
 
 def test_tips_each_seen_by_one_camera_follow_the_sway_in_depth_too_by_the_udders_shift():
     """The same approach as above: the four lines of sight together fix the udder's shift in all three
-    axes (core/vision/udder_shift.py), so the depth follows the sway too, not only the sideways."""
+    axes (core/vision/udder_shift.py), so the depth follows the sway too, not only the sideways
+    (`udder_shift`, off by default: tip_tracking.py's docstring says why)."""
     path = _sway(45)
-    tracker = StereoTipTracker(RIG, lost_limit_s=0.5)
+    tracker = StereoTipTracker(RIG, lost_limit_s=0.5, udder_shift=True)
     tracker.start(TIPS_CAMERA_MM, START_COV, 0.0)
     outputs = _follow(tracker, path, hide={k: {"left": [2, 3], "right": [0, 1]} for k in range(15, 45)})
     worst = max(float(np.linalg.norm(outputs[k].tips_mm - path[k], axis=1).max()) for k in range(20, 45))
