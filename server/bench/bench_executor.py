@@ -113,6 +113,13 @@ DETECT_FRAME_ID = 3_000_000_000
 # pair and the world's tips on a 20 Hz grid over the job, for replaying the teat track's prediction
 # offline (scoring data only: nothing in a job reads it).
 TRACE = bool(os.environ.get("MOTHERSHIP_BENCH_EXECUTOR_TRACE"))
+# MOTHERSHIP_BENCH_EXECUTOR_SCHEDULES=overlapped: each cow run on the console's own schedule only (half
+# the work; the sequential figures and the ratio are then NaN) — for the end-to-end runs of issue 17.
+SCHEDULES = tuple(s.strip() for s in os.environ.get("MOTHERSHIP_BENCH_EXECUTOR_SCHEDULES",
+                                                    "overlapped,sequential").split(",") if s.strip())
+if not SCHEDULES or set(SCHEDULES) - {"overlapped", "sequential"}:
+    raise ValueError(f"MOTHERSHIP_BENCH_EXECUTOR_SCHEDULES={','.join(SCHEDULES)!r}: give overlapped, "
+                     "sequential or both, comma-separated")
 CAMERA_PERIOD_S = 1.0 / 15.0      # the console's camera rate (15 fps)
 TRACKER_LATENCY_S = 0.08          # exposure + transfer + the tracker's ~10 ms (as the truth watch's 80 ms)
 # The job states whose decisions read the watch (server/executor/safety.py: fresh teats while
@@ -439,9 +446,9 @@ def run(context: BenchContext) -> list[Figure]:
     limits = MotionLimits.from_mapping(load_toml(load_lab_config().get("motion", {}).get("file", "motion.toml")))
     settings = {"limits": limits.to_mapping(), "clock": "virtual", "workers": workers, "cows": cows,
                 "teats_known_s": teats_known_s, "click_sigma_px": CLICK_SIGMA_PX, "seed": context.seed,
-                "teats": TEATS, "scene": SCENE,
+                "teats": TEATS, "scene": SCENE, "schedules": list(SCHEDULES),
                 "host_load_average_at_start": list(os.getloadavg())}
-    _log(f"executor bench: {cows} cows × 2 schedules + {still_cows} still cows on {workers} worker(s), each its own "
+    _log(f"executor bench: {cows} cows × {'/'.join(SCHEDULES)} + {still_cows} still cows on {workers} worker(s), each its own "
          f"lab on a virtual clock; {estops} E-stops on a {speed:g}× real-time clock over ptys; teats known "
          f"{teats_known_s:g} s after the stall arrives; clicks σ {CLICK_SIGMA_PX:g} px\n"
          f"motion limits (config/motion.toml):\n{limits.describe()}")
@@ -458,7 +465,7 @@ def run(context: BenchContext) -> list[Figure]:
     still = sorted((r for part in results for r in part["still"]), key=lambda r: r["index"])
     settings["wall_s_cows"] = round(time.perf_counter() - started, 1)  # wall time: reported
     settings["host_load_average_after_cows"] = list(os.getloadavg())
-    _log(f"{cows} cows × 2 schedules + {still_cows} still cows in {settings['wall_s_cows']:.0f} s wall; host load "
+    _log(f"{cows} cows × {'/'.join(SCHEDULES)} + {still_cows} still cows in {settings['wall_s_cows']:.0f} s wall; host load "
          f"average: {settings['host_load_average_at_start']} at the start, "
          f"{settings['host_load_average_after_cows']} after")
     if dump:
@@ -499,7 +506,7 @@ def _run_worker(seed: int, worker: int, workers: int, cows: int, still_cows: int
             mine = [i for i in range(cows) if i % workers == worker]
             for n, i in enumerate(mine):
                 cow = seed * 100000 + i
-                for schedule in ("overlapped", "sequential"):
+                for schedule in SCHEDULES:
                     out[schedule].append({"index": i, **_safe_run_cow(lab, executor, limits, schedule, cow,
                                                                       teats_known_s, rng)})
                 if (n + 1) % 10 == 0:

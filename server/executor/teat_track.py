@@ -48,10 +48,13 @@ SLOW_FIT_S = 1.0
 # velocity below does. Replayed on the executor bench's traced tracks (120 cows × 2 schedules, seed
 # 1; /work/scratch/replay.py), the aim's error at the top of the rise: p95 2.61 mm with 6 s kept and
 # the best period alone (gate 0.4 mm), 1.88 mm with 10 s, the periods averaged and the gate at 1 mm
-# (a refused fit's constant velocity is worse than an uncertain fit's average).
+# (a refused fit's constant velocity is worse than an uncertain fit's average). On the rotary
+# platform the tracker sees a stall for only ~2 s before the rise: at 1 mm, 2 s of a 5 s, 3 mm sway
+# was refused (σ 1.03 mm), the constant velocity held still, and all four cups of cow 50005 arrived
+# 5–7 mm off (`bench --only rotary`, own hock, 2 of 18 cows aborted); at 2 mm they arrive 1.1 mm off.
 SWAY_MIN_SPAN_PERIODS = 0.1
 SWAY_MAX_RMS_MM = 1.0
-SWAY_MAX_PREDICT_SIGMA_MM = 1.0
+SWAY_MAX_PREDICT_SIGMA_MM = 2.0
 SWAY_SIGMA_FLOOR_MM = 0.05   # a tip's σ below this weighs no more (a filter's σ can shrink far below the truth)
 TEAT_DISAGREES_MM = 2.0      # a teat moved this far from the teats' median motion is mistaken (`_udder_motion`)
 
