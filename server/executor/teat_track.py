@@ -49,12 +49,15 @@ SLOW_FIT_S = 1.0
 # 1; /work/scratch/replay.py), the aim's error at the top of the rise: p95 2.61 mm with 6 s kept and
 # the best period alone (gate 0.4 mm), 1.88 mm with 10 s, the periods averaged and the gate at 1 mm
 # (a refused fit's constant velocity is worse than an uncertain fit's average). On the rotary
-# platform the tracker sees a stall for only ~2 s before the rise: at 1 mm, 2 s of a 5 s, 3 mm sway
-# was refused (σ 1.03 mm), the constant velocity held still, and all four cups of cow 50005 arrived
-# 5–7 mm off (`bench --only rotary`, own hock, 2 of 18 cows aborted); at 2 mm they arrive 1.1 mm off.
+# platform the tracker sees a stall for only ~2 s before the rise, and neither gate predicts that
+# well (`bench --only rotary`, 0.1 m/s): at 1 mm two own-hock cows lost all four cups at the top of
+# the rise (2 s of a 5 s, 3 mm sway refused at σ 1.03 mm, the held velocity 5–7 mm off), at 2 mm
+# those two attached and two worst-band cows lost theirs — 84 of 92 cups either way; and at 2 mm the
+# static replay's p95 at the rise's top went 1.88 → 2.08 mm. So it stays at 1 mm (what the 200-cow
+# bench measured); the rotary case needs the cups lowered, the tips re-measured and the rise redone.
 SWAY_MIN_SPAN_PERIODS = 0.1
 SWAY_MAX_RMS_MM = 1.0
-SWAY_MAX_PREDICT_SIGMA_MM = 2.0
+SWAY_MAX_PREDICT_SIGMA_MM = 1.0
 SWAY_SIGMA_FLOOR_MM = 0.05   # a tip's σ below this weighs no more (a filter's σ can shrink far below the truth)
 TEAT_DISAGREES_MM = 2.0      # a teat moved this far from the teats' median motion is mistaken (`_udder_motion`)
 
