@@ -13,7 +13,13 @@ stereo tip tracker (core/vision/tip_tracking.py) on it, for the scene the consol
 - `watch()`: the executor's teat watch (server/executor/teat_track.py): the latest estimate of a pair
   that measured at least three tips, with the clock time of its frame (while the cups cover the tips
   during the rise it stays the same, and the executor's motion model holds);
-- `lost_too_long()`: teats not measured for longer than the limit (the job stops on it).
+- `lost_too_long()`: teats not measured for longer than the limit (shown; while the cups cover the
+  tips during the rise every tip is lost and the job's motion model holds);
+- `cameras_lost()`: no pair measured for `frames_lost_limit_s` of clock time while following and the
+  cameras' reads failing — the cameras themselves stopped (a timeout, a camera unplugged or in alarm,
+  every frame refused), not the tips hidden nor a slow grabber. `watch()` then raises
+  `CamerasLostError` naming the camera's error, and the executor's teat track stops the job on it (a
+  blind tracker must not hide a moving cow).
 
 It reads only images, the calibrated rig and the clock: never the simulated world's truth.
 """
@@ -32,8 +38,9 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from core.vision.tip_tracking import StereoTipTracker, TrackedTips
+from drivers.errors import DeviceTimeoutError
 
-__all__ = ["LiveTracking"]
+__all__ = ["LiveTracking", "CamerasLostError", "FRAMES_LOST_LIMIT_S"]
 
 log = logging.getLogger(__name__)
 
@@ -42,6 +49,14 @@ log = logging.getLogger(__name__)
 MIN_TIPS_FOR_WATCH = 3
 WAIT_FOR_PAIR_S = 0.5       # wall seconds the loop waits for a new pair before looking at its stop flag
 HOLD_MAX_S = 1.0            # wall seconds a held tracker waits at most (a stuck request never stops it for good)
+# Clock seconds without a measured pair before the cameras count as lost: several frame periods of the
+# slowest camera rate the console runs (a rendered pair every 0.2–0.5 s on a loaded simulation host),
+# so one lost or refused frame is ridden through while the tracker predicts.
+FRAMES_LOST_LIMIT_S = 2.0
+
+
+class CamerasLostError(DeviceTimeoutError):
+    """No frame pair has been measured for too long while following: the cameras stopped delivering."""
 
 
 class _Superseded(Exception):
@@ -55,8 +70,11 @@ class LiveTracking:
     def __init__(self, hub: Any, rig: Callable[[], Any], clock: Any, *, search_radius_px: float = 10.0,
                  lost_limit_s: float = 0.5, on_update: Callable[[dict[str, Any]], None] | None = None,
                  carry: Callable[..., NDArray[np.float64]] | None = None,
-                 scene: str | Callable[[], str] = "lab") -> None:
+                 scene: str | Callable[[], str] = "lab", frames_lost_limit_s: float = FRAMES_LOST_LIMIT_S) -> None:
         self.hub, self.rig, self.clock = hub, rig, clock
+        self.frames_lost_limit_s = float(frames_lost_limit_s)
+        self._last_pair_s: float | None = None    # clock time of the newest measured pair (or of the selection)
+        self._camera_fault: str | None = None     # the last camera fault told (note_camera_fault) or seen (hub)
         self.carry = carry   # a moving platform's motion (core/vision/tip_tracking.py), None: a standing stall
         # what a tip is measured by: "lab" its hole, "parlour" its rounded end (core/vision/tip_tracking.py);
         # a callable is asked at each selection (the console's detect_scene setting may change)
@@ -115,6 +133,7 @@ class LiveTracking:
             self._generation += 1
             self._stopped_reason, self._last, self._error = None, None, None
             self._last_good = None
+            self._last_pair_s, self._camera_fault = float(time_s), None
             self._latencies_s.clear()
             self._pair_walls.clear()
         self._wake.set()
@@ -152,10 +171,38 @@ class LiveTracking:
     def watch(self) -> tuple[NDArray[np.float64], float, NDArray[np.float64]] | None:
         """(tips (4, 3), the clock time of their frame, their 1σ per axis (4, 3)) of the latest pair that
         measured at least three tips, or None before the first (the executor's teat watch; a reader tells
-        a new one by its time; the σ weighs a tip seen in one image below one seen in both)."""
+        a new one by its time; the σ weighs a tip seen in one image below one seen in both).
+        Raises CamerasLostError once no pair has been measured for `frames_lost_limit_s` (cameras_lost)."""
+        lost = self.cameras_lost()
+        if lost is not None:
+            raise CamerasLostError("cameras", lost)
         with self._lock:
             good = self._last_good
         return None if good is None else (good.tips_mm.copy(), float(good.time_s), good.sigma_mm.copy())
+
+    def note_camera_fault(self, message: str) -> None:
+        """A pair could not be read (its reader says why: the camera and its fault)."""
+        with self._lock:
+            self._camera_fault = message
+
+    def cameras_lost(self) -> str | None:
+        """Why the cameras count as lost — no pair measured for `frames_lost_limit_s` of clock time while
+        following, and the cameras' reads failing (the hub's, or those told by `note_camera_fault`) — naming
+        the camera's error; None while pairs come. A grabber that is only slow (a busy host: no read fails)
+        is not a lost camera."""
+        with self._lock:
+            following = self._tracker is not None and self._error is None
+            last_s, fault = self._last_pair_s, self._camera_fault
+        if not following or last_s is None:
+            return None
+        age_s = self.clock.now_s() - last_s
+        if age_s <= self.frames_lost_limit_s:
+            return None
+        if fault is None and self.hub is not None:
+            fault = getattr(self.hub, "last_error", None)  # the grabber's error while its reads fail, else None
+        if fault is None:
+            return None
+        return f"no frame pair measured for {age_s:.1f} s (> {self.frames_lost_limit_s:g} s): {fault}"
 
     def lost_too_long(self) -> list[int]:
         with self._lock:
@@ -258,6 +305,8 @@ class LiveTracking:
                 return None  # a new selection came meanwhile: this result is of the old one
             self._after_id = pair.frame_id
             self._last, self._last_frame_id = out, int(pair.frame_id)
+            self._last_pair_s = max(self._last_pair_s or -np.inf, float(pair.left.timestamp_s))
+            self._camera_fault = None  # the cameras deliver again
             if int(out.measured.sum()) >= MIN_TIPS_FOR_WATCH:
                 self._last_good = out
             self._latencies_s.append(latency_s)

@@ -17,6 +17,11 @@ Instants are taken at the calls, at most one per `period_s`, each at the call's 
 while a consumer wants frames): a benchmark's job from its retrieval to the top of its rise, not
 while it releases, retracts and parks (the cups then hide the tips anyway). It reads images only:
 the world's truth stays for scoring.
+
+A camera that fails an instant (a timeout, a refused incomplete frame, unplugged, in alarm:
+drivers/cameras/sim_camera.py) loses that instant, as the console's hub loses a pair: it is kept in
+`camera_faults` and told to the tracker, which predicts across it; once no pair has been measured for
+the tracker's `frames_lost_limit_s`, `watch()` raises CamerasLostError (server/live_tracking.py).
 """
 
 from __future__ import annotations
@@ -30,7 +35,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from server.live_tracking import LiveTracking
+from drivers.errors import DeviceError
+from server.live_tracking import CamerasLostError, LiveTracking
 
 __all__ = ["OnDemandTracking", "RenderedPair"]
 
@@ -69,6 +75,7 @@ class OnDemandTracking:
         self._pending: list[tuple[float, tuple[NDArray[np.float64], float, NDArray[np.float64]]]] = []   # (ready at, sample)
         self._ready: tuple[NDArray[np.float64], float, NDArray[np.float64]] | None = None
         self.pairs_rendered = 0
+        self.camera_faults: list[tuple[float, str]] = []   # (clock s, the camera's error) per instant lost
         # (t, tips, measured, views, σ per axis)
         self.pairs: list[tuple[float, NDArray[np.float64], NDArray[np.bool_], list[str], NDArray[np.float64]]] = []
         self._lock = threading.Lock()
@@ -88,13 +95,20 @@ class OnDemandTracking:
 
     def _watch(self) -> tuple[NDArray[np.float64], float, NDArray[np.float64]] | None:
         now = self.clock.now_s()
-        if now >= self._next_s and self.live.following and (self.wanted is None or self.wanted()):
+        wanted = self.wanted is None or self.wanted()
+        if now >= self._next_s and self.live.following and wanted:
             # an instant at the call (a reader slower than the
             # cameras skips instants, as the console's tracker skips frames)
             t = now
             self._next_s = t + self.period_s
             self._frame_id += 1
-            pair = RenderedPair(self._frame_id, *self.stereo.render_pair_at(self._frame_id, t))
+            try:
+                pair = RenderedPair(self._frame_id, *self.stereo.render_pair_at(self._frame_id, t))
+            except DeviceError as error:  # the instant is lost; the tracker predicts across it
+                message = f"{type(error).__name__}: {error}"
+                self.camera_faults.append((t, message))
+                self.live.note_camera_fault(message)
+                return self._deliver(self.clock.now_s(), wanted)
             self.pairs_rendered += 1
             tracked = self.live.measure(pair)
             if tracked is not None:
@@ -105,6 +119,14 @@ class OnDemandTracking:
                 sample = self.live.watch()
                 if sample is not None and sample[1] == t:
                     self._pending.append((t + self.latency_s, sample))
+        return self._deliver(now, wanted)
+
+    def _deliver(self, now: float, wanted: bool) -> tuple[NDArray[np.float64], float, NDArray[np.float64]] | None:
+        """The newest estimate past its latency; CamerasLostError once the cameras count as lost (only while
+        a decision wants instants: none are taken otherwise)."""
+        lost = self.live.cameras_lost() if wanted else None
+        if lost is not None:
+            raise CamerasLostError("cameras", lost)
         while self._pending and self._pending[0][0] <= now:
             self._ready = self._pending.pop(0)[1]
         return self._ready

@@ -10,6 +10,17 @@ skips ahead (dropping a frame, as a real pair would). `read_pair()` renders both
 
 Renderer per camera (drivers/sim/render/renderer.py), effects from config; a frame's noise is
 seeded from (seed, frame id, side), so a run is reproducible.
+
+Faults, per camera, on command (`inject_fault(side, kind, count=)`, `clear_fault(side)`), as a GigE
+Vision camera has them: "timeout" (a triggered frame never comes: the read waits the driver's
+FRAME_TIMEOUT_S of clock time, then raises DeviceTimeoutError), "corrupt" (the frame arrives with a
+run of stream packets lost — those rows are whatever the buffer held —, and the driver refuses it
+as a GenICam driver refuses an incomplete buffer: DeviceProtocolError, never a frame to measure),
+"unplugged" (the camera drops off the network: every read fails, DeviceNotConnectedError
+"connection lost", until `clear_fault` — the cable back in), "alarm" (the camera's over-temperature
+alarm: it stops acquiring, DeviceFaultError, until `clear_fault`). Every read path sees them: a
+camera's `read()`, `read_pair()` and `render_pair_at()`. Each refused or lost frame is kept in
+`faults_seen` (clock time, camera, frame id, kind).
 """
 
 from __future__ import annotations
@@ -22,7 +33,8 @@ import numpy as np
 
 from core.frames import invert_transform
 from drivers.camera import Camera, Frame
-from drivers.errors import ConfigError
+from drivers.errors import ConfigError, DeviceFaultError, DeviceNotConnectedError, DeviceProtocolError, \
+    DeviceTimeoutError
 from drivers.registry import register_device
 from drivers.sim.clock import SimClock
 from drivers.sim.render.effects import Effects
@@ -31,6 +43,10 @@ from drivers.sim.render.worker import RenderWorker
 from drivers.sim.world import World
 
 SIDES = ("left", "right")
+CAMERA_FAULT_KINDS = ("timeout", "corrupt", "unplugged", "alarm")
+LASTING_FAULTS = ("unplugged", "alarm")   # until clear_fault(side)
+FRAME_TIMEOUT_S = 0.2   # clock s the driver waits for a triggered frame (a few frame periods at 15 fps)
+PACKET_ROWS = 8         # image rows per stream packet (1360 px × 8 rows ≈ 11 kB: jumbo frames)
 
 
 class SimStereoPair:
@@ -57,6 +73,75 @@ class SimStereoPair:
         self.render_process = bool(render_process)
         self._worker: RenderWorker | None = None
         self._connected_sides: set[str] = set()
+        self._faults: dict[str, list[str]] = {side: [] for side in SIDES}    # one-shot, the next frames
+        self._lasting: dict[str, str | None] = {side: None for side in SIDES}  # every frame until cleared
+        self.faults_seen: list[tuple[float, str, int, str]] = []   # (clock s, camera, frame id, kind)
+
+    # -- faults (module docstring) ---------------------------------------------------------------
+
+    def inject_fault(self, side: str, kind: str, *, count: int | None = 1) -> None:
+        """Camera `side` fails its next `count` frames with `kind` (None: every frame until clear_fault;
+        "unplugged" and "alarm" always last until then)."""
+        if side not in SIDES:
+            raise ValueError(f"side: expected 'left' or 'right', got {side!r}")
+        if kind not in CAMERA_FAULT_KINDS:
+            raise ValueError(f"kind: expected one of {CAMERA_FAULT_KINDS}, got {kind!r}")
+        if count is not None and count < 1:
+            raise ValueError(f"count: expected at least 1 frame (or None: until clear_fault), got {count!r}")
+        with self._lock:
+            if kind in LASTING_FAULTS or count is None:
+                self._lasting[side] = kind
+            else:
+                self._faults[side].extend([kind] * int(count))
+
+    def clear_fault(self, side: str) -> None:
+        """Camera `side` delivers again (the cable back in, the camera cooled, the trigger back)."""
+        with self._lock:
+            self._lasting[side] = None
+            self._faults[side].clear()
+
+    def _take_faults(self, sides: tuple[str, ...]) -> dict[str, str]:
+        with self._lock:
+            out = {}
+            for side in sides:
+                if self._lasting[side] is not None:
+                    out[side] = self._lasting[side]
+                elif self._faults[side]:
+                    out[side] = self._faults[side].pop(0)
+            return out
+
+    def _camera_name(self, side: str) -> str:
+        return self.left.name if side == "left" else self.right.name
+
+    def _raise_if_not_delivered(self, faults: dict[str, str], frame_id: int) -> None:
+        """A frame that never comes: the driver's frame timeout (clock time), or a camera gone or in alarm."""
+        for side in SIDES:
+            kind = faults.get(side)
+            if kind is None or kind == "corrupt":
+                continue
+            name = self._camera_name(side)
+            if kind == "timeout":
+                self.clock.sleep_s(FRAME_TIMEOUT_S)
+            self.faults_seen.append((self.clock.now_s(), name, int(frame_id), kind))
+            if kind == "timeout":
+                raise DeviceTimeoutError(name, f"no frame {frame_id} within {FRAME_TIMEOUT_S:.2f} s of its trigger; "
+                                               "check the camera's trigger line, cable and power")
+            if kind == "unplugged":
+                raise DeviceNotConnectedError(name, "connection lost: the camera stopped answering its heartbeat "
+                                                    "(off the network); check its cable and power, then reconnect")
+            raise DeviceFaultError(name, "the camera reports DeviceTemperatureStatus Critical and stopped "
+                                         "acquiring; let it cool, check its ventilation, then restart acquisition")
+
+    def _checked(self, frame: Frame, kind: str | None) -> Frame:
+        """The delivered buffer, checked as the driver checks one: a frame whose stream lost packets (the
+        "corrupt" fault: the rows of the lost packets are whatever the buffer held) is refused, never measured."""
+        if kind != "corrupt":
+            return frame
+        lost, total = _lost_packets(frame.image.shape[0], np.random.default_rng([self.seed, frame.frame_id, 7]))
+        self.faults_seen.append((self.clock.now_s(), frame.camera, int(frame.frame_id), kind))
+        raise DeviceProtocolError(frame.camera, f"frame {frame.frame_id} arrived incomplete ({lost} of {total} "
+                                                "stream packets lost); dropped it — check the network cable and "
+                                                "the receive buffers / packet size")
 
     @property
     def clock(self) -> SimClock:
@@ -148,9 +233,13 @@ class SimStereoPair:
     def render_pair_at(self, frame_id: int, t_s: float) -> tuple[Frame, Frame]:
         """Both cameras at the instant (frame_id, t_s), in the caller's thread, outside the pair's own
         frame sequence: for a reader that keeps its own camera instants on the lab's clock (a
-        benchmark's tracker on a virtual clock, server/tracking_on_demand.py)."""
+        benchmark's tracker on a virtual clock, server/tracking_on_demand.py). The cameras' faults
+        apply (module docstring)."""
+        faults = self._take_faults(SIDES)
+        self._raise_if_not_delivered(faults, frame_id)
         scene = self.world.scene(t_s, frame_id)
-        return (self.render("left", frame_id, t_s, scene=scene), self.render("right", frame_id, t_s, scene=scene))
+        return (self._checked(self.render("left", frame_id, t_s, scene=scene), faults.get("left")),
+                self._checked(self.render("right", frame_id, t_s, scene=scene), faults.get("right")))
 
     def read_pair(self) -> tuple[Frame, Frame]:
         """Both cameras at one new instant (rendered in two threads: cv2/numpy release the GIL)."""
@@ -160,19 +249,22 @@ class SimStereoPair:
         frame_id, t = self._next_instant("left")
         with self._lock:
             self._delivered["right"] = frame_id
+        faults = self._take_faults(SIDES)
+        self._raise_if_not_delivered(faults, frame_id)
         scene = self.world.scene(t, frame_id)  # one instant: built once for both cameras
         worker = self._worker
         if worker is not None:  # both in one request: the child renders them one after the other
             images = worker.render([self._job(side, frame_id, t, scene, None) for side in SIDES])
-            return tuple(Frame(camera.name, int(frame_id), float(t), image)  # type: ignore[return-value]
-                         for camera, image in zip((self.left, self.right), images))
+            return tuple(self._checked(Frame(camera.name, int(frame_id), float(t), image),  # type: ignore
+                                       faults.get(side))
+                         for camera, image, side in zip((self.left, self.right), images, SIDES))
         result: dict[str, Frame] = {}
         worker = threading.Thread(target=lambda: result.__setitem__("right", self.render("right", frame_id, t,
                                                                                           scene=scene)))
         worker.start()
         result["left"] = self.render("left", frame_id, t, scene=scene)
         worker.join()
-        return result["left"], result["right"]
+        return self._checked(result["left"], faults.get("left")), self._checked(result["right"], faults.get("right"))
 
 
 class SimCamera(Camera):
@@ -196,7 +288,16 @@ class SimCamera(Camera):
 
     def _read(self) -> Frame:
         frame_id, t = self.pair._next_instant(self.side)
-        return self.pair.render(self.side, frame_id, t)
+        faults = self.pair._take_faults((self.side,))
+        self.pair._raise_if_not_delivered(faults, frame_id)
+        return self.pair._checked(self.pair.render(self.side, frame_id, t), faults.get(self.side))
+
+
+def _lost_packets(height_px: int, rng: np.random.Generator) -> tuple[int, int]:
+    """A transfer that lost a run of stream packets from a random one on: (packets lost, packets in the frame)."""
+    total = max(1, -(-int(height_px) // PACKET_ROWS))
+    first = int(rng.integers(0, total))
+    return int(rng.integers(1, total - first + 1)), total
 
 
 @register_device("camera", "sim")

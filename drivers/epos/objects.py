@@ -177,6 +177,8 @@ FAULT_UNDER_VOLTAGE = 0x3220
 FAULT_OVER_TEMPERATURE = 0x4210
 FAULT_ENCODER = 0x7320
 FAULT_FOLLOWING_ERROR = 0x8611
+FAULT_NEGATIVE_LIMIT = 0xFF06   # the EPOS's digital input configured as the negative limit switch went active
+FAULT_POSITIVE_LIMIT = 0xFF07   # ...the positive one
 
 FAULT_MESSAGES: dict[int, str] = {
     FAULT_NONE: "no fault",
@@ -188,6 +190,10 @@ FAULT_MESSAGES: dict[int, str] = {
     FAULT_ENCODER: "position sensor (encoder) error: check the encoder cable",
     FAULT_FOLLOWING_ERROR: "following error: the arm could not follow the profile — check for an obstruction "
     "or lower the profile velocity/acceleration",
+    FAULT_NEGATIVE_LIMIT: "negative limit switch: the arm ran onto its limit switch — check the arm's path and "
+    "the switch wiring, move it off the switch after the fault reset, then home it",
+    FAULT_POSITIVE_LIMIT: "positive limit switch: the arm ran onto its limit switch — check the arm's path and "
+    "the switch wiring, move it off the switch after the fault reset, then home it",
 }
 
 

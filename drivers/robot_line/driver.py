@@ -579,6 +579,9 @@ def _move_error_text(move_id: int, code: str | None) -> str:
         "UNKNOWN": "it ended while the link was down; its end state is unknown — check the pose",
         p.EVT_WORKSPACE: "while tracking, the platform carried the arm out of the controller's workspace; reset()",
         p.EVT_ENCODER: "while tracking, the platform encoder jumped; check it, then reset()",
+        "IO": "I/O board alarm: its field supply tripped (the pads and sensors are unpowered); check its fuse "
+              "and wiring, then reset()",
+        "LIMIT": "an axis ran onto its soft limit; check the path to the target, then reset()",
     }
     return f"move {move_id} aborted ({code}): {hints.get(code or '', 'controller fault; check its alarms, then reset()')}"
 

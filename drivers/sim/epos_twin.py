@@ -3,7 +3,8 @@
 It speaks MAXON_RS232 byte for byte (handshakes, CRC, 'F' on a bad CRC), keeps an object
 dictionary, runs the CiA 402 state machine, profile position mode and homing (methods 23/27
 against the home sensor), and moves a `ServoAxisPhysics` on a `SimClock`. Faults can be
-injected on command (`inject`, `drive_fault`) or at random (`random_faults`).
+injected on command (`inject`, `drive_fault`, `hit_limit_switch`) or at random (`random_faults`);
+a dropped link comes back with `restore_link()` (the drive kept running meanwhile).
 
 Wire timing (handshakes, the frame timeout that resynchronises after a broken exchange)
 runs on the wall clock; motion runs on the simulated clock.
@@ -90,6 +91,7 @@ class EposTwin:
         self.counts_per_rad = encoder_cpt * 4 * gear_ratio / (2 * math.pi)
         self.rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
         self.drop_hook: Callable[[], None] | None = None  # e.g. endpoint.drop_requested.set
+        self.endpoint = None  # set by attach_endpoint (restore_link clears its drop)
         self._lock = threading.RLock()
         self._faults: list[EposFault] = []
         self._random_probability = 0.0
@@ -155,6 +157,32 @@ class EposTwin:
             self.physics.quick_stop(self.clock.now_s(), self._accel_rad_s2(od.QUICK_STOP_DECELERATION))
             self._state = ServoState.FAULT
             self._fault_code = code
+
+    def clear_faults(self) -> None:
+        """No more injected link faults (queued or random); a dropped link needs `restore_link()`."""
+        with self._lock:
+            self._faults.clear()
+            self._random_probability = 0.0
+            self._rx = _Rx.IDLE
+
+    def hit_limit_switch(self, positive: bool = True) -> None:
+        """The arm runs onto the limit switch wired to the drive's digital input: the drive stops on the
+        quick-stop ramp and faults 0xFF07 (positive) / 0xFF06 (negative), as an EPOS does."""
+        self.drive_fault(od.FAULT_POSITIVE_LIMIT if positive else od.FAULT_NEGATIVE_LIMIT)
+
+    def attach_endpoint(self, endpoint) -> None:
+        """Let DROP_CONNECTION drop the endpoint's link, and `restore_link` bring it back."""
+        self.endpoint = endpoint
+        self.drop_hook = endpoint.drop_requested.set
+
+    def restore_link(self) -> None:
+        """The cable back in after a DROP_CONNECTION: the link carries bytes again (a fresh exchange)."""
+        with self._lock:
+            self._faults = [f for f in self._faults if f is not EposFault.DROP_CONNECTION]
+            self._rx = _Rx.IDLE
+        if self.endpoint is None:
+            raise ValueError("restore_link() needs attach_endpoint(endpoint) (the link that was dropped)")
+        self.endpoint.drop_requested.clear()
 
     @property
     def state(self) -> ServoState:

@@ -20,11 +20,20 @@ Fault injection, on command (tests) or at random (`random_fault_rate`, seeded):
 replaces the next n replies with line noise, `inject_drop()` goes silent (cable pulled
 mid-move: the arm keeps moving, replies and events are lost) until `restore_link()`,
 `inject_fault(code)` faults the controller, `inject_workspace_violation(n)` refuses the next
-n MOVELs with ERR WORKSPACE whatever the target.
+n MOVELs with ERR WORKSPACE whatever the target. `inject_drop(at_request="SETIO")` pulls the cable
+as the next request with that verb is sent (the request is lost with the rest of the line).
+
+The digital I/O board sits on the controller (thesis §2.1.4): `inject_io_fault(kind, count)` hits
+only the I/O requests (GETIO, SETIO): "no_answer" (the board does not answer, the controller program
+waits on it and the request gets no reply; count None: until `clear_io_faults()`), "garbage" (the
+reply is line noise), "alarm" (the board's alarm: its 24 V field supply tripped; the controller faults
+with code IO — hard stop, `EVT ERR <id> IO` — and every I/O request is refused `ERR FAULT` naming the
+board until a RESET re-initialises it).
 """
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 
@@ -40,6 +49,10 @@ GARBAGE = b"\x15\xfe#@\x00~\x7f%&\xff"
 
 
 EVENT_POLL_S = 0.005  # clock s: how often the controller program's own checks run while it tracks
+IO_FAULT_KINDS = ("no_answer", "garbage", "alarm")
+IO_VERBS = (b"GETIO", b"SETIO")
+IO_FAULT_CODE = "IO"    # the controller's fault code for an I/O board alarm (a drive-specific code, robot.md)
+IO_ALARM_TEXT = "I/O board alarm: the 24 V field supply of the I/O board tripped; check its fuse and wiring, then RESET"
 
 
 class RobotTwin:
@@ -67,14 +80,27 @@ class RobotTwin:
         self._garbage = 0
         self._workspace_refusals = 0
         self._silent = False
+        self._drop_at: bytes | None = None   # go silent when a request with this verb is sent
+        self._io_no_answer = 0.0
+        self._io_garbage = 0
+        self._io_alarm = False
         # for benchmarks and tests: (perf_counter, line) of every request line received
         self.received: list[tuple[float, bytes]] = []
 
     # -- fault injection ------------------------------------------------------------------
 
-    def inject_no_answer(self, count: int = 1) -> None:
+    def inject_no_answer(self, count: int | None = 1) -> None:
+        """Swallow the next `count` requests (None: every one until `clear_faults()`: the program hung)."""
         with self._lock:
-            self._no_answer += count
+            self._no_answer = math.inf if count is None else self._no_answer + count
+
+    def clear_faults(self) -> None:
+        """The link and the program healthy again: no swallowed, garbled or refused requests, the line back
+        (a latched controller fault or I/O alarm still needs RESET)."""
+        with self._lock:
+            self._no_answer, self._garbage, self._workspace_refusals = 0, 0, 0
+            self._io_no_answer, self._io_garbage = 0.0, 0
+            self._silent, self._drop_at, self._buffer = False, None, b""
 
     def inject_garbage(self, count: int = 1) -> None:
         with self._lock:
@@ -84,14 +110,40 @@ class RobotTwin:
         with self._lock:
             self._workspace_refusals += count
 
-    def inject_drop(self) -> None:
+    def inject_drop(self, *, at_request: str | None = None) -> None:
+        """The cable pulled now, or (`at_request`, a verb such as "SETIO") as the next such request is sent:
+        that request and everything after it are lost; the arm finishes the move it has."""
         with self._lock:
-            self._silent = True
+            if at_request is None:
+                self._silent = True
+            else:
+                self._drop_at = at_request.strip().upper().encode()
 
     def restore_link(self) -> None:
         with self._lock:
             self._silent = False
+            self._drop_at = None
             self._buffer = b""
+
+    def inject_io_fault(self, kind: str, count: int | None = 1) -> None:
+        """A fault of the I/O board, on the I/O requests only (module docstring)."""
+        if kind not in IO_FAULT_KINDS:
+            raise ValueError(f"kind: expected one of {IO_FAULT_KINDS}, got {kind!r}")
+        if count is not None and count < 1:
+            raise ValueError(f"count: expected at least 1 request (or None: until cleared), got {count!r}")
+        with self._lock:
+            if kind == "no_answer":
+                self._io_no_answer = math.inf if count is None else float(count)
+            elif kind == "garbage":
+                self._io_garbage = 10**9 if count is None else int(count)
+            else:
+                self._io_alarm = True
+                self._enter_fault(IO_FAULT_CODE, self.physics.params.estop_deceleration_mm_s2)
+
+    def clear_io_faults(self) -> None:
+        """The board answers again (an alarm stays latched until RESET)."""
+        with self._lock:
+            self._io_no_answer, self._io_garbage = 0.0, 0
 
     def inject_fault(self, code: str = p.EVT_FAULT) -> None:
         """A drive fault: hard stop, the move ends EVT ERR <id> <code>, MOVEL refused until RESET."""
@@ -118,6 +170,9 @@ class RobotTwin:
                 line, self._buffer = self._buffer[:cut].rstrip(b"\r"), self._buffer[cut + 1:]
                 if not line.strip():
                     continue
+                if self._drop_at is not None and line.split(maxsplit=1)[0].upper() == self._drop_at:
+                    self._silent, self._drop_at, self._buffer = True, None, b""  # pulled as it was sent
+                    break
                 self.received.append((time.perf_counter(), line))  # wall time: a log for latency tests
                 out.append(self._answer(line))
             return b"".join(out)
@@ -164,6 +219,10 @@ class RobotTwin:
         if self._no_answer > 0:
             self._no_answer -= 1
             return b""
+        if line[:5].upper() in IO_VERBS:
+            io_reply = self._io_fault()
+            if io_reply is not None:
+                return io_reply
         roll = self._rng.random() if self.random_fault_rate > 0 else 1.0
         if roll < self.random_fault_rate / 2:
             return b""
@@ -175,6 +234,18 @@ class RobotTwin:
             self._garbage = max(0, self._garbage - 1)
             return GARBAGE + bytes(self._rng.integers(33, 126, 6).astype(np.uint8)) + p.EOL
         return reply
+
+    def _io_fault(self) -> bytes | None:
+        """What an I/O request gets from a faulty board instead of its answer (None: no fault)."""
+        if self._io_no_answer > 0:
+            self._io_no_answer -= 1
+            return b""
+        if self._io_alarm:
+            return p.format_reply(p.Err(p.ERR_FAULT, IO_ALARM_TEXT))
+        if self._io_garbage > 0:
+            self._io_garbage -= 1
+            return GARBAGE + bytes(self._rng.integers(33, 126, 6).astype(np.uint8)) + p.EOL
+        return None
 
     def _execute(self, request: p.Request) -> p.Reply:
         now = self.clock.now_s()
@@ -207,6 +278,7 @@ class RobotTwin:
             if self.physics.is_moving(now):
                 return p.Err(p.ERR_BUSY, "the arm is still decelerating from the platform")
             self._fault = None
+            self._io_alarm = False  # RESET re-initialises the I/O board
             return p.Ok()
         if isinstance(request, p.Status):
             if self._fault is not None:

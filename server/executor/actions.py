@@ -196,8 +196,9 @@ class DeviceActions:
             if status.state == "Idle":
                 return
             if status.state == "Alarm":
-                raise DeviceFaultError(linear.name, f"{what}: the controller went into alarm {status.alarm_code}; "
-                                       "soft_reset() and unlock() (or home) before moving again")
+                raise DeviceFaultError(linear.name, f"{what}: the controller went into alarm {status.alarm_code}"
+                                       f"{_alarm_text(status.alarm_code)}; soft_reset() and unlock() (or home) "
+                                       "before moving again")
             self._check(cancel, deadline, what)
             self._poll_pause(expected_end_s)
 
@@ -279,8 +280,9 @@ class DeviceActions:
         while True:
             reached, state = _servo_status(servo)
             if state in (ServoState.FAULT, ServoState.FAULT_REACTION_ACTIVE):
-                raise DeviceFaultError(servo.name, f"servo {i + 1} faulted during its move (code "
-                                       f"0x{servo.drive_fault_code():04X}); fault_reset() and home() it")
+                code = servo.drive_fault_code()
+                raise DeviceFaultError(servo.name, f"servo {i + 1} faulted during its move (code 0x{code:04X}"
+                                       f"{_fault_text(servo, code)}); fault_reset() and home() it")
             if state is not ServoState.OPERATION_ENABLED:
                 raise DeviceFaultError(servo.name, f"servo {i + 1} left operation enabled during its move "
                                        f"(now '{state.value}')")
@@ -313,6 +315,25 @@ class DeviceActions:
             with self.io_lock, self.gate.send():
                 self.lab.io.set_output(name, bool(value))
         self.observe()
+
+
+def _alarm_text(code: int | None) -> str:
+    """" (<what the grbl alarm means>: <what to check>)" for a known alarm code, "" otherwise."""
+    if code is None:
+        return ""
+    from drivers.grbl import protocol as grbl  # noqa: PLC0415 - the alarm table of the grbl controllers
+
+    text, check = grbl.describe_alarm(int(code))
+    return f" ({text}: {check})"
+
+
+def _fault_text(servo: Any, code: int) -> str:
+    """": <what the code means>" for an EPOS drive (its fault table), "" for another kind."""
+    if getattr(servo, "read_object", None) is None:
+        return ""
+    from drivers.epos import objects as od  # noqa: PLC0415 - only for EPOS drives
+
+    return f": {od.fault_message(code)}"
 
 
 def _servo_status(servo: Any) -> tuple[bool, ServoState]:

@@ -90,8 +90,9 @@ class Recovery:
         """After stops/faults: robot idle and reset, linear axes Idle, servos enabled. Nothing moves."""
         lab, waits = self.ctx.lab, self.ctx.waits
         deadline = waits.deadline(timeout_s)
-        while lab.robot.is_moving and waits.before(deadline):
-            waits.sleep_s(0.002)
+        # woken the moment the move's end is heard (one wait, not a 2 ms poll: a move whose end was lost on
+        # a dead link stays "moving" until the STATUS below settles it)
+        lab.robot.wait_idle(waits.left(deadline))
         refresh = getattr(lab.robot, "refresh_status", None)
         robot_state = refresh() if refresh is not None else None
         if robot_state in (None, "FAULT", "ESTOP"):

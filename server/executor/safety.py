@@ -72,6 +72,10 @@ class SafetyMonitor:
         track = run.track
         if track is None:
             return
+        if track.failed is not None:  # e.g. the cameras lost (server/live_tracking.py): say so now, not when stale
+            error = track.failed
+            raise Aborted(f"the teat watch failed ({type(error).__name__}: {error}) while {run.phase}: not going "
+                          "under the cow without seeing the teats")
         limit = self.ctx.limits.teat_watch_max_age_s
         newest = track.newest_sample_s()
         # a tracker starts from the selection: before the teats are known there is nothing to be stale

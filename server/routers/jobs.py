@@ -80,7 +80,12 @@ def start_apply(principal: Any, services: Services, body: Apply | None = None, *
     # The tips where the tracker sees them now (the clicks carried forward by every pair since) and
     # the instant of that pair; before its first pair, the clicks and the instant they were made.
     tips, observed_at_s = result.tips_robot_mm, selection.get("timestamp_s")
-    latest = watch() if watch is not None else None
+    from server.live_tracking import CamerasLostError  # noqa: PLC0415
+
+    try:
+        latest = watch() if watch is not None else None
+    except CamerasLostError as error:  # the cameras stopped: no job on teats nobody sees
+        raise HTTPException(503, f"device {error.device}: {error}; nothing was moved") from None
     if latest is not None:
         tips, observed_at_s = latest[0], latest[1]
     try:  # a rotary parlour: the stall predicted from the platform encoder (None: a standing stall)
