@@ -2,7 +2,8 @@
 
 One row of `audit_log` (server/storage/recording.py) per action that changes what the robot does or
 who may do it: apply, E-stop, reset, calibration activation (and keeping the camera→robot transform),
-token creation and revocation, settings changes (auto-apply), taking and releasing control. Each row
+token creation and revocation, settings changes (auto-apply), taking and releasing control, confirming
+the recovery after a crash (server/crash_recovery.py). Each row
 names the token (id, name, role) that did it and the console session it happened in, so the session
 export (server/recording.py `export_session_csv`) carries its audit rows. Written by the routers once
 the action is done; read by admins with `GET /api/v1/audit`.
@@ -23,7 +24,7 @@ __all__ = ["ACTIONS", "AuditLog", "audit_rows"]
 log = logging.getLogger(__name__)
 
 ACTIONS = ("apply", "estop", "reset", "calibration_activate", "calibration_keep", "token_create", "token_revoke",
-           "settings_change", "control_take", "control_release")
+           "settings_change", "control_take", "control_release", "recovery")
 
 
 def _now() -> str:

@@ -24,7 +24,8 @@ STALE_MESSAGE = "camera→robot transform is stale: run the re-fit"  # = server.
 
 @dataclass(frozen=True)
 class Blocker:
-    code: str       # no_calibration, no_transform, stale_transform, device_disconnected, not_homed, bringing_up
+    code: str       # no_calibration, no_transform, stale_transform, device_disconnected, not_homed, bringing_up,
+    #                 recovery_needed (server/crash_recovery.py)
     message: str
     status: int = 409
 
@@ -52,6 +53,12 @@ def apply_blockers(services: Any) -> list[Blocker]:
                                    f"device {status.name} is disconnected ({status.port}): {status.error}; "
                                    f"fix: {status.fix}; then Reconnect (setup page, dashboard) or POST /api/v1/devices/"
                                    f"{status.name}/reconnect"))
+    recovery = getattr(services, "recovery", None)  # server/crash_recovery.py: a job the console never saw end
+    if recovery is not None and recovery.needed:
+        reasons.insert(0, Blocker("recovery_needed", f"job {', '.join(recovery.job_ids)} was interrupted (the console "
+                                                     "stopped while it ran): confirm the recovery first — POST "
+                                                     "/api/v1/recovery {\"confirm\": true} retracts from where the "
+                                                     f"devices are (recovery {recovery.state})"))
     bringup = getattr(services, "bringup", {}) or {}
     state = bringup.get("state")
     if state == "running":

@@ -95,6 +95,9 @@ class Services:
     control: Control = field(default_factory=Control)
     audit: AuditLog | None = None             # made from db and the recorder's session if not given
     signin_limit: FailureLimit | None = None  # made from the settings if not given
+    # after a crash (issue 18): interrupted jobs and their recovery (server/crash_recovery.py), the sim's kept state
+    recovery: Any = None
+    sim_state: Any = None                     # drivers.sim.physical_state.SimStateKeeper in simulation
     _lock: threading.RLock = field(default_factory=threading.RLock)
 
     def __post_init__(self) -> None:
@@ -655,6 +658,8 @@ class StateMonitor:
         from server.readiness import apply_blockers  # noqa: PLC0415
 
         state["apply_blockers"] = [reason.as_json() for reason in apply_blockers(s)]
+        if s.recovery is not None:
+            state["recovery"] = s.recovery.as_json()
         frozen = s.hub.frozen
         latest = s.hub.peek_latest()  # the state sample must not keep the cameras busy
         state["cameras"] = {"frozen": frozen is not None, "frozen_frame_id": None if frozen is None else frozen.frame_id,

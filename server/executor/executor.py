@@ -65,6 +65,7 @@ from server.executor.lifecycle import JobWorker
 from server.executor.plan_runner import PlanRunner
 from server.executor.planning import JobPlanning
 from server.executor.recovery import Recovery
+from server.executor.restart_recovery import is_recovery_source, retract_after_restart
 from server.executor.run_state import JobRun, TeatWatch, TipsPredictor
 from server.executor.safety import SafetyMonitor
 from server.executor.step_actions import StepActions
@@ -264,6 +265,8 @@ class JobExecutor:
             waits.join(run.thread, timeout_s)
             if run.thread.is_alive():
                 raise ResetRefusedError(f"job {run.job.job_id} is still ending; try again")
+        if is_recovery_source(self.latch.source):  # only the confirmed retract clears it (restart_recovery.py)
+            raise ResetRefusedError(f"{self.latch.source}; a reset does not retract")
         try:
             inputs = self.lab.io.inputs()
         except DeviceError as error:
@@ -292,6 +295,46 @@ class JobExecutor:
         self._events.emit("reset", None, cleared=was)
         return self.state()
 
+    def adopt_interrupted(self, job: dict[str, Any]) -> None:
+        """Show a job a previous run of the console never saw end (its journal, server/job_journal.py)
+        among the jobs, state "interrupted"; it does not run."""
+        known = {name for name in Job.__dataclass_fields__ if name != "done_event"}
+        fields = {k: v for k, v in job.items() if k in known}
+        fields["states"] = [(s.get("state"), s.get("t_s")) for s in job.get("states") or []]
+        record = Job(**fields)
+        record.planned = {**record.planned, "interrupted": job.get("interrupted")}
+        record.done_event.set()
+        with self._lock:
+            if record.job_id not in self._jobs:
+                self._jobs[record.job_id] = record
+                self._order.append(record.job_id)
+
+    def recover_after_restart(self, job_id: str, *, entry_pose: ArrayLike | None = None,
+                              band: Any = None) -> dict[str, Any]:
+        """The operator confirmed the recovery of interrupted job `job_id`: clear the "recovery needed"
+        latch and retract from where the devices are (restart_recovery.py; `entry_pose` and the legs
+        `band` of the job's teats say whether that is under the cow). Blocks until done; no job
+        can start meanwhile (a "recovery" run holds the executor). Returns {ok, under_cow, start_mm,
+        end_mm, reason, cups}. Raises ResetRefusedError (nothing moved) or JobBusyError."""
+        waits = self.context.waits
+        with self._lock:
+            run = self._run
+            if run is not None and not run.job.finished:
+                raise JobBusyError(run.job.job_id, run.job.state)
+            job = Job(f"recovery-{job_id}", "recovery", created_s=waits.now_s(), done_event=waits.event())
+            run = JobRun(job, "recovery", None, None, cancel=waits.event(), teats_event=waits.event())
+            self._run = run
+        try:
+            result = retract_after_restart(self.context, self._recovery, run, entry_pose, band)
+            job.retracted = bool(result["ok"])
+            job.reason = result.get("reason")
+            result["cups"] = self._observer.observe()
+            return result
+        finally:
+            job.ended_s = waits.now_s()
+            job.state = "done" if job.retracted else "fault"
+            job.done_event.set()
+
     def job(self, job_id: str) -> dict[str, Any]:
         with self._lock:
             if job_id not in self._jobs:
@@ -303,13 +346,15 @@ class JobExecutor:
             return [self._jobs[j].as_dict() for j in self._order]
 
     def state(self) -> dict[str, Any]:
-        """{state: idle | <job state> | estopped | fault, job_id, latched_by, estop: last stop report, cups}."""
+        """{state: idle | <job state> | estopped | fault | recovery_needed, job_id, latched_by, estop: last stop
+        report, cups}. recovery_needed: the console restarted after a job it never saw end (restart_recovery.py)."""
         with self._lock:
             run = self._run
             active = run is not None and not run.job.finished
             latched_by = self.latch.source
             if latched_by is not None:
-                state = "fault" if latched_by.startswith("fault") else "estopped"
+                state = ("recovery_needed" if is_recovery_source(latched_by)
+                         else "fault" if latched_by.startswith("fault") else "estopped")
             else:
                 state = run.job.state if active else "idle"
             return {

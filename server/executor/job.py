@@ -3,7 +3,8 @@
 States (issue 5): idle → retrieving → waiting_for_teats → approaching → positioning → applying →
 releasing → retracting → done | aborted | fault. With the sequential schedule (thesis Fig. 2.10:
 every step after the last, retrieval only once the teats are known) waiting_for_teats comes
-before retrieving.
+before retrieving. A job the console never saw end (killed or crashed while it ran) is
+"interrupted": read back from the journal at the next start (server/job_journal.py).
 """
 
 from __future__ import annotations
@@ -13,8 +14,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 STATES = ("idle", "waiting_for_teats", "retrieving", "approaching", "positioning", "applying", "releasing",
-          "retracting", "done", "aborted", "fault")
-FINAL_STATES = ("done", "aborted", "fault")
+          "retracting", "done", "aborted", "fault", "interrupted")
+FINAL_STATES = ("done", "aborted", "fault", "interrupted")
 
 
 def _round(value: float | None, digits: int = 4) -> float | None:

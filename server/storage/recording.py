@@ -1,5 +1,5 @@
 """The console's tables: access tokens, sessions and the session record (issue 6, "Recording"),
-the audit log of who did what (issue 18, "Access").
+the audit log of who did what (issue 18, "Access"), the record by job (issue 18, "Crashes").
 
 Added to the project database as migrations after `server.storage.database.MIGRATIONS`; open the
 database with `SERVER_MIGRATIONS` (`open_database(path)` does). Versions start at 101 so the
@@ -84,6 +84,14 @@ CONSOLE_MIGRATIONS: tuple[Migration, ...] = (
             detail_json  TEXT NOT NULL
         );
         CREATE INDEX audit_log_by_session ON audit_log(session_id, id);
+        """,
+    ),
+    Migration(
+        105,
+        "the session record by job and by kind: a job's journal read back after a crash (server/job_journal.py)",
+        """
+        CREATE INDEX session_records_by_job ON session_records(job_id, id);
+        CREATE INDEX session_records_by_kind ON session_records(kind, id);
         """,
     ),
 )

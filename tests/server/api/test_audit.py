@@ -62,7 +62,8 @@ def test_every_listed_action_is_audited_with_who_did_it(console):
     created, revoked = newest(console, "token_create"), newest(console, "token_revoke")
     assert created["target"] == revoked["target"] == str(made["id"])
     assert created["detail"] == {"name": "audited", "role": "viewer"} and revoked["actor"] == "admin"
-    assert set(ACTIONS) - {"control_release"} <= {e["action"] for e in call(
+    # control_release: tested below; recovery (after a crash): tests/server/test_crash_recovery.py
+    assert set(ACTIONS) - {"control_release", "recovery"} <= {e["action"] for e in call(
         console, "GET", "/api/v1/audit?limit=1000", "admin").json()["entries"]}
 
 
