@@ -4,6 +4,12 @@
 // request (fetch and WebSocket) carries it; this code never sees the token after sign-in.
 "use strict";
 
+// The shapes of the server's messages (generated from server/schemas.py: `mothership web-types`).
+/** @typedef {import("./types.js").AnyWsMessage} AnyWsMessage */
+/** @typedef {import("./types.js").Health} Health */
+/** @typedef {import("./types.js").Me} Me */
+/** @typedef {import("./types.js").State} State */
+
 const API = "/api/v1";
 // Every request carries this header: the server refuses a cookie-signed request that changes something
 // without it (CSRF defence beside SameSite=Strict; server/auth.py). Another site cannot add it.
@@ -53,7 +59,12 @@ async function api(method, path, body) {
   return data;
 }
 
-// The event WebSocket, reconnected with back-off. onMessage({type, data}); onStatus(true|false).
+// The event WebSocket, reconnected with back-off. Each (re)connection starts with a "hello" message
+// (the state and the recent events: what a page catches up from).
+/**
+ * @param {(message: AnyWsMessage) => void} onMessage
+ * @param {(online: boolean) => void} [onStatus]
+ */
 function connectEvents(onMessage, onStatus) {
   let socket = null;
   let delay_ms = 500;
@@ -77,23 +88,6 @@ function connectEvents(onMessage, onStatus) {
   }
   open();
   return { close() { closed = true; if (socket) socket.close(); } };
-}
-
-// Find the first array of [x, y] pairs in a response whose exact shape we do not want to depend on.
-function findPolyline(value) {
-  if (Array.isArray(value)) {
-    if (value.length > 0 && value.every((p) => Array.isArray(p) && p.length >= 2 && p.every(Number.isFinite))) return value;
-    if (value.length > 0 && value.every((p) => p && Number.isFinite(p.u) && Number.isFinite(p.v))) return value.map((p) => [p.u, p.v]);
-    for (const item of value) { const found = findPolyline(item); if (found) return found; }
-    return null;
-  }
-  if (value && typeof value === "object") {
-    for (const key of ["polyline", "points", "line", "pixels"]) {
-      if (key in value) { const found = findPolyline(value[key]); if (found) return found; }
-    }
-    for (const key of Object.keys(value)) { const found = findPolyline(value[key]); if (found) return found; }
-  }
-  return null;
 }
 
 function fmt(x, digits = 1) {
@@ -164,11 +158,13 @@ function setEventsStatus(online) {
 async function fillTopbar() {
   document.getElementById("signout").addEventListener("click", signOut);
   const mode = document.getElementById("mode");
+  /** @type {Health | null} */
   let health = null;
+  /** @type {Me | null} */
   let me = null;
   try {
     health = await api("GET", "/health");
-    mode.textContent = `${health.mode || "?"} · v${health.version || "?"}`;
+    mode.textContent = `${health.mode} · v${health.version}`;
   } catch (e) { mode.textContent = "server unreachable"; }
   try {
     me = await api("GET", "/auth/me");
@@ -181,6 +177,7 @@ async function fillTopbar() {
 // The devices pill of the top bar (issue 19): every device connected, or which are not (and no
 // calibration), with the port, the error and the fix in its tooltip. `s` is a GET /state snapshot;
 // fillTopbar polls it, and pages with the event socket call this on each state message too.
+/** @param {State} s */
 function showDevices(s) {
   const pill = document.getElementById("devices");
   if (!pill || !s || !s.devices) return;

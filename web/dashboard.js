@@ -3,6 +3,17 @@
 // here changes the machine except the E-stop bar.
 "use strict";
 
+// The shapes of the server's messages (generated from server/schemas.py: `mothership web-types`).
+/** @typedef {import("./types.js").Job} Job */
+/** @typedef {import("./types.js").JobCup} JobCup */
+/** @typedef {import("./types.js").Jobs} Jobs */
+/** @typedef {import("./types.js").LatestSelection} LatestSelection */
+/** @typedef {import("./types.js").SelectionAnswer} SelectionAnswer */
+/** @typedef {import("./types.js").ExecutorEvent} ExecutorEvent */
+
+// A job's state once it has ended: server/schemas.py FINAL_JOB_STATES (FinalJobState in types.js;
+// tests/server/test_web_types.py holds the two together).
+const FINAL_JOB_STATES = new Set(["done", "aborted", "fault", "interrupted"]);
 const TEAT_STROKES = ["#d62728", "#c9a100", "#1f9bd1", "#c238b5"];
 const ROBOT_WINDOW_S = 60;
 const LOG_LIMIT = 400;
@@ -82,51 +93,39 @@ function addTrace(tips, source, t = Date.now() / 1000) {
 
 // --- jobs ------------------------------------------------------------------------------------
 
+/** @param {Job} job @returns {number | null} s of the console's clock from asked for to ended */
 function jobDuration(job) {
-  if (Number.isFinite(job.duration_s)) return job.duration_s;
-  if (Number.isFinite(job.ended_s) && Number.isFinite(job.created_s)) return job.ended_s - job.created_s;
-  return null;
+  return Number.isFinite(job.ended_s) && Number.isFinite(job.created_s) ? job.ended_s - job.created_s : null;
 }
 
-function cupOutcome(cup) {
-  if (cup == null) return "—";
-  if (typeof cup === "string") return cup;
-  return String(cup.outcome || cup.state || cup.status || (cup.attached === true ? "attached" : cup.attached === false ? "not attached" : "?"));
-}
-
+/** @param {Job} job @returns {(JobCup | undefined)[]} cups 1–4 */
 function cupsOf(job) {
-  const cups = Array.isArray(job.cups) ? job.cups : [];
-  return [1, 2, 3, 4].map((n) => cups.find((c) => c && (c.cup === n || c.index === n - 1 || c.arm === n)) || cups[n - 1]);
+  return [1, 2, 3, 4].map((n) => (job.cups || []).find((c) => c.cup === n));
 }
 
+// Per cup, the horizontal distance (mm) of its opening from the teat's true tip at the top of the rise
+// (a simulation's figure: server/executor/cups.py `placement_errors`, rows {cup, horizontal_mm, ...}).
+/** @param {Job} job @returns {(number | null)[]} */
 function placementErrors(job) {
-  const errors = Array.isArray(job.placement_error_mm) ? job.placement_error_mm : [];
+  const errors = job.placement_error_mm || [];
   return [1, 2, 3, 4].map((n) => {
-    const e = errors.find((x) => x && (x.cup === n || x.teat === n || x.arm === n)) || errors[n - 1];
-    if (Number.isFinite(e)) return e;
-    if (!e || typeof e !== "object") return null;
-    for (const key of ["horizontal_mm", "xy_mm", "error_mm", "distance_mm", "error_xy_mm"]) if (Number.isFinite(e[key])) return e[key];
-    return null;
+    const row = errors.find((e) => e.cup === n);
+    return row && Number.isFinite(row.horizontal_mm) ? row.horizontal_mm : null;
   });
 }
 
+/** @param {Job} job */
 function jobFaults(job) {
   const parts = [];
   if (job.reason) parts.push(job.reason);
   for (const r of job.reasons || []) if (r !== job.reason) parts.push(r);
-  if (job.stop && typeof job.stop === "object") parts.push(`stopped: ${job.stop.reason || job.stop.source || JSON.stringify(job.stop)}`);
-  for (const f of job.faults || []) parts.push(typeof f === "string" ? f : f.message || JSON.stringify(f));
+  if (job.stop) parts.push(`stopped: ${job.stop.source}`); // the E-stop's report (server/executor/estop.py)
   return parts.join("; ");
 }
 
+/** @param {Job} job */
 function jobStarted(job) {
-  for (const key of ["started_at", "created_at", "at"]) if (typeof job[key] === "string") return new Date(job[key]).toLocaleString();
-  if (Number.isFinite(job.created_s)) return `t = ${job.created_s.toFixed(1)} s`;
-  return "—";
-}
-
-function jobCow(job) {
-  return job.cow_tag ?? job.cow ?? (job.planned && (job.planned.cow_tag ?? job.planned.cow)) ?? "—";
+  return Number.isFinite(job.created_s) ? `t = ${job.created_s.toFixed(1)} s` : "—";
 }
 
 function renderJobs() {
@@ -135,21 +134,21 @@ function renderJobs() {
   const jobs = dash.jobs;
   for (const job of [...jobs].reverse()) {
     const cups = cupsOf(job).map((cup) => {
-      const text = cupOutcome(cup);
-      return el("td", { class: /attached/.test(text) && !/not/.test(text) ? "good" : /drop|fail|miss|not|held/.test(text) ? "bad" : "", text });
+      const text = cup ? cup.state : "—";
+      return el("td", { class: text === "attached" ? "good" : text === "dropped" || text === "held" ? "bad" : "", text });
     });
-    const state = String(job.state || job.status || "?");
+    const state = job.state;
     body.append(el("tr", {},
-      el("td", { text: String(job.job_id ?? job.id ?? "?") }),
+      el("td", { text: job.job_id }),
       el("td", { text: jobStarted(job) }),
-      el("td", { text: String(jobCow(job)) }),
+      el("td", { text: job.cow_tag ?? "—" }),
       el("td", { class: "num", text: fmt(jobDuration(job), 2) }),
       el("td", { class: "num", text: fmt(job.cups_on_time_s, 2) }),
-      el("td", { class: state === "done" ? "good" : /abort|fault|fail|stop/.test(state) ? "bad" : "", text: state }),
+      el("td", { class: state === "done" ? "good" : FINAL_JOB_STATES.has(state) ? "bad" : "", text: state }),
       ...cups,
       el("td", { text: jobFaults(job) })));
   }
-  const finished = jobs.filter((j) => ["done", "aborted", "fault"].includes(String(j.state || j.status)));
+  const finished = jobs.filter((j) => FINAL_JOB_STATES.has(j.state));
   const index = finished.map((_, i) => i + 1);
   dash.plots.cycle.setData([index, finished.map((j) => jobDuration(j)), finished.map((j) => (Number.isFinite(j.cups_on_time_s) ? j.cups_on_time_s : null))]);
   const errors = finished.map(placementErrors);
@@ -159,8 +158,9 @@ function renderJobs() {
 async function loadJobs() {
   const status = document.getElementById("jobs-status");
   try {
-    const response = await api("GET", "/jobs");
-    dash.jobs = Array.isArray(response) ? response : response.jobs || [];
+    /** @type {Jobs} */
+    const answer = await api("GET", "/jobs");
+    dash.jobs = answer.jobs;
     dash.jobs.sort((a, b) => (a.created_s ?? 0) - (b.created_s ?? 0));
     status.textContent = `${dash.jobs.length} application${dash.jobs.length === 1 ? "" : "s"}`;
     status.className = "status";
@@ -181,6 +181,7 @@ function loadJobsSoon() {
 
 function deg(rad) { return Number.isFinite(rad) ? (rad * 180 / Math.PI).toFixed(1) : "—"; }
 
+/** @param {import("./types.js").State} s */
 function renderState(s) {
   dash.lastStateAt = Date.now();
   const rows = [];
@@ -195,11 +196,11 @@ function renderState(s) {
   const cups = Array.isArray(s.cups) ? s.cups : [];
   rows.push(["cups", cups.map((c, i) => `${c.cup ?? i + 1}: ${c.state ?? "?"}${c.teat ? ` (teat ${c.teat})` : ""}`).join(", ") || "—"]);
   const job = s.job;
-  rows.push(["job", job ? `${job.job_id ?? ""} ${job.state ?? (job.running ? "running" : "")}` : "none"]);
-  const estop = s.estop || {};
+  rows.push(["job", job ? `${job.job_id} ${job.state}` : "none"]);
+  const estop = s.estop;
   rows.push(["E-stop", estop.latched ? `LATCHED (${estop.source || "?"}, ${estop.at || ""})` : "clear"]);
   rows.push(["cow in stall", s.cow ?? "—"]);
-  const cams = s.cameras || {};
+  const cams = s.cameras;
   // idle: nobody streams, selects or tracks, so the console does not grab (or render) frames
   const rate = cams.idle ? "idle (no viewer)" : `${fmt(cams.fps, 1)} frames/s`;
   rows.push(["cameras", `${rate} · frame ${cams.latest_frame_id ?? "—"}${cams.frozen ? ` · FROZEN at ${cams.frozen_frame_id}` : ""}`]);
@@ -215,8 +216,8 @@ function renderState(s) {
     dash.robot[0].push(t);
     for (let i = 0; i < 3; i++) dash.robot[i + 1].push(robot.xyz_mm[i]);
   }
-  const tracker = s.tracker || (s.executor && s.executor.tracker);
-  if (tracker && Array.isArray(tracker.tips_mm)) addTrace(tracker.tips_mm, "tracker");
+  // the console's teat tracker (server/teat_tracking.py): its latest estimate's tips_mm
+  if (s.tracker) addTrace(s.tracker.tips_mm, "tracker");
 }
 
 // --- devices (issue 19): each one's state, Reconnect, Home axes, and what stops Apply ----------
@@ -239,7 +240,7 @@ function renderDevices(s) {
       el("td", { text: d.error ? `${d.error}${d.fix ? ` — fix: ${d.fix}` : ""}` : "" }),
       el("td", {}, button));
   }));
-  const bringup = s.bringup || {};
+  const bringup = s.bringup;
   const calibration = s.calibration || {};
   const blockers = Array.isArray(s.apply_blockers) ? s.apply_blockers : [];
   const rows = [
@@ -276,10 +277,13 @@ function summarise(type, data) {
     return `frame ${data.frame_id} · ${tips} · ${data.usable ? "usable" : "no valid plan"}`;
   }
   if (type === "job") {
-    return [data.job_id, data.type || data.kind, data.step || data.name, data.state, data.result, data.message || data.reason]
+    /** @type {ExecutorEvent} */
+    const event = data;
+    return [event.job_id, event.type, event.step, event.state, event.result, event.reason]
       .filter((x) => x !== undefined && x !== null && x !== "").join(" · ");
   }
-  if (type === "fault") return `${data.source || ""}: ${data.message || JSON.stringify(data)}`;
+  // the console's fault {source, message} or the executor's fault event {reason}
+  if (type === "fault") return "message" in data ? `${data.source}: ${data.message}` : `executor: ${data.reason}`;
   if (type === "device") return `${data.name}: ${data.was} → ${data.state}${data.error ? ` · ${data.error}` : ""}`;
   if (type === "estop") return `E-STOP by ${data.source || "?"}${data.errors && data.errors.length ? ` · errors: ${data.errors.join("; ")}` : ""}`;
   const text = JSON.stringify(data);
@@ -310,14 +314,13 @@ function onEvent(message) {
     return;
   }
   logEvent(message);
-  if (type === "selection" && data && Array.isArray(data.teats)) {
-    addTrace(data.teats.map((t) => t.robot_mm), "selection", typeof message.t === "number" ? message.t : undefined);
+  if (type === "selection") {
+    /** @type {SelectionAnswer} */
+    const answer = data;
+    addTrace(answer.teats.map((t) => t.robot_mm), "selection", message.t ?? undefined);
     redrawTracker();
   }
-  if (type === "job" && data && Array.isArray(data.cups) && data.cups.length && Number.isFinite(data.cups[0].horizontal_mm)) {
-    // placement_error events: the placement errors at the top of the stroke, shown with the job.
-  }
-  if (type === "job" && data && ["job_finished", "job_started", "abort", "fault"].includes(data.type)) loadJobsSoon();
+  if (type === "job" && ["job_finished", "job_started", "abort", "fault"].includes(data.type)) loadJobsSoon();
   if (type === "estop" || type === "reset") loadJobsSoon();
   if (type === "reset") estopBar.show(false);
 }
@@ -334,8 +337,9 @@ async function start() {
   createPlots();
   if (!(await fillTopbar())) return;
   try {
-    const teats = await api("GET", "/teats");
-    if (teats && Array.isArray(teats.teats) && teats.teats.length === 4) addTrace(teats.teats.map((t) => t.robot_mm), "selection");
+    /** @type {LatestSelection} */
+    const latest = await api("GET", "/teats");
+    if (latest.selection_id !== null) addTrace(latest.teats.map((t) => t.robot_mm), "selection");
   } catch (e) { /* no selection yet */ }
   try { renderState(await api("GET", "/state")); } catch (e) { /* the socket will bring it */ }
   redrawTracker();

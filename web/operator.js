@@ -5,7 +5,32 @@
 // (0, 0), so the image spans [-0.5, W - 0.5] × [-0.5, H - 0.5]. A click at fraction f of the
 // displayed image width is u = f·W − 0.5; the SVG overlay's viewBox starts at −0.5 so markers are
 // drawn in the same coordinates as the server's pixels.
+//
+// The page shows the server's state, not its own: a selection, a freeze, the cow in the stall and a
+// job arrive on the event socket whoever made them (this page, another operator's, the API) and are
+// shown as they come; the shapes are server/schemas.py's (web/types.js, `mothership web-types`).
 "use strict";
+
+/** @typedef {import("./types.js").SelectionAnswer} SelectionAnswer */
+/** @typedef {import("./types.js").LatestSelection} LatestSelection */
+/** @typedef {import("./types.js").TeatAnswer} TeatAnswer */
+/** @typedef {import("./types.js").Placement} Placement */
+/** @typedef {import("./types.js").ArmPlacement} ArmPlacement */
+/** @typedef {import("./types.js").Frozen} Frozen */
+/** @typedef {import("./types.js").Epipolar} Epipolar */
+/** @typedef {import("./types.js").Cameras} Cameras */
+/** @typedef {import("./types.js").Detection} Detection */
+/** @typedef {import("./types.js").Applied} Applied */
+/** @typedef {import("./types.js").Job} Job */
+/** @typedef {import("./types.js").JobCup} JobCup */
+/** @typedef {import("./types.js").CupState} CupState */
+/** @typedef {import("./types.js").ExecutorEvent} ExecutorEvent */
+/** @typedef {import("./types.js").CowEvent} CowEvent */
+/** @typedef {import("./types.js").Cow} Cow */
+/** @typedef {import("./types.js").ControlHolder} ControlHolder */
+/** @typedef {import("./types.js").ControlState} ControlState */
+/** @typedef {import("./types.js").AutoApplySetting} AutoApplySetting */
+/** @typedef {import("./types.js").HelloData} HelloData */
 
 const CAMS = ["left", "right"];
 const OTHER = { left: "right", right: "left" };
@@ -15,14 +40,16 @@ const DRAG_THRESHOLD_PX = 4;
 const SVG_NS = "http://www.w3.org/2000/svg";
 const DETECT_PERIOD_MS = 500; // "detect on each new cow / new frame": at most 2 Hz, one request at a time
 const MARKER_HIT_PX = 14;     // screen pixels: how near a click must land to take a detected teat's marker
-const TERMINAL = new Set(["done", "succeeded", "success", "completed", "complete", "finished", "failed", "error",
-  "aborted", "fault", "stopped", "estopped", "cancelled", "canceled"]);
+// A job's state once it has ended: server/schemas.py FINAL_JOB_STATES (FinalJobState in types.js;
+// tests/server/test_web_types.py holds the two together).
+const FINAL_JOB_STATES = new Set(["done", "aborted", "fault", "interrupted"]);
 
 const state = {
   size: { left: [1360, 1024], right: [1360, 1024] },
   view: { left: { s: 1, tx: 0, ty: 0 }, right: { s: 1, tx: 0, ty: 0 } },
   frozen: false,
   frameId: null,           // the frozen pair's frame id
+  picksFrameId: null,      // the pair the points were placed on (a selection shown on live feeds has one too)
   picks: { left: [null, null, null, null], right: [null, null, null, null] }, // [u, v] per teat
   // Marked "not visible" in that image (outside it, or hidden by a leg): sent as null, the server
   // places the teat from the cow's stored pattern. A marked teat has no pick in that image.
@@ -33,12 +60,19 @@ const state = {
   reprojected: { left: [null, null, null, null], right: [null, null, null, null] },
   history: [],             // undo stack: {cam, index, before, beforeHidden}
   teat: 1,
-  selection: null,         // last POST /selection response
-  selectionKey: "",
+  /** @type {SelectionAnswer | null} */
+  selection: null,         // the selection shown: this page's answer or the server's latest ("selection" event)
+  selectionKey: "",        // the body of this page's POST /selection in flight or answered ("": none)
+  selectionInFlight: 0,    // this page's POST /selection requests not answered yet
+  /** @type {SelectionAnswer | null} */
+  deferredSelection: null, // the server's newest selection, told while this page's own was in flight
+  seenSelectionId: -1,     // the newest selection shown here: an event of it or an older one is not shown again
   jobId: null,
+  /** @type {Job | null} */
   job: null,
   tracking: null,          // the live tracker's latest (state.tracking of /state): markers on both feeds
   stepStatus: {},          // job id → {step name → "running" | "done"} from the events
+  retries: {},             // job id → [{attempt, missed_cups}] from its reattach events (until its record has them)
   role: sessionRole(),
   lastState: null,
   health: null,
@@ -94,33 +128,29 @@ function showFrozen(frameId) {
   }
 }
 
-function frameIdFrom(response) {
-  if (Number.isInteger(response)) return response;
-  if (response && typeof response === "object") {
-    for (const key of ["frame_id", "frozen_frame_id", "id"]) if (Number.isInteger(response[key])) return response[key];
-  }
-  return null;
-}
-
 // Freeze both feeds on the newest pair, or on pair `onFrameId` (a detection's; 422 once it has left the buffer).
 async function freeze(onFrameId = null) {
-  const response = await api("POST", "/cameras/freeze", onFrameId === null ? { frozen: true } : { frozen: true, frame_id: onFrameId });
-  const frameId = frameIdFrom(response);
-  if (frameId === null) throw new Error(`the server did not give a frame id: ${JSON.stringify(response)}`);
-  if (state.frozen && state.frameId !== frameId) clearPicks(false);
-  if (state.detection && state.detection.frameId !== frameId) dropDetection(); // proposals belong to their pair
-  state.frozen = true;
-  state.frameId = frameId;
-  showFrozen(frameId);
-  renderFreeze();
+  /** @type {Frozen} */
+  const answer = await api("POST", "/cameras/freeze", onFrameId === null ? { frozen: true } : { frozen: true, frame_id: onFrameId });
+  showFreeze(answer);
 }
 
 async function unfreeze() {
-  await api("POST", "/cameras/freeze", { frozen: false });
-  state.frozen = false;
-  state.frameId = null;
-  clearPicks(false); // clicks belong to the frame pair they were made on
-  showLive();
+  showFreeze(await api("POST", "/cameras/freeze", { frozen: false }));
+}
+
+// The cameras frozen on a pair, or live: this page's freeze answer, the "frozen" event (whoever froze:
+// the server's freeze is one for every page), or the state when the page (re)connects. Points belong
+// to the pair they were placed on: a freeze on another pair, or live again, takes them away.
+/** @param {Frozen} frozen */
+function showFreeze(frozen) {
+  const frameId = frozen.frozen ? frozen.frame_id : null;
+  if (state.frozen === frozen.frozen && state.frameId === frameId) return; // told twice (answer and event)
+  if (frameId === null || (state.picksFrameId !== null && state.picksFrameId !== frameId)) clearPicks();
+  if (state.detection && state.detection.frameId !== frameId && frameId !== null) dropDetection(); // proposals belong to their pair
+  state.frozen = frozen.frozen;
+  state.frameId = frameId;
+  if (frameId === null) showLive(); else showFrozen(frameId);
   renderFreeze();
 }
 
@@ -275,11 +305,19 @@ async function freezeForClick() {
 // Teat index `index` clicked at (u, v) in camera cam (undo takes it back).
 function setPick(cam, index, u, v) {
   state.activeCam = cam;
+  placeOnShownPair();
   state.history.push({ cam, index, before: state.picks[cam][index], beforeHidden: state.hidden[cam][index] });
   state.picks[cam][index] = [u, v];
   state.hidden[cam][index] = false;
   state.snapped[cam][index] = null;
   fetchEpipolar(cam, index, u, v);
+}
+
+// A point goes on the pair shown: the points of another pair (a selection made elsewhere, shown on
+// other images) go first, so one selection's eight points always come from one pair.
+function placeOnShownPair() {
+  if (state.picksFrameId !== null && state.picksFrameId !== state.frameId) clearPicks(false);
+  state.picksFrameId = state.frameId;
 }
 
 // Teat index i has a click or a "not visible" mark in camera cam.
@@ -302,6 +340,7 @@ async function markNotVisible() {
     try { await freeze(); } catch (e) { setHint(`cannot freeze: ${e.message}`, true); return; }
   }
   const index = state.teat - 1;
+  placeOnShownPair();
   state.history.push({ cam, index, before: state.picks[cam][index], beforeHidden: state.hidden[cam][index] });
   state.picks[cam][index] = null;
   state.hidden[cam][index] = true;
@@ -351,11 +390,12 @@ function setHint(text, error = false) {
 async function fetchEpipolar(cam, index, u, v) {
   const other = OTHER[cam];
   try {
-    const response = await api("GET", `/epipolar?cam=${cam}&u=${u}&v=${v}`);
+    /** @type {Epipolar} */
+    const answer = await api("GET", `/epipolar?cam=${cam}&u=${u}&v=${v}`);
     // Still the same click? (a fast second click must not get the first one's line)
     const pick = state.picks[cam][index];
     if (!pick || pick[0] !== u || pick[1] !== v) return;
-    state.epipolar[other][index] = findPolyline(response);
+    state.epipolar[other][index] = answer.points;
   } catch (e) {
     state.epipolar[other][index] = null;
   }
@@ -382,6 +422,7 @@ function clearPicks(render = true) {
     state.epipolar[cam] = [null, null, null, null];
     state.reprojected[cam] = [null, null, null, null];
   }
+  state.picksFrameId = null;
   state.history = [];
   state.selectionKey = "";
   dropDetection(); // the proposals (and what was confirmed from them) go with the points
@@ -509,58 +550,41 @@ function drawOverlay(cam) {
 
 // --- selection → results ---------------------------------------------------------------------
 
-// Reprojection residual (px) of teat index i in camera cam from the last selection, or null.
+/** Teat index i's answer in the selection shown, or null. @returns {TeatAnswer | null} */
+function teatOf(i) {
+  return (state.selection && state.selection.teats.find((t) => t.id === i + 1)) || null;
+}
+
+// Reprojection residual (px) of teat index i in camera cam from the selection shown; null where not clicked.
 function residualOf(i, cam) {
-  const teats = (state.selection && state.selection.teats) || [];
-  const teat = teats.find((t) => (t.id || t.teat) === i + 1);
-  const r = teat && teat.residual_px;
-  if (Array.isArray(r) && r.length === 2) {
-    const value = r[cam === "left" ? 0 : 1];
-    if (Array.isArray(value)) return Math.hypot(...value);
-    return Number.isFinite(value) ? value : null;
-  }
-  return Number.isFinite(r) ? r : null;
+  const teat = teatOf(i);
+  return teat ? teat.residual_px[cam === "left" ? 0 : 1] : null;
 }
 
-// "stereo", "pattern" or "repaired" for teat index i in the last selection (null before one).
+// "stereo", "pattern" or "repaired" for teat index i in the selection shown (null before one).
 function sourceOf(i) {
-  const teats = (state.selection && state.selection.teats) || [];
-  const teat = teats.find((t) => (t.id || t.teat) === i + 1);
-  return (teat && teat.source) || null;
-}
-
-// [[u, v] or null × 4]: per teat, null where the server sent no finite pair (not visible, behind a camera).
-function pairsOrNull(value) {
-  if (!Array.isArray(value) || value.length !== 4) return null;
-  return value.map((p) => {
-    const pair = Array.isArray(p) ? p : p && [p.u, p.v];
-    return pair && Number.isFinite(pair[0]) && Number.isFinite(pair[1]) ? pair : null;
-  });
-}
-
-function pairsOf(value) {
-  // [[u, v] × 4] from an array of pairs or {u, v} objects; null otherwise.
-  if (!Array.isArray(value) || value.length !== 4) return null;
-  const pairs = value.map((p) => (Array.isArray(p) ? p : p && [p.u, p.v]));
-  return pairs.every((p) => p && Number.isFinite(p[0]) && Number.isFinite(p[1])) ? pairs : null;
+  const teat = teatOf(i);
+  return teat ? teat.source : null;
 }
 
 async function submitSelection() {
-  const body = { frame_id: state.frameId, left: state.picks.left, right: state.picks.right, snap: state.snap };
+  const body = { frame_id: state.picksFrameId, left: state.picks.left, right: state.picks.right, snap: state.snap };
   const key = JSON.stringify(body);
   if (key === state.selectionKey) return;
   state.selectionKey = key;
   const status = document.getElementById("selection-status");
   status.textContent = "computing…";
   status.className = "pill busy";
+  state.selectionInFlight += 1;
+  let refusal = null;
   try {
-    const response = await api("POST", "/selection", body);
+    /** @type {SelectionAnswer} */
+    const answer = await api("POST", "/selection", body);
     if (state.selectionKey !== key) return; // superseded by a newer click
-    state.selection = response;
-    readSelectionPixels(response);
-    renderSelection(response);
+    showSelection(answer);
   } catch (e) {
     if (state.selectionKey !== key) return;
+    refusal = e;
     state.selection = null;
     status.textContent = e.status === 403 ? "your role cannot select" : "refused";
     status.className = "pill bad";
@@ -569,78 +593,107 @@ async function submitSelection() {
     document.getElementById("placement").textContent = "";
     document.getElementById("sources").textContent = "";
     renderApply();
+  } finally {
+    state.selectionInFlight -= 1;
+    showDeferredSelection(refusal);
   }
 }
 
-function readSelectionPixels(response) {
-  // Snapped clicks (pixels.<cam>.used where pixels.<cam>.snap[i].found) and, if the server sends
-  // them, the estimates reprojected into each image.
-  const pixels = response.pixels || {};
-  for (const cam of CAMS) {
-    const side = pixels[cam] || {};
-    const used = pairsOrNull(side.used);
-    const snaps = Array.isArray(side.snap) ? side.snap : [];
-    state.snapped[cam] = [0, 1, 2, 3].map((i) => (response.snap && used && used[i] && snaps[i] && snaps[i].found ? used[i] : null));
-    const reproj = response.reprojected_px || response.reprojected;
-    state.reprojected[cam] = (reproj && pairsOrNull(reproj[cam])) || [null, null, null, null];
+// The server's selections, as the "selection" event tells every page (this one's own too). While this
+// page's own POST /selection is in flight the newest is kept aside: that answer comes first, then
+// what the server selected after it (another operator's, the API's) is shown.
+/** @param {SelectionAnswer} answer */
+function onSelectionEvent(answer) {
+  if (answer.selection_id <= state.seenSelectionId) return; // shown already (this page's own), or older
+  if (state.selectionInFlight > 0) {
+    if (!state.deferredSelection || answer.selection_id > state.deferredSelection.selection_id) state.deferredSelection = answer;
+    return;
   }
-  for (const teat of response.teats || []) {
-    const i = (teat.id || teat.teat) - 1;
-    if (!(i >= 0 && i < 4)) continue;
-    for (const cam of CAMS) {
-      const r = teat.reprojected_px || teat.projected_px;
-      const p = r && (Array.isArray(r[cam]) ? r[cam] : null);
-      if (p && Number.isFinite(p[0])) state.reprojected[cam][i] = p;
-    }
+  showServerSelection(answer);
+}
+
+function showDeferredSelection(refusal) {
+  const answer = state.deferredSelection;
+  if (state.selectionInFlight > 0 || !answer) return;
+  state.deferredSelection = null;
+  if (answer.selection_id <= state.seenSelectionId) return; // this page's own answer came first
+  showServerSelection(answer);
+  if (refusal) setHint(`your selection was refused (${refusal.message}); shown: the server's latest`, true);
+}
+
+// A selection made elsewhere (another operator's page, the API) or before this page opened: its
+// points become this page's, on the pair they were placed on, and its answer is shown as if clicked here.
+/** @param {SelectionAnswer} answer */
+function showServerSelection(answer) {
+  for (const cam of CAMS) {
+    const raw = answer.pixels[cam].raw;
+    state.picks[cam] = raw.map((p) => (p === null ? null : [p[0], p[1]]));
+    state.hidden[cam] = raw.map((p) => p === null); // sent as null: not visible in that image
+    state.epipolar[cam] = [null, null, null, null];
+  }
+  dropDetection(); // its proposals are not what the server selected
+  state.picksFrameId = answer.frame_id;
+  state.history = [];
+  // the body that selection came from: the same points sent again would be the same selection
+  state.selectionKey = JSON.stringify({ frame_id: answer.frame_id, left: state.picks.left, right: state.picks.right, snap: answer.snap });
+  selectTeat(1);
+  showSelection(answer);
+}
+
+/** @param {SelectionAnswer} answer */
+function showSelection(answer) {
+  state.seenSelectionId = Math.max(state.seenSelectionId, answer.selection_id);
+  state.selection = answer;
+  readSelectionPixels(answer);
+  renderSelection(answer);
+}
+
+/** @param {SelectionAnswer} answer */
+function readSelectionPixels(answer) {
+  // Snapped clicks (pixels.<cam>.used where pixels.<cam>.snap[i].found; no snap reports without snap)
+  // and the estimates reprojected into each image (null: behind a camera).
+  for (const cam of CAMS) {
+    const side = answer.pixels[cam];
+    state.snapped[cam] = side.used.map((p, i) => (answer.snap && p !== null && side.snap[i].found ? p : null));
+    state.reprojected[cam] = answer.reprojected_px[cam].slice();
   }
   renderPickTable();
   for (const cam of CAMS) drawOverlay(cam);
 }
 
-function sigmaText(sigma) {
-  if (Number.isFinite(sigma)) return `± ${fmt(sigma, 2)}`;
-  if (Array.isArray(sigma) && sigma.length === 3 && sigma.every(Number.isFinite)) return sigma.map((s) => fmt(s, 2)).join(", ");
-  return "—";
+/** @param {number[]} sigma_mm 1σ per robot axis */
+function sigmaText(sigma_mm) {
+  return sigma_mm.map((s) => fmt(s, 2)).join(", ");
 }
 
-function residualText(residual) {
-  if (Number.isFinite(residual)) return fmt(residual, 2);
-  if (Array.isArray(residual)) return residual.map((r) => (Array.isArray(r) ? fmt(Math.hypot(...r), 2) : fmt(r, 2))).join(" / ");
-  if (residual && typeof residual === "object") return CAMS.map((c) => fmt(Array.isArray(residual[c]) ? Math.hypot(...residual[c]) : residual[c], 2)).join(" / ");
-  return "—";
+/** @param {(number | null)[]} residual_px left, right; null where not clicked */
+function residualText(residual_px) {
+  return residual_px.map((r) => fmt(r, 2)).join(" / ");
 }
 
+/** @param {Placement} placement @returns {ArmPlacement | undefined} the arm that goes to teat index i */
 function armOf(placement, index) {
-  if (!placement) return null;
-  const arms = placement.arms || placement.targets || placement.per_arm;
-  if (Array.isArray(arms)) return arms.find((a) => a && (a.arm === index + 1 || a.teat === index + 1 || a.id === index + 1)) || arms[index];
-  return null;
+  return placement.arms.find((a) => a.arm === index + 1);
 }
 
-function reasonsText(reasons) {
-  if (!reasons) return "";
-  if (Array.isArray(reasons)) return reasons.join("; ");
-  return String(reasons);
-}
-
-function renderSelection(response) {
+/** @param {SelectionAnswer} answer */
+function renderSelection(answer) {
   const body = document.querySelector("#results tbody");
   body.replaceChildren();
-  const placement = response.placement || null;
+  const placement = answer.placement;
   const patternTeats = [];
   const repairedTeats = [];
-  for (const teat of response.teats || []) {
-    const id = teat.id || teat.teat;
-    const p = teat.robot_mm || [];
+  for (const teat of answer.teats) {
+    const id = teat.id;
+    const p = teat.robot_mm;
     const arm = armOf(placement, id - 1);
     let reach = "—";
     let reachClass = "";
     if (arm) {
-      const ok = arm.reachable !== false;
-      reach = ok ? "yes" : `no: ${reasonsText(arm.reasons)}`;
-      reachClass = ok ? "good" : "bad";
+      reach = arm.reachable ? "yes" : `no: ${arm.reasons.join("; ")}`;
+      reachClass = arm.reachable ? "good" : "bad";
     }
-    const source = teat.source || "stereo";
+    const source = teat.source;
     const unseen = CAMS.filter((cam) => state.hidden[cam][id - 1]);
     const sourceCell = el("td", { class: `source ${source}`, text: source });
     if (source === "pattern") {
@@ -648,7 +701,7 @@ function renderSelection(response) {
       patternTeats.push(`teat ${id}${unseen.length ? ` (not visible in the ${unseen.join(" and ")} image)` : ""}`);
     } else if (source === "repaired") {
       // robot_mm is where her pattern puts it; measured_robot_mm is where the (misidentified) clicks put it
-      const measured = Array.isArray(teat.measured_robot_mm) ? teat.measured_robot_mm.map((x) => fmt(x, 1)).join(", ") : "?";
+      const measured = teat.measured_robot_mm ? teat.measured_robot_mm.map((x) => fmt(x, 1)).join(", ") : "?";
       sourceCell.title = `misidentified: the clicks measured (${measured}) mm; replaced by her stored pattern's prediction`;
       repairedTeats.push(`teat ${id} (measured at ${measured} mm)`);
     }
@@ -666,24 +719,15 @@ function renderSelection(response) {
     repairedTeats.length ? `Repaired from her stored pattern (misidentified): ${repairedTeats.join(", ")}.` : "",
   ].filter(Boolean).join(" ");
   sourcesNode.className = `status${patternTeats.length || repairedTeats.length ? " warn" : ""}`;
-  const misid = response.misid || response.misidentification || response.verdict;
+  // unchecked (no stored pattern for her), ok, repaired (a teat replaced by her pattern's) or rejected
+  const misid = answer.misidentification;
   const misidNode = document.getElementById("misid");
-  if (misid == null) {
-    misidNode.textContent = "Misidentification: no stored pattern for this cow (no check).";
-    misidNode.className = "status";
-  } else {
-    const status = misid.status || misid.verdict || (misid.ok === false ? "rejected" : "ok");
-    misidNode.textContent = `Misidentification: ${status}${misid.message || misid.reason ? ` — ${misid.message || misid.reason}` : ""}`;
-    misidNode.className = `status ${status === "ok" || status === "consistent" ? "good" : status === "rejected" ? "bad" : "warn"}`;
-  }
+  misidNode.textContent = `Misidentification: ${misid.status}${misid.reason ? ` — ${misid.reason}` : ""}`;
+  misidNode.className = `status ${misid.status === "ok" ? "good" : misid.status === "rejected" ? "bad" : "warn"}`;
   const placementNode = document.getElementById("placement");
-  if (placement) {
-    const ok = placement.reachable !== false;
-    placementNode.textContent = ok ? "Placement: reachable — the plan is ready." : `Placement: NOT reachable — ${reasonsText(placement.reasons)}`;
-    placementNode.className = `status ${ok ? "good" : "bad"}`;
-  } else {
-    placementNode.textContent = "";
-  }
+  placementNode.textContent = placement.reachable ? "Placement: reachable — the plan is ready."
+    : `Placement: NOT reachable — ${placement.reasons.join("; ")}`;
+  placementNode.className = `status ${placement.reachable ? "good" : "bad"}`;
   const status = document.getElementById("selection-status");
   const usable = selectionUsable();
   status.textContent = usable ? "plan ready" : "no valid plan";
@@ -692,12 +736,7 @@ function renderSelection(response) {
 }
 
 function selectionUsable() {
-  const r = state.selection;
-  if (!r) return false;
-  if (typeof r.usable === "boolean") return r.usable;
-  const placementOk = !r.placement || r.placement.reachable !== false;
-  const misid = r.misid || r.misidentification;
-  return placementOk && !(misid && misid.status === "rejected");
+  return Boolean(state.selection && state.selection.usable);
 }
 
 // --- teat detection (issue 17) ---------------------------------------------------------------
@@ -741,12 +780,13 @@ function detectionStillWanted(frameId, auto) {
   return !state.frozen && (!auto || (state.autoDetect && nothingPlaced()));
 }
 
-function showDetection(response) {
+/** @param {Detection} answer */
+function showDetection(answer) {
   const teats = [0, 1, 2, 3].map((i) => {
-    const t = (response.teats || []).find((x) => x.id === i + 1) || {};
-    return { id: i + 1, left: t.left || null, right: t.right || null, score: t.score, source: t.source, robot_mm: t.robot_mm || null };
+    const t = answer.teats.find((x) => x.id === i + 1);
+    return { id: i + 1, left: t.left, right: t.right, score: t.score, source: t.source, robot_mm: t.robot_mm ?? null };
   });
-  state.detection = { frameId: response.frame_id, teats, confirmed: false, elapsedMs: response.elapsed_ms,
+  state.detection = { frameId: answer.frame_id, teats, confirmed: false, elapsedMs: answer.elapsed_ms,
     corrected: { left: [false, false, false, false], right: [false, false, false, false] } };
   state.correcting = null;
   const unseen = teats.filter((t) => !t.left || !t.right).map((t) => t.id);
@@ -784,6 +824,7 @@ async function confirmDetection() {
     }
   }
   state.history = [];
+  state.picksFrameId = d.frameId;
   d.confirmed = true;
   state.correcting = null;
   const nowhere = d.teats.findIndex((t) => !t.left && !t.right);
@@ -940,12 +981,15 @@ function setAutoDetect(on) {
   if (on) scheduleAutoDetect(0); else clearTimeout(autoDetectTimer);
 }
 
-// The cow in the stall, from /state: a new one (with the option on and no job running) starts the
-// search again on live frames — the previous cow's points go.
+// The cow in the stall, from /state and the "cow" event (whoever said she arrived): shown in the cow
+// panel; a new one (with the option on and no job running) starts the search again on live frames —
+// the previous cow's points go.
+/** @param {string | null} tag */
 async function noteCow(tag) {
   const before = state.cowTag;
   state.cowTag = tag;
-  if (before === undefined || tag === before || tag == null || !state.autoDetect || jobRunning()) return;
+  if (tag !== before && tag !== null) loadCow(tag);
+  if (before === undefined || tag === before || tag === null || !state.autoDetect || jobRunning()) return;
   try {
     if (state.frozen) await unfreeze(); else clearPicks();
   } catch (e) { setHint(`cannot unfreeze for the new cow: ${e.message}`, true); }
@@ -992,13 +1036,7 @@ document.getElementById("cow-form").addEventListener("submit", async (event) => 
   const status = document.getElementById("cow-status");
   if (!tag) { status.textContent = "enter her tag"; return; }
   try {
-    const cow = await api("POST", `/cows/${encodeURIComponent(tag)}/arrive`);
-    let text = `Cow ${tag} is in the stall.`;
-    const pattern = cow && cow.pattern;
-    text += pattern ? ` Her stored teat pattern (revision ${pattern.revision}) feeds the misidentification check.`
-      : " No stored pattern yet (no misidentification check).";
-    status.textContent = text;
-    status.className = "status good";
+    showCow(await api("POST", `/cows/${encodeURIComponent(tag)}/arrive`));
     rememberTag(tag);
     state.selectionKey = ""; // the verdict depends on the cow: recompute with the same clicks
     if (picksComplete()) submitSelection();
@@ -1007,6 +1045,33 @@ document.getElementById("cow-form").addEventListener("submit", async (event) => 
     status.className = "status bad";
   }
 });
+
+// The cow in the stall and whether her stored pattern feeds the misidentification check: this page's
+// arrival answer, or GET /cows/{tag} when the server says another arrived or her pattern was stored.
+/** @param {Cow} cow */
+function showCow(cow) {
+  const status = document.getElementById("cow-status");
+  status.textContent = `Cow ${cow.tag} is in the stall.` + (cow.pattern
+    ? ` Her stored teat pattern (revision ${cow.pattern.revision}) feeds the misidentification check.`
+    : " No stored pattern yet (no misidentification check).");
+  status.className = "status good";
+  const input = document.getElementById("cow-tag");
+  if (document.activeElement !== input) input.value = cow.tag;
+}
+
+async function loadCow(tag) {
+  try {
+    /** @type {Cow} */
+    const cow = await api("GET", `/cows/${encodeURIComponent(tag)}`);
+    if (state.cowTag === tag) showCow(cow);
+  } catch (e) { /* shown by the next cow event or state */ }
+}
+
+/** @param {CowEvent} event */
+function onCowEvent(event) {
+  if (event.event === "arrived") noteCow(event.tag);
+  else if (event.event === "pattern" && event.tag === state.cowTag) loadCow(event.tag);
+}
 
 function rememberTag(tag) {
   let tags = [];
@@ -1022,17 +1087,21 @@ function fillTags(tags) {
 }
 
 // --- Apply and the job -----------------------------------------------------------------------
+// The job shown is the one the server runs, whoever started it: its record comes with every state
+// message (`job`), its steps and cups as they happen with the "job" events; none is polled. After a
+// reconnection GET /jobs/{id} once catches up on what the socket missed.
 
 function isOperator() {
   return state.role === "" || state.role === "operator" || state.role === "admin";
 }
 
+/** @param {Job | null} job */
 function isTerminal(job) {
-  return TERMINAL.has(String((job && (job.state || job.status)) || "").toLowerCase());
+  return Boolean(job) && FINAL_JOB_STATES.has(job.state);
 }
 
 function jobRunning() {
-  return Boolean(state.job) && !TERMINAL.has(String(state.job.state || state.job.status || "").toLowerCase());
+  return Boolean(state.job) && !isTerminal(state.job);
 }
 
 function renderApply() {
@@ -1059,68 +1128,91 @@ function bringingUp() {
 }
 
 function estopLatched() {
-  const s = state.lastState;
-  return Boolean(s && (s.estop === true || s.estop_latched === true || (s.estop && s.estop.latched)));
+  return Boolean(state.lastState && state.lastState.estop.latched);
 }
 
 document.getElementById("apply").addEventListener("click", async () => {
   const status = document.getElementById("apply-status");
   try {
     const selectionId = state.selection && state.selection.selection_id;
-    const response = await api("POST", "/apply", selectionId != null ? { selection_id: selectionId } : {});
-    const id = typeof response !== "object" ? response : (response.job_id ?? response.id ?? (response.job && response.job.id));
-    state.jobId = id;
-    state.job = { job_id: id, state: "queued", steps: [] };
-    status.textContent = `job ${id} started`;
+    /** @type {Applied} */
+    const answer = await api("POST", "/apply", selectionId != null ? { selection_id: selectionId } : {});
+    followJob(answer.job_id);
+    status.textContent = `job ${answer.job_id} started`;
     status.className = "status good";
     renderJob();
-    pollJob();
   } catch (e) {
     status.textContent = e.status === 409 ? `refused: ${ApiError.text(e.detail)}` : e.status === 422 ? `no valid plan: ${ApiError.text(e.detail)}` : e.message;
     status.className = "status bad";
   }
 });
 
-let pollTimer = null;
-let polling = false;
-async function pollJob() {
-  clearTimeout(pollTimer);
-  if (state.jobId == null || polling) return;
-  polling = true;
-  try {
-    const job = await api("GET", `/jobs/${encodeURIComponent(state.jobId)}`);
-    mergeJob(job);
-  } catch (e) { /* the WebSocket may still bring it */ }
-  finally { polling = false; }
-  if (jobRunning()) pollTimer = setTimeout(pollJob, 300);
+// A job as known before its record comes: the record's lists, empty (the fields Job may leave out).
+/** @returns {Job} */
+function newJob(id) {
+  return { job_id: id, schedule: "", state: "idle", reasons: [], states: [], steps: [], cups: [], planned: {} };
 }
 
+// Show job `id` from now (its record comes with the next state message).
+function followJob(id) {
+  if (state.jobId === id) return; // its job_started event came first
+  state.jobId = id;
+  state.job = newJob(id);
+}
+
+// The job's record: the state's `job` (the executor's current job), or GET /jobs/{id} after a reconnection.
+/** @param {Job} job */
 function mergeJob(job) {
-  if (!job || typeof job !== "object") return;
-  const id = job.job_id ?? job.id;
-  if (id == null) return; // a summary without an id cannot be told apart from another job
-  if (state.jobId == null) state.jobId = id;
-  if (id != null && state.jobId != null && id !== state.jobId) {
-    // Another job (started elsewhere): follow it if ours is over.
-    if (jobRunning()) return;
-    state.jobId = id;
+  if (job.job_id !== state.jobId) {
+    if (jobRunning()) return; // another job (started elsewhere) is followed once ours has ended
+    state.jobId = job.job_id;
   }
-  const same = state.job && (state.job.job_id ?? state.job.id) === id;
-  // Responses and events can cross: a job that has ended never goes back to running.
+  const same = state.job && state.job.job_id === job.job_id;
+  // Answers and events can cross: a job that has ended never goes back to running.
   if (same && isTerminal(state.job) && !isTerminal(job)) return;
-  state.job = Object.assign({}, same ? state.job : {}, job);
+  state.job = Object.assign(same ? state.job : newJob(job.job_id), job);
   renderJob();
+}
+
+// An executor event of WS /ws "job": a job started (here, on another page, through the API) is
+// followed; its steps, cups and end are shown as they come.
+/** @param {ExecutorEvent} event */
+function onJobEvent(event) {
+  const id = event.job_id;
+  if (id === null) return; // the executor's own (no job)
+  if (id !== state.jobId && (event.type === "job_started" || !jobRunning())) followJob(id);
+  if (id !== state.jobId) return;
+  const job = state.job;
+  const live = (state.stepStatus[id] = state.stepStatus[id] || {});
+  if (event.type === "step_started") live[event.step] = "running";
+  else if (event.type === "step_done") live[event.step] = "done";
+  else if (event.type === "reattach") {
+    state.retries[id] = [...(state.retries[id] || []), { attempt: event.attempt, missed_cups: event.missed_cups }];
+  } else if (event.type === "abort") job.reason = event.reason;
+  if (event.type === "cups" || event.type === "job_finished") job.cups = event.cups;
+  if (event.type === "job_finished") {
+    Object.assign(job, { state: event.result, reason: event.reason, outcome: event.outcome,
+      cups_on_time_s: event.cups_on_time_s, placement_error_mm: event.placement_error_mm });
+  } else if (!isTerminal(job)) job.state = event.state;
+  renderJob();
+}
+
+// After a reconnection: the followed job's record once (events sent while offline are not resent).
+async function catchUpJob() {
+  const id = state.jobId;
+  if (id === null) return;
+  try { mergeJob(await api("GET", `/jobs/${encodeURIComponent(id)}`)); } catch (e) { /* the state messages bring it */ }
 }
 
 // The job's steps as planned (job.planned.steps), each with its status: what the job record says
 // for the steps already done (job.steps), else what the step_started / step_done events said.
+/** @param {Job} job */
 function stepsOf(job) {
-  const done = Array.isArray(job.steps) ? job.steps : [];
-  const planned = job.planned && Array.isArray(job.planned.steps) ? job.planned.steps : null;
-  const live = (state.stepStatus[job.job_id ?? job.id]) || {};
-  if (!planned) return done;
+  const planned = job.planned && job.planned.steps;
+  const live = state.stepStatus[job.job_id] || {};
+  if (!planned) return job.steps;
   return planned.map((step) => {
-    const record = done.find((d) => d.name === step.name);
+    const record = job.steps.find((d) => d.name === step.name);
     if (record) {
       const took = Number.isFinite(record.ended_s) && Number.isFinite(record.started_s) ? record.ended_s - record.started_s : null;
       return Object.assign({}, step, record, { duration_s: took ?? step.duration_s });
@@ -1136,35 +1228,31 @@ function renderJob() {
   const job = state.job;
   const status = document.getElementById("job-status");
   if (!job) { status.textContent = "idle"; status.className = "pill"; return; }
-  const text = String(job.state || job.status || "running");
-  status.textContent = `job ${job.job_id ?? job.id ?? "?"}: ${text}`;
-  status.className = `pill ${/fail|error|abort|stop/i.test(text) ? "bad" : TERMINAL.has(text.toLowerCase()) ? "good" : "busy"}`;
+  const text = job.state;
+  status.textContent = `job ${job.job_id}: ${text}`;
+  status.className = `pill ${text === "done" ? "good" : isTerminal(job) ? "bad" : "busy"}`;
   const list = document.getElementById("job-steps");
   list.replaceChildren();
   for (const step of stepsOf(job)) {
-    const name = typeof step === "string" ? step : `${step.phase ? `${step.phase} · ` : ""}${step.name || step.kind || step.step || "step"}`;
-    const s = String((step && (step.status || step.state)) || "pending");
-    const duration = step && (step.duration_s ?? step.elapsed_s);
-    const item = el("li", { class: `step ${s}` }, el("span", { class: "step-name", text: name }),
-      el("span", { class: "step-status", text: s + (Number.isFinite(duration) ? ` · ${duration.toFixed(2)} s` : "") }));
-    if (step && step.error) item.append(el("div", { class: "step-error", text: String(step.error) }));
-    list.append(item);
+    const s = String(step.status || "pending");
+    const duration = step.duration_s;
+    list.append(el("li", { class: `step ${s}` }, el("span", { class: "step-name", text: `${step.phase} · ${step.name}` }),
+      el("span", { class: "step-status", text: s + (Number.isFinite(duration) ? ` · ${duration.toFixed(2)} s` : "") })));
   }
   // Cups no teat went into at the top of the rise, tried again (server/executor/reattach.py).
-  const retries = (job.planned && job.planned.reattach && job.planned.reattach.attempts) || job.reattach || [];
+  const retries = (job.planned && job.planned.reattach && job.planned.reattach.attempts) || state.retries[job.job_id] || [];
   for (const r of retries) {
-    const cups = (r.missed_cups || []).join(", ");
-    const after = Array.isArray(r.engaged_after) ? (r.missed_cups || []).map((n) => r.engaged_after[n - 1]) : null;
+    const cups = r.missed_cups.join(", ");
+    const after = Array.isArray(r.engaged_after) ? r.missed_cups.map((n) => r.engaged_after[n - 1]) : null;
     const s = after == null ? "running" : after.every(Boolean) ? "done" : "missed";
     list.append(el("li", { class: `step reattach ${s}` },
       el("span", { class: "step-name", text: `applying · retry ${r.attempt} for cup ${cups}` }),
       el("span", { class: "step-status", text: after == null ? "re-aiming" : after.every(Boolean) ? "on" : "not on" })));
   }
-  const cups = job.cups || job.cup_outcomes || job.per_cup;
-  if (cups) renderCups(cups);
+  if (job.cups.length) renderCups(job.cups);
   // Why it ended as it did, in words: an abort's reason, or the cups left off (job.outcome).
   const reason = document.getElementById("job-reason");
-  const outcome = job.outcome && typeof job.outcome === "object" ? job.outcome : null;
+  const outcome = job.outcome || null;
   // An ended job says all of it: why it stopped, each cup left off with its reason (the outcome's
   // summary), and, after an abort or fault, that the effector went back out from under the cow.
   const parts = job.reason ? [job.reason] : [];
@@ -1173,7 +1261,7 @@ function renderJob() {
   const words = parts.join(" — ");
   reason.hidden = !words;
   reason.textContent = words ? `${isTerminal(job) ? "ended" : "now"}: ${words}` : "";
-  reason.className = `status ${outcome && !outcome.complete ? "bad" : /abort|fault|stop/i.test(text) ? "bad" : ""}`;
+  reason.className = `status ${(outcome && !outcome.complete) || (isTerminal(job) && job.state !== "done") ? "bad" : ""}`;
   renderApply();
 }
 
@@ -1214,24 +1302,16 @@ function drawTrackedMarkers(cam, overlay, px) {
   });
 }
 
-function cupText(cup) {
-  if (cup == null) return "—";
-  if (typeof cup === "string") return cup;
-  if (typeof cup === "boolean") return cup ? "attached" : "not attached";
-  return String(cup.state || cup.outcome || cup.status || (cup.attached === true ? "attached" : cup.attached === false ? "not attached" : JSON.stringify(cup)));
-}
-
+// Each cup's state, in its column: the job's cups (JobCup) or the world's from the state (CupState;
+// an entry without `cup` is the world not read).
+/** @param {(JobCup | CupState)[]} cups */
 function renderCups(cups) {
-  let list = cups;
-  if (!Array.isArray(list) && typeof list === "object") {
-    list = [1, 2, 3, 4].map((n) => list[n] ?? list[String(n)] ?? list[`cup_${n}`] ?? list[`cup${n}`]);
-  }
-  if (!Array.isArray(list)) return;
   const cells = document.querySelectorAll("#cups tbody td");
-  for (let i = 0; i < 4; i++) {
-    const text = cupText(list[i]);
-    cells[i].textContent = text;
-    cells[i].className = /attached/.test(text) && !/not/.test(text) ? "good" : /drop|fail|miss|not/.test(text) ? "bad" : "";
+  for (const cup of cups) {
+    if (!cup.cup) continue;
+    const cell = cells[cup.cup - 1];
+    cell.textContent = cup.state;
+    cell.className = cup.state === "attached" ? "good" : cup.state === "dropped" ? "bad" : "";
   }
 }
 
@@ -1255,14 +1335,15 @@ function renderControl() {
   take.hidden = !isOperator() || !holder || mine;
 }
 
+/** @param {ControlHolder | ControlState} value */
 function noteControl(value) {
-  if (!value || typeof value !== "object" || !("holder" in value)) return;
   control.holder = value.holder;
   renderControl();
 }
 
 async function takeControl() {
   try {
+    /** @type {ControlState} */
     const answer = await api("POST", "/control/take");
     control.you = answer.you;
     noteControl(answer);
@@ -1275,6 +1356,7 @@ async function showControl() {
     el("button", { id: "take-control", type: "button", hidden: "", title: "Hold control of the robot from now (recorded)" }, "Take control"));
   document.getElementById("take-control").addEventListener("click", takeControl);
   try {
+    /** @type {ControlState} */
     const answer = await api("GET", "/control");
     control.you = answer.you;
     noteControl(answer);
@@ -1285,62 +1367,38 @@ async function showControl() {
 
 const estop = wireEstop(() => refreshState());
 
+/** @param {State} s */
 function onState(s) {
-  if (!s || typeof s !== "object") return;
   state.lastState = s;
-  estop.show(estopLatched());
+  estop.show(s.estop.latched);
   showDevices(s);
-  const faults = s.faults || [];
-  document.getElementById("faults").textContent = Array.isArray(faults) && faults.length
-    ? `faults: ${faults.map((f) => (typeof f === "string" ? f : f.message || f.device || JSON.stringify(f))).join("; ")}` : "";
-  if (s.cups) renderCups(s.cups);
-  if (s.job && typeof s.job === "object") mergeJob(s.job);
-  if ("tracking" in s) renderTracking(s.tracking);
-  if ("cow" in s) noteCow(s.cow);
-  if ("control" in s) noteControl(s.control);
-  if (s.frozen !== undefined || (s.cameras && s.cameras.frozen !== undefined)) {
-    const frozen = s.frozen ?? s.cameras.frozen;
-    const frameId = s.frozen_frame_id ?? (s.cameras && s.cameras.frozen_frame_id);
-    if (frozen === false && state.frozen) { state.frozen = false; state.frameId = null; clearPicks(); showLive(); renderFreeze(); }
-    else if (frozen === true && !state.frozen && Number.isInteger(frameId)) {
-      state.frozen = true; state.frameId = frameId; showFrozen(frameId); renderFreeze();
-      if (state.detection && state.detection.frameId !== frameId) dropDetection();
-    }
-  }
+  document.getElementById("faults").textContent = s.faults.length ? `faults: ${s.faults.map((f) => f.message).join("; ")}` : "";
+  renderCups(s.cups);
+  if (s.job) mergeJob(s.job);
+  renderTracking(s.tracking ?? null);
+  noteCow(s.cow);
+  if (s.control) noteControl(s.control);
   renderApply();
 }
 
+// The freeze a state says (when the page opens or comes back: the "frozen" events say it from then on).
+/** @param {State} s */
+function freezeOfState(s) {
+  showFreeze({ frozen: s.cameras.frozen, frame_id: s.cameras.frozen_frame_id });
+}
+
+/** @param {AnyWsMessage} message */
 function onEvent(message) {
-  const type = String(message.type || "");
-  const data = message.data;
+  const { type, data } = message;
   if (type === "state") onState(data);
-  else if (type.startsWith("job") || type === "step") {
-    // An executor event: {type: job_started | state | step_started | step_done | cups | teats |
-    // placement_error | reattach | abort | fault | job_finished, job_id, state, ...}.
-    const id = data && data.job_id;
-    if (id == null) return;
-    const kind = String(data.type || data.kind || "");
-    if (kind === "job_started" || state.jobId == null || (!jobRunning() && id !== state.jobId)) {
-      state.jobId = id;
-      state.job = { job_id: id, state: data.state || "running", steps: [] };
-    }
-    if (id !== state.jobId) return;
-    const live = (state.stepStatus[id] = state.stepStatus[id] || {});
-    if (kind === "step_started" && data.step) live[data.step] = "running";
-    if (kind === "step_done" && data.step) live[data.step] = "done";
-    if (kind === "reattach") state.job.reattach = [...(state.job.reattach || []), { attempt: data.attempt, missed_cups: data.missed_cups }];
-    if (Array.isArray(data.cups)) renderCups(data.cups);
-    if (kind === "job_finished" && data.result) state.job.state = data.result;
-    else if (data.state && !isTerminal(state.job)) state.job.state = data.state;
-    renderJob();
-    pollJob();
-  } else if (type === "hello") {
-    if (data && data.role) { state.role = data.role; document.getElementById("role").textContent = `role: ${data.role}`; renderApply(); renderDetect(); renderControl(); }
-    if (data && data.state) onState(data.state);
-  } else if (type === "estop") {
+  else if (type === "job") onJobEvent(data);
+  else if (type === "selection") onSelectionEvent(data);
+  else if (type === "frozen") showFreeze(data);
+  else if (type === "cow") onCowEvent(data);
+  else if (type === "hello") onHello(data);
+  else if (type === "estop") {
     estop.show(true);
     refreshState();
-    pollJob();
   } else if (type === "reset") {
     estop.show(false);
     refreshState();
@@ -1349,8 +1407,41 @@ function onEvent(message) {
   } else if (type === "auto_apply") {
     showAutoApply(data); // switched here or by another operator
   } else if (type === "fault") {
-    document.getElementById("faults").textContent = `fault: ${data && (data.message || JSON.stringify(data))}`;
+    // the console's fault {source, message} or the executor's fault event {reason}
+    document.getElementById("faults").textContent = `fault: ${"message" in data ? data.message : data.reason}`;
   }
+}
+
+// The socket (re)connected: who this is, the state then and the recent events. The page catches up
+// from them: the freeze, the latest selection (unless a freeze since took its points away), the job.
+/** @param {HelloData} hello */
+function onHello(hello) {
+  state.role = hello.role;
+  document.getElementById("role").textContent = `role: ${hello.role}`;
+  renderApply(); renderDetect(); renderControl();
+  const composed_s = hello.state ? Date.parse(hello.state.at) / 1000 : -Infinity;
+  if (hello.state) { onState(hello.state); freezeOfState(hello.state); }
+  const recent = hello.recent;
+  for (const m of recent) if (m.type === "frozen" && m.t > composed_s) showFreeze(m.data); // after the snapshot
+  const last = recent.map((m) => m.type).lastIndexOf("selection");
+  if (last >= 0) {
+    /** @type {SelectionAnswer} */
+    const latest = recent[last].data;
+    const cleared = recent.slice(last + 1).some((m) => m.type === "frozen" && !(m.data.frozen && m.data.frame_id === latest.frame_id));
+    if (!cleared) onSelectionEvent(latest);
+  } else catchUpSelection();
+  catchUpJob();
+}
+
+// GET /teats: the latest selection when the recent events no longer hold it (shown unless the
+// cameras are frozen on another pair: its points would not be on the images shown).
+async function catchUpSelection() {
+  try {
+    /** @type {LatestSelection} */
+    const latest = await api("GET", "/teats");
+    if (latest.selection_id === null || (state.frozen && state.frameId !== latest.frame_id)) return;
+    onSelectionEvent(/** @type {SelectionAnswer} */ (latest));
+  } catch (e) { /* a viewer sees it with the next selection */ }
 }
 
 async function refreshState() {
@@ -1359,21 +1450,10 @@ async function refreshState() {
 
 // --- the 3D view -----------------------------------------------------------------------------
 
+/** @param {Health | null} health @returns {string} the viser client's URL on this browser's host */
 function viserUrl(health) {
-  const h = health || {};
-  const direct = h.viser_url || (h.viser && h.viser.url) || (h.scene && h.scene.url);
-  const port = h.viser_port ?? (h.viser && h.viser.port) ?? (h.scene && h.scene.port);
-  const host = location.hostname;
-  if (typeof direct === "string" && direct) {
-    // The server may know itself as 127.0.0.1; from this browser its host is location.hostname.
-    try {
-      const url = new URL(direct, location.href);
-      if (url.hostname === "127.0.0.1" || url.hostname === "localhost" || url.hostname === "0.0.0.0") url.hostname = host;
-      return url.toString();
-    } catch (e) { return direct; }
-  }
-  if (Number.isInteger(port) && port > 0) return `${location.protocol}//${host}:${port}/`;
-  return `${location.protocol}//${host}:8080/`;
+  const port = health && Number.isInteger(health.viser_port) && health.viser_port > 0 ? health.viser_port : 8080;
+  return `${location.protocol}//${location.hostname}:${port}/`;
 }
 
 // --- keys -----------------------------------------------------------------------------------
@@ -1433,15 +1513,10 @@ async function start() {
   document.getElementById("role").textContent = state.role ? `role: ${state.role}` : "";
   await showControl();
   try {
+    /** @type {Cameras} */
     const cameras = await api("GET", "/cameras");
-    const list = Array.isArray(cameras) ? cameras : cameras.cameras || Object.entries(cameras).map(([name, c]) => Object.assign({ name }, c));
-    for (const c of list || []) {
-      const name = c.name || c.cam || c.id;
-      const w = c.width_px ?? c.width ?? (c.resolution && c.resolution[0]);
-      const h = c.height_px ?? c.height ?? (c.resolution && c.resolution[1]);
-      if (CAMS.includes(name) && Number.isInteger(w) && Number.isInteger(h)) state.size[name] = [w, h];
-    }
-    if (cameras && cameras.frozen === true && Number.isInteger(cameras.frozen_frame_id)) {
+    for (const c of cameras.cameras) if (CAMS.includes(c.name)) state.size[c.name] = [c.width_px, c.height_px];
+    if (cameras.frozen) {
       state.frozen = true;
       state.frameId = cameras.frozen_frame_id;
     }
@@ -1478,16 +1553,11 @@ async function start() {
   showScene();
   state.viserUrl = url;
 
+  // Each (re)connection's hello brings the state (the job among it) and the recent events.
   connectEvents(onEvent, setEventsStatus);
   refreshState();
   // The WebSocket carries state; this slow poll only covers a dropped socket.
   setInterval(() => { if (!document.getElementById("ws-status").classList.contains("good")) refreshState(); }, 2000);
-  try {
-    const jobs = await api("GET", "/jobs");
-    const list = Array.isArray(jobs) ? jobs : jobs.jobs || [];
-    const running = list.find((j) => !TERMINAL.has(String(j.status || "").toLowerCase()));
-    if (running) { mergeJob(running); pollJob(); }
-  } catch (e) { /* a viewer may not list jobs */ }
 }
 
 start();
