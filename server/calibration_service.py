@@ -453,8 +453,20 @@ class CalibrationService:
     def export_mat(self, name: str) -> bytes:
         return rig_to_bouguet_mat(self.load(name))
 
-    def compare(self, a: str, b: str) -> dict[str, Any]:
-        rig_a, rig_b = self.load(a), self.load(b)
+    def _load_as(self, field_name: str, name: str | None) -> StereoRig:
+        """`load(name)` for the request field `field_name`: its errors name that field, not `name`."""
+        if name is None:
+            raise BadInput(field_name, "no calibration is active to compare with: name one (GET /api/v1/calibration/saved)")
+        try:
+            return self.load(name)
+        except BadInput as error:
+            raise BadInput(field_name, error.message) from None
+        except NotFound as error:
+            raise NotFound(f"{field_name}: {str(error).removeprefix('name: ')}") from None
+
+    def compare(self, a: str, b: str | None) -> dict[str, Any]:
+        """`a` against `b` (the request's query parameters; b None: no calibration is active)."""
+        rig_a, rig_b = self._load_as("a", a), self._load_as("b", b)
         try:
             comparison = compare_calibrations(rig_a, rig_b)
         except ValueError as error:

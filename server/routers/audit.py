@@ -14,7 +14,7 @@ from fastapi import APIRouter, Query
 
 from server.auth import Admin
 from server.routers.deps import ServicesDep
-from server.schemas import AuditEntry, AuditPage
+from server.schemas import SQLITE_INTEGER_MAX, AuditEntry, AuditPage
 
 router = APIRouter(tags=["audit"])
 
@@ -22,6 +22,7 @@ router = APIRouter(tags=["audit"])
 @router.get("/audit")
 def audit(principal: Admin, services: ServicesDep,
           limit: Annotated[int, Query(ge=1, le=1000, description="entries per page")] = 100,
-          offset: Annotated[int, Query(ge=0, description="entries to skip, newest first")] = 0) -> AuditPage:
+          offset: Annotated[int, Query(ge=0, le=SQLITE_INTEGER_MAX, description="entries to skip, newest first")] = 0
+          ) -> AuditPage:
     total, entries = services.audit.page(limit=limit, offset=offset)
     return AuditPage(total=total, limit=limit, offset=offset, entries=[AuditEntry(**e) for e in entries])

@@ -20,7 +20,8 @@ from fastapi import APIRouter, HTTPException, Path, Request, Response
 from server.auth import Admin, Viewer
 from server.control import announce
 from server.routers.deps import ServicesDep
-from server.schemas import CreatedToken, Me, NewToken, Revoked, SignedOut, SignIn, TokenInfo, TokenList
+from server.schemas import (SQLITE_INTEGER_MAX, CreatedToken, Me, NewToken, Revoked, SignedOut, SignIn, TokenInfo,
+                            TokenList)
 
 router = APIRouter(prefix="/auth", tags=["auth"])
 
@@ -78,7 +79,7 @@ def list_tokens(principal: Admin, services: ServicesDep) -> TokenList:
 
 
 @router.delete("/tokens/{token_id}")
-def revoke_token(token_id: Annotated[int, Path(ge=1, description="the token's id (GET /auth/tokens)")],
+def revoke_token(token_id: Annotated[int, Path(ge=1, le=SQLITE_INTEGER_MAX, description="the token's id (GET /auth/tokens)")],
                  principal: Admin, services: ServicesDep) -> Revoked:
     if services.tokens.get(token_id) is None:
         raise HTTPException(404, f"token_id: no token {token_id}")

@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, HTTPException
+from typing import Annotated
+
+from fastapi import APIRouter, HTTPException, Path
 from fastapi.responses import Response
 
 from server.auth import Viewer
 from server.recording import export_session_csv, list_sessions, session_exists
 from server.routers.deps import ServicesDep
-from server.schemas import Sessions, file_answer
+from server.schemas import SQLITE_INTEGER_MAX, Sessions, file_answer
 
 router = APIRouter(prefix="/sessions", tags=["sessions"])
 
@@ -20,7 +22,8 @@ def sessions(principal: Viewer, services: ServicesDep) -> dict:
 
 @router.get("/{session_id}/export.csv", response_class=Response,
             responses=file_answer("text/csv", "one row per teat per selection, one row per other record"))
-def export(session_id: int, principal: Viewer, services: ServicesDep) -> Response:
+def export(session_id: Annotated[int, Path(ge=1, le=SQLITE_INTEGER_MAX, description="GET /sessions lists them")],
+           principal: Viewer, services: ServicesDep) -> Response:
     if not session_exists(services.db, session_id):
         raise HTTPException(404, f"session_id: no session {session_id}")
     text = export_session_csv(services.db, session_id)
