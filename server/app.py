@@ -9,6 +9,7 @@ and tears them down in reverse order. Routers live in server/routers/, one per a
 from __future__ import annotations
 
 import gc
+import json
 import logging
 from contextlib import asynccontextmanager
 from importlib import metadata
@@ -18,6 +19,7 @@ from fastapi import FastAPI, HTTPException, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from server.auth import TokenStore, ensure_admin_token
 from server.camera_hub import CameraHub
@@ -80,6 +82,20 @@ def _bring_up(services: Services) -> None:
     threading.Thread(target=work, name="bring-up", daemon=True).start()
 
 
+def _sim_state_keeper(lab: Any, settings: Settings) -> Any:
+    """In simulation: the twins' physical state kept in the data dir (drivers/sim/physical_state.py),
+    restored now if a previous run left it, so a restart after a crash finds the devices and the cups
+    where they were, as hardware would. None on hardware (the devices keep their own state)."""
+    if getattr(lab, "world", None) is None or lab.mode != "sim" or not {"robot", "linear"} <= set(lab.twins):
+        return None
+    from drivers.sim.physical_state import SimStateKeeper  # noqa: PLC0415
+
+    keeper = SimStateKeeper(lab, settings.data_dir)
+    if keeper.restore() is not None:
+        print(f"mothership: simulation: the devices and cups start where {keeper.path} says they were", flush=True)
+    return keeper
+
+
 def _say_what_is_missing(lab: Any, devices: Any) -> None:
     """One line per thing the console starts without (no traceback: these are states, not crashes)."""
     if getattr(lab, "calibration_error", None):
@@ -93,10 +109,20 @@ def _say_what_is_missing(lab: Any, devices: Any) -> None:
 def _message(errors: list[dict[str, Any]]) -> str:
     parts = []
     for error in errors:
+        if error.get("type") == "json_invalid":  # loc is ["body", <character position>], not a field
+            at = [p for p in error.get("loc", ()) if p != "body"]
+            parts.append(f"body: not valid JSON{f' at character {at[0]}' if at else ''} "
+                         f"({error.get('msg', 'invalid')}); send a JSON object")
+            continue
         loc = [str(p) for p in error.get("loc", ()) if p not in ("body", "query", "path")]
         field = ""
         for p in loc:
-            field += f"[{p}]" if p.isdigit() else (f".{p}" if field else p)
+            if p.isdigit():
+                field += f"[{p}]"
+            elif p.isidentifier():
+                field += f".{p}" if field else p
+            else:  # a key that is no name (empty, spaces, dots, colons): quoted, so the message stays readable
+                field += f"[{json.dumps(p)}]"
         parts.append(f"{field or 'body'}: {error.get('msg', 'invalid')}")
     return "; ".join(parts)
 
@@ -123,6 +149,7 @@ def create_app(settings: Settings | None = None, *, lab: Any = None, executor: A
         try:
             from server.devices import DeviceSupervisor  # noqa: PLC0415
 
+            sim_state = _sim_state_keeper(the_lab, settings)  # restored before any driver talks to a twin
             devices = DeviceSupervisor(the_lab)
             devices.connect_all()  # never raises: a device that does not open is shown disconnected, and retried
             _say_what_is_missing(the_lab, devices)
@@ -137,6 +164,7 @@ def create_app(settings: Settings | None = None, *, lab: Any = None, executor: A
             services = Services(settings=settings, lab=the_lab, db=db, tokens=tokens, cows=CowRecords(db),
                                 recorder=recorder, hub=hub, bus=bus, admin_token_path=admin_path, version=_version())
             hub.on_fault = services.fault
+            services.sim_state = sim_state
             from server.device_watch import bring_up_when_connected, on_device_change  # noqa: PLC0415
 
             services.devices = devices
@@ -166,8 +194,14 @@ def create_app(settings: Settings | None = None, *, lab: Any = None, executor: A
                                          # the tips' kind as the detector's: asked at each selection
                                          scene=lambda: services.settings.detect_scene)
             services.monitor = StateMonitor(services)
-            if services.executor is not None and settings.bring_up:
+            from server.crash_recovery import CrashRecovery  # noqa: PLC0415 - issue 18: jobs a crash interrupted
+
+            services.recovery = CrashRecovery(services)
+            services.recovery.check_at_start()  # latches "recovery needed" before anything could move
+            if services.executor is not None and settings.bring_up and not services.recovery.needed:
                 bring_up_when_connected(services)  # at once, or when the last motion device connects
+            if sim_state is not None:
+                sim_state.start()
             hub.start()
             devices.start()
             services.live.start()
@@ -195,6 +229,8 @@ def create_app(settings: Settings | None = None, *, lab: Any = None, executor: A
                             stop()
                         except Exception:  # noqa: BLE001 - shutting down must finish
                             log.exception("stopping %r failed", part)
+                if services.sim_state is not None:
+                    services.sim_state.stop()  # the devices' final state, for the next start
                 try:
                     services.recorder.close()
                 except Exception:  # noqa: BLE001
@@ -252,11 +288,18 @@ def create_app(settings: Settings | None = None, *, lab: Any = None, executor: A
         log.error("unhandled error in %s", message, exc_info=exc)
         return JSONResponse(status_code=500, content={"detail": message, "message": message})
 
-    @app.exception_handler(HTTPException)
+    # Starlette's HTTPException (FastAPI's is a subclass): also the framework's own refusals (an unknown path,
+    # a method a route does not take, an unreadable body), whose bare status phrase becomes a message.
+    @app.exception_handler(StarletteHTTPException)
     async def http_error(request: Request, exc: HTTPException) -> JSONResponse:
         detail = exc.detail
+        message = detail if isinstance(detail, str) else str(detail)
+        if not isinstance(exc, HTTPException):  # raised by Starlette or FastAPI, not by a router of ours
+            from server.error_messages import framework_message  # noqa: PLC0415
+
+            detail = message = framework_message(exc.status_code, message, request.method, request.url.path)
         return JSONResponse(status_code=exc.status_code, headers=getattr(exc, "headers", None),
-                            content={"detail": detail, "message": detail if isinstance(detail, str) else str(detail)})
+                            content={"detail": detail, "message": message})
 
     from server.routers import (auth, cameras, cows, detect, epipolar, estop, health, jobs, selection,  # noqa: PLC0415
                                 sessions, sim, state, ws)
@@ -269,9 +312,11 @@ def create_app(settings: Settings | None = None, *, lab: Any = None, executor: A
         app.include_router(module.router, prefix=API_PREFIX)
     from server.routers import auto_apply  # noqa: PLC0415 - issue 17: detect and apply with no operator, opt-in
     app.include_router(auto_apply.router, prefix=API_PREFIX)
-    from server.routers import audit, control  # noqa: PLC0415 - issue 18: who holds control, who did what
-    for module in (control, audit):
+    from server.routers import audit, control, recovery  # noqa: PLC0415 - issue 18: control, audit, crashes
+    for module in (control, audit, recovery):
         app.include_router(module.router, prefix=API_PREFIX)
+    from server.openapi_document import complete_openapi  # noqa: PLC0415 - links (selection → apply → job,
+    complete_openapi(app)  # E-stop → reset) and the console's error bodies in /openapi.json
 
     from drivers.config_files import web_dir  # noqa: PLC0415
 

@@ -45,9 +45,11 @@ class Message(BaseModel):
 
 
 class Body(BaseModel):
-    """A request body: unknown fields are refused (422 naming them)."""
+    """A request body: unknown fields are refused (422 naming them), and so is a value of another JSON
+    type than its field's (strict): `"enabled": 0`, `"frame_id": false` or `"seed": 1.0` is a 422 naming
+    the field, not a silent False, 0 or 1 (issue 18's fuzzing found them accepted). An integer is a number."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)
 
 
 def file_answer(media_type: str | None, description: str) -> dict[int, dict[str, Any]]:
@@ -56,6 +58,11 @@ def file_answer(media_type: str | None, description: str) -> dict[int, dict[str,
 
 
 # -- errors -------------------------------------------------------------------------------------
+
+
+# The largest INTEGER SQLite stores: an id or offset beyond it is refused at the boundary (422 naming
+# it), not passed to the database (an OverflowError, a 500; issue 18's fuzzing found GET /audit's offset).
+SQLITE_INTEGER_MAX = 2**63 - 1
 
 
 class ErrorBody(Message):
@@ -428,7 +435,8 @@ class Job(Message):
     schedule: str
     cow_tag: str | None = None
     state: str = Field(description="idle, waiting_for_teats, retrieving, approaching, positioning, applying, "
-                                   "releasing, retracting, then done | aborted | fault")
+                                   "releasing, retracting, then done | aborted | fault; interrupted: the "
+                                   "console stopped while it ran (read back from the journal at the next start)")
     created_s: float | None = None
     ended_s: float | None = None
     teats_known_s: float | None = None
@@ -447,11 +455,50 @@ class Job(Message):
     outcome: dict[str, Any] | None = None
 
 
-FINAL_JOB_STATES = ("done", "aborted", "fault")
+FINAL_JOB_STATES = ("done", "aborted", "fault", "interrupted")
 
 
 class Jobs(Message):
     jobs: list[Job]
+
+
+class RecoveryConfirm(Body):
+    confirm: bool = Field(description="true: retract from where the devices are now (down, arms folded, out "
+                                      "through the cow's entry point if under her) and account for every cup")
+
+
+class RecoveryCup(Message):
+    cup: int
+    state: str = Field(description="on_stand | held | attached | dropped, or unknown (no sensor says)")
+    teat: int | None = None
+    last_known_state: str | None = Field(default=None, description="as the interrupted job last recorded it")
+    accounted: bool
+
+
+class RecoveryResult(Message):
+    ok: bool | None = None
+    reason: str | None = None
+    by: str | None = None
+    started_at: str | None = None
+    ended_at: str | None = None
+    under_cow: bool | None = None
+    start_mm: Vec3 | None = None
+    end_mm: Vec3 | None = None
+    entry_mm: Vec3 | None = None
+    cups: list[RecoveryCup] | None = None
+    cups_accounted: bool | None = None
+
+
+class Recovery(Message):
+    """GET/POST /recovery and /state's `recovery` (server/crash_recovery.py): after a restart that found
+    a job the console never saw end, nothing moves until an operator confirms the recovery."""
+
+    needed: bool
+    state: str = Field(description="not needed | needed | running | done | failed")
+    job_ids: list[str] = Field(description="the interrupted jobs it is for")
+    interrupted_at_start: list[str]
+    result: RecoveryResult | None = None
+    how: str | None = None
 
 
 # -- E-stop -------------------------------------------------------------------------------------
@@ -534,7 +581,7 @@ class Fault(Message):
 
 class Blocker(Message):
     code: str = Field(description="no_calibration, no_transform, stale_transform, device_disconnected, "
-                                  "not_homed, bringing_up")
+                                  "not_homed, bringing_up, recovery_needed")
     message: str
 
 
@@ -585,14 +632,16 @@ class State(Message):
     calibration: dict[str, Any] | None = None
     apply_blockers: list[Blocker] = Field(default_factory=list)
     cameras: CameraState
+    recovery: Recovery | None = None
 
 
 class Event(Message):
-    """One message of WS /ws (and of GET /events): its `type`, its `data`, the wall time `t`."""
+    """One message of WS /ws (and of GET /events): its `type`, its `data`, the wall time `t`, the bus's `seq`."""
 
     type: str
     data: Any = None
     t: float | None = None
+    seq: int | None = None
 
 
 class Events(Message):
@@ -789,6 +838,11 @@ class MarkerClick(Body):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     left: tuple[float, float] = Field(description="(u, v) in the left image")
     right: tuple[float, float] = Field(description="(u, v) in the right image")
+
+    @field_validator("left", "right", mode="before")
+    @classmethod
+    def _array_as_pair(cls, value: Any) -> Any:
+        return tuple(value) if isinstance(value, list) else value  # JSON has arrays; a strict Body wants the tuple
 
 
 class RefitBody(Body):
@@ -1147,11 +1201,15 @@ class HelloData(Message):
 
 
 class WsMessage(Message):
-    """The envelope: `type` says what `data` is; `t` is the wall time it was sent (epoch s)."""
+    """The envelope: `type` says what `data` is; `t` is the wall time it was sent (epoch s); `seq` the
+    event bus's number (server/events.py)."""
 
     always_sent: ClassVar[frozenset[str]] = frozenset({"type"})
     type: str
     t: float | None = None
+    seq: int | None = Field(default=None, description="1, 2, … one per message the bus publishes, the same on every "
+                            "socket; a gap is superseded snapshots (state, progress) dropped for a slow client, "
+                            "never anything else. hello: the last seq its `recent` covers; pong: none")
 
 
 class HelloMessage(WsMessage):

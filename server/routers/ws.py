@@ -8,6 +8,12 @@ the operator's cookie. A token revoked while its socket is open closes it (4401)
 `REVERIFY_S`. The first message is "hello" with who you are,
 the current state and the recent events; then state (≥ 10 Hz while a job runs), job steps,
 selections, faults, E-stop. Messages from the client are ignored, except {"type": "ping"} → "pong".
+
+Every message from the bus carries its `seq` (server/events.py); the hello's `seq` is the last one
+its `recent` covers, so the messages after it continue from there with no duplicate. A gap in `seq`
+is superseded state snapshots only: every other message arrives, in order. A client so slow that
+its backlog of those passes the bus's bound is closed with code 4429 (`SLOW_CLIENT_CLOSE`) and a
+reason saying so: reconnect (the new hello carries the recent events).
 """
 
 from __future__ import annotations
@@ -19,6 +25,7 @@ from urllib.parse import urlsplit
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 
 from server.auth import Principal, token_from_request
+from server.events import SLOW_CLIENT_CLOSE, SubscriberTooSlow, Subscription
 from server.schemas import HelloData, HelloMessage, PongMessage
 
 router = APIRouter(tags=["events"])
@@ -100,8 +107,9 @@ async def events(websocket: WebSocket) -> None:
     state = services.monitor.snapshot() if services.monitor else None
     if state is not None and state.get("sampled") is False:
         state = None  # the monitor has not composed its first snapshot yet: the next "state" message brings it
-    hello = HelloMessage(data=HelloData(name=principal.name, role=principal.role, state=state,
-                                        recent=services.bus.recent(50))).model_dump(mode="json")
+    hello = HelloMessage(seq=subscription.start_seq, data=HelloData(
+        name=principal.name, role=principal.role, state=state,
+        recent=services.bus.recent(50, up_to_seq=subscription.start_seq))).model_dump(mode="json")
     pongs: asyncio.Queue[str] = asyncio.Queue(maxsize=8)
 
     async def receive() -> None:
@@ -116,21 +124,45 @@ async def events(websocket: WebSocket) -> None:
 
     receiver = asyncio.create_task(receive())
     watcher = asyncio.create_task(close_when_revoked(websocket, services))
+    too_slow = asyncio.create_task(subscription.too_slow.wait())
+    tasks = [receiver, watcher, too_slow]
     try:
         await websocket.send_text(json.dumps(hello, allow_nan=False))
         while not receiver.done() and not watcher.done():
             getter = asyncio.create_task(subscription.get())
             ponger = asyncio.create_task(pongs.get())
+            tasks[3:] = [getter, ponger]
             done, pending = await asyncio.wait({getter, ponger, receiver, watcher},
                                                return_when=asyncio.FIRST_COMPLETED)
             for task in (getter, ponger):
                 if task in done and not watcher.done():
-                    await websocket.send_text(task.result())
+                    await _send(websocket, task.result(), subscription, too_slow)
                 else:
                     task.cancel()
+    except SubscriberTooSlow as slow:
+        await _close_too_slow(websocket, str(slow))
     except (WebSocketDisconnect, RuntimeError):
         pass
     finally:
-        receiver.cancel()
-        watcher.cancel()
+        for task in tasks:
+            task.cancel()
         subscription.close()
+
+
+async def _send(websocket: WebSocket, text: str, subscription: Subscription, too_slow: asyncio.Task) -> None:
+    """Send `text`, unless the client falls past the bus's bound meanwhile: a send to a client that
+    does not read blocks (the transport's buffer is full), and the bound must still cut it off."""
+    sender = asyncio.create_task(websocket.send_text(text))
+    await asyncio.wait({sender, too_slow}, return_when=asyncio.FIRST_COMPLETED)
+    if not sender.done():
+        sender.cancel()
+        raise SubscriberTooSlow(subscription.reason)
+    sender.result()
+
+
+async def _close_too_slow(websocket: WebSocket, reason: str) -> None:
+    try:  # a close frame to a client that does not read may never drain: do not wait for it for ever
+        await asyncio.wait_for(websocket.close(code=SLOW_CLIENT_CLOSE,
+                                               reason=reason.encode()[:123].decode(errors="ignore")), 5.0)
+    except Exception:  # noqa: BLE001 - gone meanwhile, or stuck: the server drops the connection as the handler ends
+        pass

@@ -83,7 +83,7 @@ class Database:
             raise DatabaseError(f"migrations: versions must be unique, ascending and >= 1, got {versions}")
         self.migrations = tuple(migrations)
         self._local = threading.local()
-        self._all: list[sqlite3.Connection] = []
+        self._all: list[tuple[threading.Thread, sqlite3.Connection]] = []  # each connection with its thread
         self._all_lock = threading.Lock()
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._migrate()
@@ -101,7 +101,14 @@ class Database:
             conn.execute("PRAGMA synchronous=NORMAL")
             self._local.conn = conn
             with self._all_lock:
-                self._all.append(conn)
+                # the connections of threads that have ended are closed here: a console starts threads all day
+                # (each job's, the thread pool's), and a connection kept for each would hold its files open
+                # for ever (the soak bench's fds_growth found it: 2 fds each, the file and its WAL, per job thread)
+                ended = [c for thread, c in self._all if not thread.is_alive()]
+                self._all = [(thread, c) for thread, c in self._all if thread.is_alive()]
+                self._all.append((threading.current_thread(), conn))
+            for old in ended:
+                old.close()
         return conn
 
     @contextmanager
@@ -119,7 +126,7 @@ class Database:
     def close(self) -> None:
         """Close every thread's connection (call once, at shutdown)."""
         with self._all_lock:
-            for conn in self._all:
+            for _, conn in self._all:
                 try:
                     conn.close()
                 except sqlite3.ProgrammingError:

@@ -57,7 +57,7 @@ def test_threads_get_their_own_connections_and_writes_do_not_collide(tmp_path):
         seen = []
 
         def work():
-            seen.append(id(db.connection()))
+            seen.append(db.connection())  # kept: an ended thread's is closed and freed, and its id() reused
             for _ in range(50):
                 with db.transaction() as conn:
                     n = conn.execute("SELECT n FROM counter").fetchone()[0]
@@ -68,7 +68,7 @@ def test_threads_get_their_own_connections_and_writes_do_not_collide(tmp_path):
             t.start()
         for t in threads:
             t.join()
-        assert len(set(seen)) == 4
+        assert len({id(conn) for conn in seen}) == 4
         assert db.connection().execute("SELECT n FROM counter").fetchone()[0] == 200
 
 
