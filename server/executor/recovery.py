@@ -6,8 +6,9 @@
   do not come back, or the retract fails, the executor latches (source "fault: ...") and nothing
   moves until `reset()`.
 - `retract`: down first (by the stroke), fold the arms home (`fold_home`, the one fold used by
-  every retract), then out — through the plan's entry point if the effector is under the cow —
-  to neutral. Tracking the platform (poses in C, `run.tracking`): the two folds run at once (the
+  every retract), then out — through the plan's entry point if the effector is under the cow, back
+  along the aisle to neutral's distance first if it is ahead of neutral beside her (the cup stand)
+  — to neutral. Tracking the platform (poses in C, `run.tracking`): the two folds run at once (the
   platform carries the arm ≈ 0.1 m for every second spent under the cow), the arm may leave as
   soon as the servos are home when the band allows it with the linear axes anywhere on their
   way home, out to the entry behind her legs, then TRACK OFF — from there her legs pass it
@@ -39,6 +40,7 @@ __all__ = ["Recovery"]
 
 SERVO_FOLD_S = 2.0     # clock seconds planned for the servos' fold home (the step deadline's base)
 LINEAR_FOLD_S = 4.0    # ...and for the linear axes'
+AHEAD_OF_NEUTRAL_MM = 1.0   # a flange this far past neutral's distance (x), not under the cow, backs out first
 
 
 class Recovery:
@@ -187,7 +189,18 @@ class Recovery:
             for pose in (back, neutral):
                 move_to(pose, robot_guard)
         else:
-            for pose in ([out, neutral] if out is not None else [neutral]):
+            route = [out, neutral] if out is not None else [neutral]
+            here = np.asarray(lab.robot.pose(), float)
+            if out is None and float(here[0, 3]) > float(neutral[0, 3]) + AHEAD_OF_NEUTRAL_MM:
+                # Ahead of neutral and not under her (beside the cow at the cup stand, in the retrieval):
+                # back along the aisle to neutral's distance first, then sideways to neutral — the
+                # retrieval's route reversed (core/planning/retrieval.py). A straight line from the
+                # stand to neutral sweeps the effector through her hind leg.
+                aisle = here.copy()
+                aisle[0, 3] = float(neutral[0, 3])
+                aisle[2, 3] = float(down[2, 3])
+                route = [aisle, neutral]
+            for pose in route:
                 move_to(pose)
         ctx.observer.observe()
 
