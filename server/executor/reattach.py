@@ -12,9 +12,11 @@ cow-movement input, the tracked teats, device faults):
    missed cups' arms, and the robot makes the rise again at the slow speed. Repeat.
 
 Only with the arms following the tracked teats on a static stall (`run.follower`, no rotary
-prediction): on a rotary platform each retry would eat the workspace's abort reserve
-(core/planning/conveyor.py), which the plan did not budget, so there the plan releases as made.
-What happened is kept in `job.planned["reattach"]` and sent as "reattach" events.
+prediction). On a rotary platform the cups missed together because the udder swayed while they hid
+the tips, not by a click's depth, so there the retry lowers the cups until the cameras see the
+tips, lets the tracker re-measure them and rises again — only if the platform's remaining
+workspace holds it with the abort reserve (reattach_rotary.py). What happened is kept in
+`job.planned["reattach"]` and sent as "reattach" events.
 
 After that, `abort_if_cups_missed_together`: when `[application] abort_when_cups_missed` cups or
 more are still missed at the top (after the retries, or with none made), the udder is not where the
@@ -34,6 +36,7 @@ from numpy.typing import NDArray
 
 from core.motion_profile import TrapezoidalProfile
 from core.planning.reattach import reattach_aim_offsets_mm, stereo_centre_robot_mm
+from server.executor.reattach_rotary import reattach_on_platform
 from server.executor.run_state import Aborted, JobRun
 
 if TYPE_CHECKING:
@@ -62,6 +65,9 @@ def abort_if_cups_missed_together(ctx: ExecutorContext, run: JobRun, retried: di
     if len(missed) >= limit:
         attempts = len((retried or {}).get("attempts") or [])
         after = f" after {attempts} re-attach attempt(s)" if attempts else ""
+        refused = (retried or {}).get("refused")  # a rotary retry the platform's workspace had no room for
+        if refused:
+            after += f" ({refused})"
         raise Aborted(f"the teats are not where the plan put the cups: cups {', '.join(map(str, missed))} "
                       f"({len(missed)} of 4, limit {limit}) missed together at the top of the rise{after} — the "
                       "udder moved while the cups hid the tips from the cameras, or its estimate was off; "
@@ -73,6 +79,8 @@ def reattach_missed_cups(ctx: ExecutorContext, run: JobRun, top: NDArray[np.floa
     """Retry the missed cups (module docstring). `top`: the rise's end pose, where the robot is now.
     Returns what was done (also in run.job.planned["reattach"]), or None when nothing was to do."""
     limits, follower = ctx.limits, run.follower
+    if run.predict is not None and follower is not None:  # a rotary platform: re-measured, not searched
+        return reattach_on_platform(ctx, run, top, rise_speed_mm_s, guard)
     if limits.reattach_attempts <= 0 or follower is None or run.predict is not None or run.teats is None:
         return None
     sensed = ctx.cups.engaged()
