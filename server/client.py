@@ -189,8 +189,13 @@ class MothershipClient:
     def job(self, job_id: str) -> Job:
         return self._call("GET", f"/jobs/{job_id}", Job)
 
-    def jobs(self) -> list[Job]:
-        return self._call("GET", "/jobs", Jobs).jobs
+    def jobs(self, *, limit: int = 100, before: str | None = None) -> list[Job]:
+        """The newest `limit` jobs (oldest first), or those before job `before`: one page of GET /jobs."""
+        return self.jobs_page(limit=limit, before=before).jobs
+
+    def jobs_page(self, *, limit: int = 100, before: str | None = None) -> Jobs:
+        """A page of GET /jobs with its `total` and `next_before` (pass it as `before` for the older page)."""
+        return self._call("GET", "/jobs", Jobs, params={"limit": int(limit), "before": before})
 
     def wait_for_job(self, job_id: str, *, timeout_s: float = 300.0, poll_s: float = 0.2,
                      until: Callable[[Job], bool] | None = None) -> Job:

@@ -459,7 +459,12 @@ FINAL_JOB_STATES = ("done", "aborted", "fault", "interrupted")
 
 
 class Jobs(Message):
+    """A page of jobs, oldest first (GET /jobs?limit=&before=)."""
+
     jobs: list[Job]
+    total: int = Field(description="every job this console knows, in all pages")
+    next_before: str | None = Field(default=None, description="the `before` of the page of older jobs; null when "
+                                                              "this page starts at the first job")
 
 
 class RecoveryConfirm(Body):

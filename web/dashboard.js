@@ -22,6 +22,8 @@ const dash = {
   robot: [[], [], [], []],      // t, x, y, z
   traces: [],                   // {t, tips: [[x, y, z] × 4], source}
   jobs: [],
+  jobsTotal: 0,                 // every job the console knows (GET /jobs total); jobs holds the newest
+  helloSeen: false,
   lastStateAt: 0,
   plots: {},
 };
@@ -155,19 +157,53 @@ function renderJobs() {
   dash.plots.error.setData([index, ...[0, 1, 2, 3].map((c) => errors.map((e) => e[c]))]);
 }
 
+// The list: the newest JOBS_SHOWN jobs, read whole when the page loads, after a reconnection and on
+// "refresh"; then each job that an event names is read alone (GET /jobs/{id}), 300 ms after its event, and
+// merged in. The bus loses no job event (server/events.py), so no poll: twenty open dashboards cost the
+// console one small request each per job event, not the whole list every 10 s (the soak bench measured that
+// list, 52 KB after nine jobs, as the tail of every /state request's latency).
+const JOBS_SHOWN = 100;
+
 async function loadJobs() {
   const status = document.getElementById("jobs-status");
   try {
     /** @type {Jobs} */
-    const answer = await api("GET", "/jobs");
+    const answer = await api("GET", `/jobs?limit=${JOBS_SHOWN}`);
     dash.jobs = answer.jobs;
-    dash.jobs.sort((a, b) => (a.created_s ?? 0) - (b.created_s ?? 0));
-    status.textContent = `${dash.jobs.length} application${dash.jobs.length === 1 ? "" : "s"}`;
-    status.className = "status";
-    renderJobs();
+    dash.jobsTotal = answer.total;
+    showJobs();
   } catch (e) {
     status.textContent = e.status === 503 ? "no executor in this build" : `cannot list jobs: ${e.message}`;
     status.className = "status bad";
+  }
+}
+
+function showJobs() {
+  const status = document.getElementById("jobs-status");
+  dash.jobs.sort((a, b) => (a.created_s ?? 0) - (b.created_s ?? 0));
+  const total = Math.max(dash.jobsTotal ?? 0, dash.jobs.length);
+  const shown = total > dash.jobs.length ? ` (the newest ${dash.jobs.length} shown)` : "";
+  status.textContent = `${total} application${total === 1 ? "" : "s"}${shown}`;
+  status.className = "status";
+  renderJobs();
+}
+
+/** @param {string} jobId */
+async function loadJob(jobId) {
+  try {
+    /** @type {Job} */
+    const job = await api("GET", `/jobs/${encodeURIComponent(jobId)}`);
+    const at = dash.jobs.findIndex((j) => j.job_id === job.job_id);
+    if (at >= 0) dash.jobs[at] = job;
+    else {
+      dash.jobs.push(job);
+      dash.jobsTotal = (dash.jobsTotal ?? 0) + 1;
+      if (dash.jobs.length > JOBS_SHOWN) dash.jobs.splice(0, dash.jobs.length - JOBS_SHOWN);
+    }
+    showJobs();
+  } catch (e) {
+    if (e.status === 404) return; // not this console's (a job id from before a restart)
+    loadJobsSoon();
   }
 }
 
@@ -175,6 +211,20 @@ let jobsTimer = null;
 function loadJobsSoon() {
   clearTimeout(jobsTimer);
   jobsTimer = setTimeout(loadJobs, 300);
+}
+
+const jobTimers = new Map();
+/** @param {string | null | undefined} jobId */
+function loadJobSoon(jobId) {
+  if (!jobId) return;
+  clearTimeout(jobTimers.get(jobId));
+  jobTimers.set(jobId, setTimeout(() => { jobTimers.delete(jobId); loadJob(jobId); }, 300));
+}
+
+/** The newest job in the list, if it has not ended (an E-stop or a reset changes it). */
+function runningJobId() {
+  const last = dash.jobs[dash.jobs.length - 1];
+  return last && !FINAL_JOB_STATES.has(last.state) ? last.job_id : null;
 }
 
 // --- live state ------------------------------------------------------------------------------
@@ -308,6 +358,8 @@ function onEvent(message) {
   const data = message.data;
   if (type === "state") { renderState(data); return; }
   if (type === "hello") {
+    if (dash.helloSeen) loadJobsSoon(); // a reconnection: what ended while the socket was down
+    dash.helloSeen = true;
     if (data && data.role) document.getElementById("role").textContent = `role: ${data.role}`;
     if (data && data.state) renderState(data.state);
     for (const old of (data && data.recent) || []) if (old && old.type !== "state") logEvent(old);
@@ -320,8 +372,8 @@ function onEvent(message) {
     addTrace(answer.teats.map((t) => t.robot_mm), "selection", message.t ?? undefined);
     redrawTracker();
   }
-  if (type === "job" && ["job_finished", "job_started", "abort", "fault"].includes(data.type)) loadJobsSoon();
-  if (type === "estop" || type === "reset") loadJobsSoon();
+  if (type === "job" && ["job_finished", "job_started", "abort", "fault"].includes(data.type)) loadJobSoon(data.job_id);
+  if (type === "estop" || type === "reset") loadJobSoon(runningJobId());
   if (type === "reset") estopBar.show(false);
 }
 
@@ -352,7 +404,6 @@ async function start() {
     pill.textContent = dash.lastStateAt ? `${age.toFixed(1)} s old` : "no state yet";
     pill.className = `pill ${age < 3 ? "good" : "off"}`;
   }, 500);
-  setInterval(loadJobs, 10000);
 }
 
 start();

@@ -842,9 +842,13 @@
  */
 
 /**
+ * A page of jobs, oldest first (GET /jobs?limit=&before=).
  * Further fields may be present.
  * @typedef {Object} Jobs
  * @property {Array<Job>} jobs
+ * @property {number} total - every job this console knows, in all pages
+ * @property {(string|null)} [next_before] - the `before` of the page of older jobs; null when this page
+ *   starts at the first job
  */
 
 /**

@@ -43,6 +43,7 @@ from core.frames import transform_from_xyz_rpy, xyz_rpy_from_transform
 from drivers.digital_io import DEFAULT_INPUT_BITS, DEFAULT_OUTPUT_BITS
 from drivers.robot_line import protocol as p
 from drivers.sim.clock import RealTimeClock, SimClock
+from drivers.sim.request_log import RequestLog
 from drivers.sim.robot_physics import RobotPhysics, TrackingRefused, WorkspaceViolation
 
 GARBAGE = b"\x15\xfe#@\x00~\x7f%&\xff"
@@ -84,8 +85,9 @@ class RobotTwin:
         self._io_no_answer = 0.0
         self._io_garbage = 0
         self._io_alarm = False
-        # for benchmarks and tests: (perf_counter, line) of every request line received
-        self.received: list[tuple[float, bytes]] = []
+        # for benchmarks and tests: (perf_counter, line) of each request line received (the newest 20000;
+        # len() counts all of them: request_log.py)
+        self.received: RequestLog[tuple[float, bytes]] = RequestLog()
 
     # -- fault injection ------------------------------------------------------------------
 

@@ -302,8 +302,8 @@ def figures(result: dict[str, Any], base: dict[str, Any]) -> list[Figure]:
                        {**extra, "median_ms": round(percentile_ms([s for s, _ in samples], 50), 3),
                         "max_ms": round(max((s for s, _ in samples), default=float("nan")) * 1e3, 3),
                         "server_timing_p99_ms": round(percentile_ms(server, 99), 3),
-                        "jobs_list_p99_ms": round(percentile_ms(jobs_s, 99), 3), "jobs_list_samples": len(jobs_s),
-                        "jobs_list_bytes_max": jobs_bytes, "non_200": non_200,
+                        "jobs_requests_p99_ms": round(percentile_ms(jobs_s, 99), 3), "jobs_requests_samples": len(jobs_s),
+                        "jobs_requests_bytes_max": jobs_bytes, "non_200": non_200,
                         "http_errors": [e for v in viewers for e in v.http_errors][:5]},
                        ok=non_200 == 0))
     check = job_event_check([v.events for v in viewers], result["records"])

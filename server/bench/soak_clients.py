@@ -1,10 +1,11 @@
 """What the soak bench (server/bench/bench_soak.py) measures with: a dashboard viewer, the serve process
 tree's resources from /proc, and the check that every viewer saw every job event in order.
 
-A `DashboardViewer` does what web/dashboard.js does — GET /state and GET /jobs when it loads, its
-WebSocket on /api/v1/ws read message by message (and reconnected a second after a close, as
-web/common.js does), GET /jobs every 10 s and 300 ms after a job's start or end, an E-stop or a reset
-— and, beside that, GET /state every `state_poll_s` (the page itself reads /state only when it
+A `DashboardViewer` does what web/dashboard.js does — GET /state and GET /jobs?limit=100 when it
+loads (the list again after a reconnection), its WebSocket on /api/v1/ws read message by message
+(and reconnected a second after a close, as web/common.js does), GET /jobs/{id} of the job that a
+job's start, end, abort or fault names, 300 ms after it (of the running job after an E-stop or a
+reset) — and, beside that, GET /state every `state_poll_s` (the page itself reads /state only when it
 loads and after a device action; the soak polls it to measure its latency under load). Each
 request is timed from its first byte sent to its last received, on one keep-alive connection per
 viewer (console_probe.RawHttp: cheap, so the bench's own CPU on the shared cores stays small).
@@ -25,8 +26,8 @@ from server.bench.console_probe import RawHttp, process_tree, server_time_s
 
 __all__ = ["DashboardViewer", "ExecutorEventSeen", "job_event_check", "tree_resources"]
 
-JOBS_POLL_S = 10.0  # web/dashboard.js: setInterval(loadJobs, 10000)
-JOBS_SOON_S = 0.3  # loadJobsSoon()
+JOBS_SHOWN = 100  # web/dashboard.js: GET /jobs?limit=JOBS_SHOWN
+JOBS_SOON_S = 0.3  # loadJobSoon() / loadJobsSoon()
 RECONNECT_S = 1.0
 # the bus's envelope starts with its seq and type (server/events.py): a state message is read that far only
 _HEAD = re.compile(r'^\{"seq": (\d+), "type": "(\w+)"')
@@ -96,13 +97,14 @@ class DashboardViewer:
     closes: list[list[Any]] = field(default_factory=list)  # [code, reason] of each close the server made
     ws_errors: list[str] = field(default_factory=list)
     state_samples: list[tuple[float, float, float]] = field(default_factory=list)  # (monotonic at, s, server s)
-    jobs_samples: list[tuple[float, float, int]] = field(default_factory=list)  # (monotonic at, s, bytes)
+    jobs_samples: list[tuple[float, float, int]] = field(default_factory=list)  # GET /jobs… (monotonic at, s, bytes)
     non_200: int = 0
     http_errors: list[str] = field(default_factory=list)
 
     def __post_init__(self) -> None:
-        self._jobs_soon: float | None = None
+        self._due: dict[str, float] = {}  # request path -> monotonic time it is due (the page's timers)
         self._wake = asyncio.Event()
+        self._running_job: str | None = None  # the newest job seen started and not seen ended
 
     async def run(self) -> None:
         """Until cancelled: the socket and the page's requests."""
@@ -170,22 +172,29 @@ class DashboardViewer:
                     self._take(old, via_hello=True)
         if isinstance(message.get("seq"), int):
             self.last_bus_seq = message["seq"]  # the messages after the hello continue from here
+        if self.hellos > 1:
+            self._soon(f"/api/v1/jobs?limit={JOBS_SHOWN}")  # dashboard.js: a reconnection reads the list again
 
     def _take(self, message: dict[str, Any], *, via_hello: bool) -> None:
         kind, data = message.get("type"), message.get("data")
-        if kind in ("estop", "reset"):
-            self._soon()
+        if kind in ("estop", "reset") and self._running_job is not None:
+            self._soon(f"/api/v1/jobs/{self._running_job}")
         if kind not in ("job", "fault", "estop") or not isinstance(data, dict):
             return
         if not (isinstance(data.get("seq"), int) and "t_s" in data and "wall_time" in data):
             return  # the console's own fault or E-stop entry, not an executor event
         self.events.append(ExecutorEventSeen(data["seq"], str(data.get("type")), data.get("job_id"),
                                              data.get("state"), data.get("step"), message.get("seq"), via_hello))
-        if data.get("type") in JOB_LIST_EVENTS:
-            self._soon()
+        job_id = data.get("job_id")
+        if data.get("type") == "job_started" and job_id:
+            self._running_job = str(job_id)
+        if data.get("type") == "job_finished" and job_id == self._running_job:
+            self._running_job = None
+        if data.get("type") in JOB_LIST_EVENTS and job_id:
+            self._soon(f"/api/v1/jobs/{job_id}")
 
-    def _soon(self) -> None:
-        self._jobs_soon = time.monotonic() + JOBS_SOON_S
+    def _soon(self, path: str) -> None:
+        self._due[path] = time.monotonic() + JOBS_SOON_S  # a later event for the same path restarts its timer
         self._wake.set()
 
     # -- the page's requests ---------------------------------------------------------------------
@@ -195,13 +204,12 @@ class DashboardViewer:
             try:
                 async with RawHttp(self.host, self.port, self.token) as http:
                     await self._get(http, "/api/v1/state")
-                    await self._get(http, "/api/v1/jobs")
+                    await self._get(http, f"/api/v1/jobs?limit={JOBS_SHOWN}")
                     # the viewers' polls spread over the period, not all at once
                     next_state = time.monotonic() + self.state_poll_s * (self.index % 20) / 20
-                    next_jobs = time.monotonic() + JOBS_POLL_S
                     while True:
-                        soon = self._jobs_soon if self._jobs_soon is not None else float("inf")
-                        wait_s = min(next_state, next_jobs, soon) - time.monotonic()
+                        soon = min(self._due.values(), default=float("inf"))
+                        wait_s = min(next_state, soon) - time.monotonic()
                         if wait_s > 0:
                             self._wake.clear()
                             try:
@@ -213,10 +221,9 @@ class DashboardViewer:
                         if now >= next_state:
                             next_state = max(next_state + self.state_poll_s, now)
                             await self._get(http, "/api/v1/state")
-                        if now >= min(next_jobs, soon):
-                            self._jobs_soon = None
-                            next_jobs = now + JOBS_POLL_S
-                            await self._get(http, "/api/v1/jobs")
+                        for path in [path for path, due in self._due.items() if due <= now]:
+                            del self._due[path]
+                            await self._get(http, path)
             except asyncio.CancelledError:
                 raise
             except Exception as error:  # noqa: BLE001 - reported; a new connection

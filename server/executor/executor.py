@@ -345,6 +345,21 @@ class JobExecutor:
         with self._lock:
             return [self._jobs[j].as_dict() for j in self._order]
 
+    def jobs_page(self, limit: int, before: str | None = None) -> tuple[list[dict[str, Any]], int, str | None]:
+        """The `limit` newest jobs made before job `before` (all when None), oldest first; with how many jobs
+        there are and the `before` of the next older page (None when this page reaches the first job).
+        JobNotFoundError for an unknown `before`. Only the page is copied: a console that ran a thousand
+        jobs answers a dashboard's list as fast as one that ran ten."""
+        with self._lock:
+            end = len(self._order)
+            if before is not None:
+                if before not in self._jobs:
+                    raise JobNotFoundError(before)
+                end = self._order.index(before)
+            start = max(0, end - int(limit))
+            page = [self._jobs[j].as_dict() for j in self._order[start:end]]
+            return page, len(self._order), (self._order[start] if start > 0 else None)
+
     def state(self) -> dict[str, Any]:
         """{state: idle | <job state> | estopped | fault | recovery_needed, job_id, latched_by, estop: last stop
         report, cups}. recovery_needed: the console restarted after a job it never saw end (restart_recovery.py)."""

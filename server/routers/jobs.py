@@ -5,9 +5,9 @@ GET /api/v1/jobs, GET /api/v1/jobs/{id} (steps, timings, per-cup outcome). The e
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Annotated, Any
 
-from fastapi import APIRouter, HTTPException
+from fastapi import APIRouter, HTTPException, Query
 from fastapi.responses import JSONResponse
 
 from server.auth import Operator, Viewer
@@ -145,10 +145,25 @@ def _apply_before_selection(principal: Any, services: Services, executor: Any) -
             "waiting_for_selection": True, "platform": None}
 
 
+JOBS_PAGE_DEFAULT = 100  # what a dashboard shows; older ones a page at a time (`before`)
+JOBS_PAGE_MAX = 500
+
+
 @router.get("/jobs", response_model=Jobs)
-def jobs(principal: Viewer, services: ServicesDep) -> dict:
+def jobs(principal: Viewer, services: ServicesDep,
+         limit: Annotated[int, Query(ge=1, le=JOBS_PAGE_MAX, description="how many of the newest jobs")] = JOBS_PAGE_DEFAULT,
+         before: Annotated[str | None, Query(min_length=1, max_length=64,
+                                             description="a job id: the page ends just before it (the previous "
+                                                         "page's next_before)")] = None) -> dict:
+    """The newest `limit` jobs (oldest first), or those before job `before`; `total` counts every job and
+    `next_before` names the page of older ones (null: this page starts at the first job). One job whole:
+    GET /jobs/{id}."""
     executor = _executor(services)
-    return {"jobs": [_as_dict(job) for job in executor.jobs()]}
+    try:
+        page, total, next_before = executor.jobs_page(limit, before)
+    except KeyError:
+        raise HTTPException(404, f"before: no job {before!r}; give a job id from GET /jobs, or leave it out") from None
+    return {"jobs": [_as_dict(job) for job in page], "total": total, "next_before": next_before}
 
 
 @router.get("/jobs/{job_id}", response_model=Job)
