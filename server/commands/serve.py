@@ -35,6 +35,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--insecure-remote", action="store_true",
                         help="with --allow-remote, serve plain HTTP beyond loopback (tokens and cookies in clear: "
                              "only behind a TLS proxy or on a closed network)")
+    parser.add_argument("--ws-deflate", action="store_true",
+                        help="compress the WebSocket messages (per-message deflate): for pages on a slow link; "
+                             "it costs the event loop ~1 ms per message and page (default: off)")
     parser.set_defaults(handler=run)
 
 
@@ -99,7 +102,13 @@ def check_args(args: argparse.Namespace) -> None:
 
 def uvicorn_options(args: argparse.Namespace) -> dict:
     """What `_serve` hands uvicorn.run beside the app (TLS when --tls-cert/--tls-key are given)."""
-    options = {"host": args.host, "port": args.port, "log_level": "warning", "ws_ping_interval": 20.0}
+    # No per-message deflate on the WebSockets unless asked (--ws-deflate): every state message (~11 kB,
+    # 10 a second) was compressed once per open page, on the event loop — 70 % of the loop's work with
+    # twenty dashboards (py-spy on the soak bench's serve), and that burst after each message was the tail
+    # of every request queued behind it. Uncompressed a page takes ~110 kB/s: nothing on a parlour's LAN;
+    # a remote page on a slow link can have it compressed.
+    options = {"host": args.host, "port": args.port, "log_level": "warning", "ws_ping_interval": 20.0,
+               "ws_per_message_deflate": bool(getattr(args, "ws_deflate", False))}
     if args.tls_cert is not None:
         options.update(ssl_certfile=str(args.tls_cert), ssl_keyfile=str(args.tls_key))
     return options
@@ -114,6 +123,10 @@ def run(args: argparse.Namespace) -> int:
     import sys  # noqa: PLC0415
 
     import uvicorn  # noqa: PLC0415 - heavy; only for this command
+
+    from server.malloc_tuning import tune_malloc  # noqa: PLC0415
+
+    tune_malloc()  # before the console's threads start: frames in their own mappings (malloc_tuning.py)
 
     # The event loop shares the GIL with the grabber, the state sampler and (in simulation) the
     # twins and the renderer; a 1 ms switch interval (default 5) keeps request latency tails short.

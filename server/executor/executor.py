@@ -341,6 +341,15 @@ class JobExecutor:
                 raise JobNotFoundError(job_id)
             return self._jobs[job_id].as_dict()
 
+    def job_snapshot(self, job_id: str) -> dict[str, Any]:
+        """`job(job_id)` without taking the executor's lock, for a caller on the event loop: the lock may be
+        held by a job's planning for a while, and a dict look-up is atomic; the record's copy is safe against
+        its worker writing (Job.as_dict)."""
+        job = self._jobs.get(job_id)
+        if job is None:
+            raise JobNotFoundError(job_id)
+        return job.as_dict()
+
     def jobs(self) -> list[dict[str, Any]]:
         with self._lock:
             return [self._jobs[j].as_dict() for j in self._order]

@@ -167,10 +167,13 @@ def jobs(principal: Viewer, services: ServicesDep,
 
 
 @router.get("/jobs/{job_id}", response_model=Job)
-def job(job_id: str, principal: Viewer, services: ServicesDep) -> dict:
+async def job(job_id: str, principal: Viewer, services: ServicesDep) -> dict:
+    # async, on the event loop, no thread: every open dashboard reads the job an event names at the same
+    # moment, and twenty such requests through the thread pool grew it by twenty threads (and their SQLite
+    # connections) after every job — the soak bench's threads and fds growth. The read takes no lock.
     executor = _executor(services)
     try:
-        found = executor.job(job_id)
+        found = executor.job_snapshot(job_id)
     except KeyError:
         found = None
     if found is None:

@@ -50,7 +50,7 @@ def pages(browser, console):
     context, page = cow_on_a_live_page(browser, console, TAG, SEED)
     errors: list[str] = []
     page.on("pageerror", lambda error: errors.append(f"admin page: {error}"))
-    opened = {"admin": page, "errors": errors, "contexts": [context]}
+    opened = {"admin": page, "errors": errors, "contexts": [context], "browser": browser}
     try:
         yield opened
     finally:
@@ -166,6 +166,23 @@ def test_a_job_started_through_the_api_is_followed_to_its_end_without_polling(pa
       new MutationObserver(() => window.jobStatusSeen.push(node.textContent))
         .observe(node, {childList: true, characterData: true, subtree: true});
     }""")
+    # a viewer's dashboard, open before the job: it reads the list once, then only the job events name
+    dash_context, dashboard = sign_in(pages["browser"], console, console.token("viewer"), "dashboard.html")
+    pages["contexts"].append(dash_context)
+    dashboard.on("pageerror", lambda error: pages["errors"].append(f"dashboard: {error}"))
+    dashboard.wait_for_function("document.getElementById('ws-status').textContent.includes('live')", timeout=15000)
+    dashboard.wait_for_function("document.getElementById('jobs-status').textContent.includes('application')",
+                                timeout=15000)
+    dash_requests: list[str] = []  # its requests for jobs from now on, path and query
+
+    def jobs_request(request) -> None:
+        url = urlsplit(request.url)
+        if url.path.startswith("/api/v1/jobs"):
+            dash_requests.append(url.path + (f"?{url.query}" if url.query else ""))
+
+    dashboard.on("request", jobs_request)
+    dash_sockets: list[str] = []
+    dashboard.on("websocket", lambda socket: dash_sockets.append(socket.url))
     selection = select_on_a_new_pair(console, NEXT_TAG, SEED)
     assert selection["usable"], (selection["placement"]["reasons"], selection["misidentification"])
     wait_selection_shown(page, selection["selection_id"])
@@ -185,6 +202,13 @@ def test_a_job_started_through_the_api_is_followed_to_its_end_without_polling(pa
     # the events drove it: no GET /jobs/{id} while the job ran, but one per reconnection (none expected)
     assert len(job_requests) <= len(reconnections), (job_requests, reconnections)
     assert page.evaluate("document.getElementById('ws-status').textContent") == "events: live"
+    # the dashboard shows the job's end in its list, read alone (GET /jobs/{id}), never the whole list again
+    dashboard.wait_for_function(
+        "([id, state]) => Array.from(document.querySelectorAll('#jobs tbody tr')).some((tr) =>"
+        " tr.cells[0].textContent === id && tr.cells[5].textContent === state)", arg=[job_id, job["state"]],
+        timeout=10000)
+    assert f"/api/v1/jobs/{job_id}" in dash_requests, dash_requests
+    assert set(dash_requests) == {f"/api/v1/jobs/{job_id}"} or dash_sockets, (dash_requests, dash_sockets)
     print(f"job {job_id} ended {job['state']} ({job.get('reason')}); the page showed {len(set(running))} running "
           f"states: {sorted(set(running))}; GET /jobs/{{id}} requests: {len(job_requests)}, reconnections: "
           f"{len(reconnections)}")

@@ -87,6 +87,8 @@ def test_uvicorn_serves_https_with_the_flags(tls_pair):
     options = uvicorn_options(parse("--port", "0", "--tls-cert", str(cert), "--tls-key", str(key)))
     assert (options["ssl_certfile"], options["ssl_keyfile"]) == (str(cert), str(key))
     assert "ssl_certfile" not in uvicorn_options(parse())
+    assert uvicorn_options(parse())["ws_per_message_deflate"] is False  # the event loop's work (serve.py)
+    assert uvicorn_options(parse("--ws-deflate"))["ws_per_message_deflate"] is True
 
     app = FastAPI()
 
