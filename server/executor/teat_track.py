@@ -54,7 +54,18 @@ SLOW_FIT_S = 1.0
 # the rise (2 s of a 5 s, 3 mm sway refused at σ 1.03 mm, the held velocity 5–7 mm off), at 2 mm
 # those two attached and two worst-band cows lost theirs — 84 of 92 cups either way; and at 2 mm the
 # static replay's p95 at the rise's top went 1.88 → 2.08 mm. So it stays at 1 mm (what the 200-cow
-# bench measured); the rotary case needs the cups lowered, the tips re-measured and the rise redone.
+# bench measured); what the rotary case needed was the refused fit's fallback drawn back to the
+# sway's centre when blind for long (CENTRE_AFTER_S above).
+# Blind for longer than a sway keeps one direction, the held value drifts towards where the udder
+# swings about — the mean of the kept samples' common displacement: from CENTRE_AFTER_S after the
+# carry, over CENTRE_BLEND_S. Held at an extreme, the aim is off by up to twice the amplitude when
+# the sway turns; at the centre, by at most the amplitude. This is what the rotary platform needed
+# (`bench --only rotary`, 0.1 m/s: the two own-hock cows whose four cups missed together at the top
+# of the rise attach, 92 of 92 cups; 100 % with 0.2/0.5 s and 1.0/2.0 s too); on the static rig the
+# sway fit predicts nearly always, and the replay below moved the aim's p95 at the rise's top 1.88 →
+# 1.93 mm.
+CENTRE_AFTER_S = 0.5
+CENTRE_BLEND_S = 1.0
 SWAY_MIN_SPAN_PERIODS = 0.1
 SWAY_MAX_RMS_MM = 1.0
 SWAY_MAX_PREDICT_SIGMA_MM = 1.0
@@ -89,6 +100,7 @@ class TeatTrack:
         self._sigmas: dict[float, NDArray[np.float64]] = {}              # sample time → its tips' 1σ (4, 3), if given
         self._bias: NDArray[np.float64] | None = None                  # (4, 3) watch − expected at known_s
         self._model: tuple[NDArray[np.float64], NDArray[np.float64], float] | None = None  # (mean, velocity, t_mean)
+        self._centre: NDArray[np.float64] | None = None  # the common displacement's mean over the kept samples
         self._sway: SwayFit | None = None      # the sinusoid fitted to the common displacement (None: not yet)
         self._sway_axes = [False, False, False]  # which axes it predicts (the others: constant velocity)
         self.sway_fits = self.sway_refusals = 0
@@ -254,9 +266,11 @@ class TeatTrack:
             value, total = _udder_motion(r - shape, self._sigmas.get(t))
             rows.append((t, value - bias, total))
         if len(rows) < 8:
+            self._centre = None
             return None
         ts = np.array([t for t, _, _ in rows])
         values = np.stack([c for _, c, _ in rows])
+        self._centre = values.mean(axis=0)
         weights = np.stack([w for _, _, w in rows])
         # each axis with its own weights (a tip's σ differs per axis: along a line of sight it is wide)
         axes = [fit_sway(ts, values[:, d], weights=weights[:, d], min_span_periods=SWAY_MIN_SPAN_PERIODS,
@@ -333,28 +347,37 @@ class TeatTrack:
         with self._lock:
             model, sway, axes = self._model, self._sway, list(self._sway_axes)
             read_s = self._newest_read_s
+            centre = self._centre
         if model is None:
             return None
         if sway is not None and all(axes):
             # the sway's turn is in the fit: no hold needed once the samples stop (module docstring)
             return sway.predict_mm(float(t_s))
-        predicted = self._constant_velocity(model, read_s, t_s)
+        predicted = self._constant_velocity(model, read_s, t_s, centre)
         if sway is not None and any(axes):  # each swaying axis from its fit, the rest as a constant velocity
             fitted = sway.predict_mm(float(t_s))
             predicted = np.where(axes, fitted, predicted)
         return predicted
 
     def _constant_velocity(self, model: tuple[NDArray[np.float64], NDArray[np.float64], float],
-                           read_s: float | None, t_s: float) -> NDArray[np.float64]:
+                           read_s: float | None, t_s: float, centre: NDArray[np.float64] | None = None
+                           ) -> NDArray[np.float64]:
         mean, velocity, t_mean = model
         t = float(t_s)
         stale_s = self.clock.now_s() - read_s if read_s is not None else 0.0
         if stale_s > MAX_EXTRAPOLATION_S:
             # A sway is an oscillation: its velocity holds for a fraction of a period. When the watch
             # stops giving new samples (the effector and cups in front of the tips during the rise),
-            # the motion is carried MAX_EXTRAPOLATION_S on from the last new one, then held there.
+            # the motion is carried MAX_EXTRAPOLATION_S on from the last new one, then held there
+            # (and, blind for longer, drawn to the centre: CENTRE_AFTER_S).
             t -= stale_s - MAX_EXTRAPOLATION_S
-        return mean + velocity * (t - t_mean)
+        held = mean + velocity * (t - t_mean)
+        if centre is None or stale_s <= MAX_EXTRAPOLATION_S + CENTRE_AFTER_S:
+            return held
+        # blind for longer than a sway keeps one direction: where it swings about (the kept samples'
+        # mean) is off by at most its amplitude, a held extreme by up to twice that
+        k = min(1.0, (stale_s - MAX_EXTRAPOLATION_S - CENTRE_AFTER_S) / CENTRE_BLEND_S)
+        return (1.0 - k) * held + k * centre
 
     def velocity_mm_s(self) -> NDArray[np.float64] | None:
         with self._lock:

@@ -9,7 +9,8 @@ from core.effector import arm_inverse
 from core.planning.mothership import plan_application
 from drivers.sim.clock import ManualClock
 from server.executor.following import ArmFollower
-from server.executor.teat_track import REFERENCE_S, WATCH_PERIOD_S, TeatTrack
+from server.executor.teat_track import (CENTRE_AFTER_S, CENTRE_BLEND_S, MAX_EXTRAPOLATION_S, REFERENCE_S,
+                                        WATCH_PERIOD_S, TeatTrack)
 
 TIPS = np.array([[1595.0, 102.0, 674.0], [1725.0, 142.0, 677.0], [1595.0, 12.0, 674.0], [1725.0, -28.0, 677.0]])
 VELOCITY = np.array([6.0, -4.0, 1.0])  # mm/s, the udder as one body
@@ -114,7 +115,7 @@ def test_the_follower_aims_each_cup_at_its_teat_predicted_at_the_given_instant(r
     assert th1[2] == pytest.approx(th[2]) and th1[0] == pytest.approx(placement.theta_rad[0])
 
 
-def test_when_the_watch_goes_quiet_the_motion_is_carried_a_little_then_held():
+def test_when_the_watch_goes_quiet_the_motion_is_carried_a_little_held_then_drawn_to_its_centre():
     clock = ManualClock(0.0)
     watch, clicked = _moving_watch(clock, np.zeros((4, 3)))
     track = TeatTrack(watch, clock)
@@ -123,11 +124,20 @@ def test_when_the_watch_goes_quiet_the_motion_is_carried_a_little_then_held():
     quiet_from = clock.now_s() - WATCH_PERIOD_S  # the last read (the loop then slept one period)
     fresh = track.predict_mm(clock.now_s() + 0.1)
     np.testing.assert_allclose(fresh, VELOCITY * (clock.now_s() + 0.1), atol=1e-6)
-    clock.advance_s(1.5)  # no reads: the cups hide the tips
+    clock.advance_s(MAX_EXTRAPOLATION_S + CENTRE_AFTER_S - 0.1)  # no reads: the cups hide the tips
     held = track.predict_mm(clock.now_s() + 0.1)
     np.testing.assert_allclose(held, VELOCITY * (quiet_from + 0.3 + 0.1), atol=1e-6)  # 0.3 s on, then held
-    clock.advance_s(1.0)
-    np.testing.assert_allclose(track.predict_mm(clock.now_s() + 0.1), held, atol=1e-9)
+    # the kept samples' mean displacement: where a sway seen that long swings about
+    sample_times = np.array([t for t, _ in track._samples])
+    centre = VELOCITY * sample_times.mean()  # each sample is of its frame time
+    clock.advance_s(0.1 + CENTRE_BLEND_S / 2)  # into the blend: how far, from the time since the last read
+    k = (clock.now_s() - quiet_from - MAX_EXTRAPOLATION_S - CENTRE_AFTER_S) / CENTRE_BLEND_S
+    assert 0.0 < k < 1.0
+    np.testing.assert_allclose(track.predict_mm(clock.now_s() + 0.1), (1 - k) * held + k * centre, atol=1e-6)
+    clock.advance_s(CENTRE_BLEND_S)
+    np.testing.assert_allclose(track.predict_mm(clock.now_s() + 0.1), centre, atol=1e-6)
+    clock.advance_s(5.0)
+    np.testing.assert_allclose(track.predict_mm(clock.now_s() + 0.1), centre, atol=1e-6)
 
 
 def test_a_sample_of_the_reference_instant_fixes_the_offset_even_from_a_slow_tracker():
