@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import sqlite3
 import threading
+import weakref
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -83,7 +84,7 @@ class Database:
             raise DatabaseError(f"migrations: versions must be unique, ascending and >= 1, got {versions}")
         self.migrations = tuple(migrations)
         self._local = threading.local()
-        self._all: list[tuple[threading.Thread, sqlite3.Connection]] = []  # each connection with its thread
+        self._all: list[weakref.finalize] = []  # each open connection's closer
         self._all_lock = threading.Lock()
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._migrate()
@@ -91,25 +92,25 @@ class Database:
     # -- connections ------------------------------------------------------------------------------
 
     def connection(self) -> sqlite3.Connection:
-        """This thread's connection (opened on first use)."""
-        conn = getattr(self._local, "conn", None)
-        if conn is None:
+        """This thread's connection (opened on first use, closed when the thread ends)."""
+        held = getattr(self._local, "held", None)
+        if held is None:
             conn = sqlite3.connect(self.path, timeout=self.timeout_s, isolation_level=None, check_same_thread=False)
             conn.row_factory = sqlite3.Row
             conn.execute("PRAGMA journal_mode=WAL")
             conn.execute("PRAGMA foreign_keys=ON")
             conn.execute("PRAGMA synchronous=NORMAL")
-            self._local.conn = conn
+            held = _Held(conn)
+            self._local.held = held
+            # Closed as the thread ends: its thread-local slot is released then, and with it `held`. A
+            # console starts threads all day (each job's, the thread pool's); a connection kept for each
+            # would hold the file and its WAL open for ever (the soak bench's fds_growth found it), and
+            # closing the ended threads' ones only when a new thread opens its own left them open between.
+            closer = weakref.finalize(held, _close_quietly, conn)
             with self._all_lock:
-                # the connections of threads that have ended are closed here: a console starts threads all day
-                # (each job's, the thread pool's), and a connection kept for each would hold its files open
-                # for ever (the soak bench's fds_growth found it: 2 fds each, the file and its WAL, per job thread)
-                ended = [c for thread, c in self._all if not thread.is_alive()]
-                self._all = [(thread, c) for thread, c in self._all if thread.is_alive()]
-                self._all.append((threading.current_thread(), conn))
-            for old in ended:
-                old.close()
-        return conn
+                self._all = [c for c in self._all if c.alive]
+                self._all.append(closer)
+        return held.conn
 
     @contextmanager
     def transaction(self) -> Iterator[sqlite3.Connection]:
@@ -126,11 +127,8 @@ class Database:
     def close(self) -> None:
         """Close every thread's connection (call once, at shutdown)."""
         with self._all_lock:
-            for _, conn in self._all:
-                try:
-                    conn.close()
-                except sqlite3.ProgrammingError:
-                    pass  # closed from its own thread already
+            for closer in self._all:
+                closer()  # closes that thread's connection now (once: a finalizer runs at most once)
             self._all.clear()
         self._local = threading.local()
 
@@ -178,6 +176,23 @@ class Database:
                     "INSERT INTO schema_version (version, description, applied_at) VALUES (?, ?, ?)",
                     (migration.version, migration.description, _now()),
                 )
+
+
+class _Held:
+    """A thread's connection in its thread-local slot: when the thread ends the slot is released and
+    this with it, which closes the connection (`weakref.finalize` in Database.connection)."""
+
+    __slots__ = ("conn", "__weakref__")
+
+    def __init__(self, conn: sqlite3.Connection) -> None:
+        self.conn = conn
+
+
+def _close_quietly(conn: sqlite3.Connection) -> None:
+    try:
+        conn.close()
+    except sqlite3.Error:
+        pass  # already closed, or its database gone with the test's tmp dir
 
 
 def _statements(script: str) -> list[str]:
