@@ -49,11 +49,12 @@ class AuditLog:
         if action not in ACTIONS:
             raise ValueError(f"action: expected one of {', '.join(ACTIONS)}, got {action!r}")
         text = json.dumps(jsonable(detail or {}), allow_nan=False)
-        cursor = self.db.connection().execute(
-            "INSERT INTO audit_log (at, session_id, token_id, actor, role, action, target, detail_json)"
-            " VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
-            (_now(), self.session_id, getattr(principal, "token_id", None), getattr(principal, "name", None),
-             getattr(principal, "role", None), action, None if target is None else str(target), text))
+        with self.db.reading() as conn:
+            cursor = conn.execute(
+                "INSERT INTO audit_log (at, session_id, token_id, actor, role, action, target, detail_json)"
+                " VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                (_now(), self.session_id, getattr(principal, "token_id", None), getattr(principal, "name", None),
+                 getattr(principal, "role", None), action, None if target is None else str(target), text))
         return int(cursor.lastrowid)
 
     def safely(self, principal: Any, action: str, **kwargs: Any) -> None:
@@ -65,17 +66,18 @@ class AuditLog:
 
     def page(self, *, limit: int, offset: int) -> tuple[int, list[dict[str, Any]]]:
         """(total, the entries newest first from `offset`)."""
-        conn = self.db.connection()
-        total = int(conn.execute("SELECT COUNT(*) FROM audit_log").fetchone()[0])
-        rows = conn.execute(
-            "SELECT id, at, session_id, token_id, actor, role, action, target, detail_json FROM audit_log"
-            " ORDER BY id DESC LIMIT ? OFFSET ?", (int(limit), int(offset))).fetchall()
+        with self.db.reading() as conn:
+            total = int(conn.execute("SELECT COUNT(*) FROM audit_log").fetchone()[0])
+            rows = conn.execute(
+                "SELECT id, at, session_id, token_id, actor, role, action, target, detail_json FROM audit_log"
+                " ORDER BY id DESC LIMIT ? OFFSET ?", (int(limit), int(offset))).fetchall()
         return total, [_entry(row) for row in rows]
 
 
 def audit_rows(db: Database, session_id: int) -> list[dict[str, Any]]:
     """A session's audit entries, oldest first (for its export)."""
-    rows = db.connection().execute(
-        "SELECT id, at, session_id, token_id, actor, role, action, target, detail_json FROM audit_log"
-        " WHERE session_id = ? ORDER BY id", (int(session_id),)).fetchall()
+    with db.reading() as conn:
+        rows = conn.execute(
+            "SELECT id, at, session_id, token_id, actor, role, action, target, detail_json FROM audit_log"
+            " WHERE session_id = ? ORDER BY id", (int(session_id),)).fetchall()
     return [_entry(row) for row in rows]

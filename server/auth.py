@@ -91,10 +91,11 @@ class TokenStore:
         now = time.monotonic()
         if cached is not None and now - cached[0] < self.cache_s:
             return cached[1]
-        row = self.db.connection().execute(
-            "SELECT id, name, role, token_hash FROM access_tokens WHERE token_hash = ? AND revoked_at IS NULL",
-            (digest,),
-        ).fetchone()
+        with self.db.reading() as conn:
+            row = conn.execute(
+                "SELECT id, name, role, token_hash FROM access_tokens WHERE token_hash = ? AND revoked_at IS NULL",
+                (digest,),
+            ).fetchone()
         if row is None or not hmac.compare_digest(row["token_hash"], digest):
             self._cache.pop(digest, None)
             return None
@@ -113,16 +114,18 @@ class TokenStore:
 
     def get(self, token_id: int) -> dict | None:
         """One token's record (id, name, role, created_at, revoked_at; never its hash), or None."""
-        row = self.db.connection().execute(
-            "SELECT id, name, role, created_at, revoked_at FROM access_tokens WHERE id = ?", (int(token_id),)).fetchone()
+        with self.db.reading() as conn:
+            row = conn.execute("SELECT id, name, role, created_at, revoked_at FROM access_tokens WHERE id = ?",
+                               (int(token_id),)).fetchone()
         return None if row is None else dict(row)
 
     def count(self) -> int:
-        return int(self.db.connection().execute("SELECT COUNT(*) FROM access_tokens").fetchone()[0])
+        with self.db.reading() as conn:
+            return int(conn.execute("SELECT COUNT(*) FROM access_tokens").fetchone()[0])
 
     def list(self) -> list[dict]:
-        rows = self.db.connection().execute(
-            "SELECT id, name, role, created_at, revoked_at FROM access_tokens ORDER BY id").fetchall()
+        with self.db.reading() as conn:
+            rows = conn.execute("SELECT id, name, role, created_at, revoked_at FROM access_tokens ORDER BY id").fetchall()
         return [dict(row) for row in rows]
 
 

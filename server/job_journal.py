@@ -32,7 +32,9 @@ RECOVERY = "recovery"           # the record kind of a recovery's outcome (serve
 
 
 def _job_ids(db: Database, sql: str, *args: Any) -> list[str]:
-    return [str(row[0]) for row in db.connection().execute(sql, args).fetchall() if row[0] is not None]
+    with db.reading() as conn:
+        rows = conn.execute(sql, args).fetchall()
+    return [str(row[0]) for row in rows if row[0] is not None]
 
 
 def unfinished_jobs(db: Database) -> list[str]:
@@ -48,7 +50,9 @@ def needing_recovery(db: Database) -> list[str]:
     """Interrupted job ids (oldest first) that no completed recovery row names."""
     interrupted = _job_ids(db, "SELECT job_id FROM session_records WHERE kind = ? ORDER BY id", INTERRUPTED)
     recovered: set[str] = set()
-    for row in db.connection().execute("SELECT data_json FROM session_records WHERE kind = ?", (RECOVERY,)):
+    with db.reading() as conn:
+        rows = conn.execute("SELECT data_json FROM session_records WHERE kind = ?", (RECOVERY,)).fetchall()
+    for row in rows:
         data = json.loads(row[0])
         if data.get("event") == "done" and data.get("ok"):
             recovered.update(str(j) for j in data.get("job_ids") or [])
@@ -57,17 +61,19 @@ def needing_recovery(db: Database) -> list[str]:
 
 def interrupted_job(db: Database, job_id: str) -> dict[str, Any] | None:
     """The job as its "interrupted" row recorded it (None if it has none)."""
-    row = db.connection().execute("SELECT data_json FROM session_records WHERE kind = ? AND job_id = ?"
-                                  " ORDER BY id DESC LIMIT 1", (INTERRUPTED, str(job_id))).fetchone()
+    with db.reading() as conn:
+        row = conn.execute("SELECT data_json FROM session_records WHERE kind = ? AND job_id = ?"
+                           " ORDER BY id DESC LIMIT 1", (INTERRUPTED, str(job_id))).fetchone()
     return None if row is None else json.loads(row[0])
 
 
 def reconstruct(db: Database, job_id: str) -> dict[str, Any]:
     """The job from its journal rows, in the executor's shape (server/executor/job.py `as_dict`), state
     "interrupted". Times are the clock seconds of the session that ran it."""
-    rows = db.connection().execute(
-        "SELECT id, session_id, at, kind, actor, data_json FROM session_records WHERE job_id = ? ORDER BY id",
-        (str(job_id),)).fetchall()
+    with db.reading() as conn:
+        rows = conn.execute(
+            "SELECT id, session_id, at, kind, actor, data_json FROM session_records WHERE job_id = ? ORDER BY id",
+            (str(job_id),)).fetchall()
     job: dict[str, Any] = {"job_id": str(job_id), "schedule": "overlapped", "cow_tag": None, "state": INTERRUPTED,
                            "created_s": None, "ended_s": None, "teats_known_s": None, "cups_released_s": None,
                            "cups_on_time_s": None, "teats_robot_mm": None, "reason": None, "reasons": [],

@@ -59,11 +59,12 @@ class Recorder:
         # One statement in autocommit mode is its own transaction (committed when execute returns): no
         # BEGIN/COMMIT round trips, each of which lets the request's thread lose the interpreter to
         # the tracker and the renderer on a busy 2-core machine.
-        cursor = self.db.connection().execute(
-            "INSERT INTO session_records (session_id, at, kind, frame_id, job_id, actor, data_json)"
-            " VALUES (?, ?, ?, ?, ?, ?, ?)",
-            (self.session_id, _now(), kind, frame_id, None if job_id is None else str(job_id), actor, text),
-        )
+        with self.db.reading() as conn:
+            cursor = conn.execute(
+                "INSERT INTO session_records (session_id, at, kind, frame_id, job_id, actor, data_json)"
+                " VALUES (?, ?, ?, ?, ?, ?, ?)",
+                (self.session_id, _now(), kind, frame_id, None if job_id is None else str(job_id), actor, text),
+            )
         with self._lock:
             self.count += 1
         return int(cursor.lastrowid)
@@ -74,14 +75,16 @@ class Recorder:
 
 
 def list_sessions(db: Database) -> list[dict[str, Any]]:
-    rows = db.connection().execute(
-        "SELECT s.id, s.started_at, s.ended_at, s.mode, COUNT(r.id) AS records FROM console_sessions s"
-        " LEFT JOIN session_records r ON r.session_id = s.id GROUP BY s.id ORDER BY s.id").fetchall()
+    with db.reading() as conn:
+        rows = conn.execute(
+            "SELECT s.id, s.started_at, s.ended_at, s.mode, COUNT(r.id) AS records FROM console_sessions s"
+            " LEFT JOIN session_records r ON r.session_id = s.id GROUP BY s.id ORDER BY s.id").fetchall()
     return [dict(row) for row in rows]
 
 
 def session_exists(db: Database, session_id: int) -> bool:
-    return db.connection().execute("SELECT 1 FROM console_sessions WHERE id = ?", (int(session_id),)).fetchone() is not None
+    with db.reading() as conn:
+        return conn.execute("SELECT 1 FROM console_sessions WHERE id = ?", (int(session_id),)).fetchone() is not None
 
 
 def _pixel(points: Any, index: int) -> tuple[Any, Any]:
@@ -124,9 +127,10 @@ def export_session_csv(db: Database, session_id: int, out: io.TextIOBase | None 
     buffer = io.StringIO()
     writer = csv.DictWriter(buffer, fieldnames=CSV_COLUMNS, extrasaction="ignore", lineterminator="\n")
     writer.writeheader()
-    rows = db.connection().execute(
-        "SELECT id, at, kind, frame_id, job_id, actor, data_json FROM session_records WHERE session_id = ?"
-        " ORDER BY id", (int(session_id),)).fetchall()
+    with db.reading() as conn:
+        rows = conn.execute(
+            "SELECT id, at, kind, frame_id, job_id, actor, data_json FROM session_records WHERE session_id = ?"
+            " ORDER BY id", (int(session_id),)).fetchall()
     audits = audit_rows(db, session_id)
     next_audit = 0
 

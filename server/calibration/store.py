@@ -128,9 +128,10 @@ class CalibrationStore:
     # -- the active state (SQLite) --------------------------------------------------------------
 
     def active(self) -> ActiveState | None:
-        row = self.db.connection().execute(
-            "SELECT active_name, t_robot_camera_stale, kept_t_robot_camera_json, updated_at, actor, reason "
-            "FROM calibration_state WHERE id = 1").fetchone()
+        with self.db.reading() as conn:
+            row = conn.execute(
+                "SELECT active_name, t_robot_camera_stale, kept_t_robot_camera_json, updated_at, actor, reason "
+                "FROM calibration_state WHERE id = 1").fetchone()
         if row is None:
             return None
         kept = None if row[2] is None else np.array(json.loads(row[2]), dtype=np.float64).reshape(4, 4)

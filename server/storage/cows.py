@@ -100,13 +100,13 @@ class CowRecords:
 
     def get(self, tag_id: str) -> CowRecord | None:
         tag = _tag(tag_id)
-        conn = self.db.connection()
-        cow = conn.execute("SELECT tag_id, name, created_at FROM cows WHERE tag_id = ?", (tag,)).fetchone()
-        if cow is None:
-            return None
-        row = conn.execute(
-            "SELECT * FROM teat_patterns WHERE tag_id = ? ORDER BY revision DESC LIMIT 1", (tag,)
-        ).fetchone()
+        with self.db.reading() as conn:
+            cow = conn.execute("SELECT tag_id, name, created_at FROM cows WHERE tag_id = ?", (tag,)).fetchone()
+            if cow is None:
+                return None
+            row = conn.execute(
+                "SELECT * FROM teat_patterns WHERE tag_id = ? ORDER BY revision DESC LIMIT 1", (tag,)
+            ).fetchone()
         return CowRecord(cow["tag_id"], cow["name"], cow["created_at"], None if row is None else _revision(row))
 
     def require(self, tag_id: str) -> CowRecord:
@@ -116,7 +116,8 @@ class CowRecords:
         return record
 
     def tags(self) -> list[str]:
-        return [r[0] for r in self.db.connection().execute("SELECT tag_id FROM cows ORDER BY tag_id")]
+        with self.db.reading() as conn:
+            return [r[0] for r in conn.execute("SELECT tag_id FROM cows ORDER BY tag_id").fetchall()]
 
     def set_measured_pattern(
         self,
@@ -160,9 +161,8 @@ class CowRecords:
     def history(self, tag_id: str) -> list[PatternRevision]:
         """Every revision of her pattern, oldest first."""
         tag = _tag(tag_id)
-        rows = self.db.connection().execute(
-            "SELECT * FROM teat_patterns WHERE tag_id = ? ORDER BY revision", (tag,)
-        ).fetchall()
+        with self.db.reading() as conn:
+            rows = conn.execute("SELECT * FROM teat_patterns WHERE tag_id = ? ORDER BY revision", (tag,)).fetchall()
         return [_revision(r) for r in rows]
 
     def _append(self, tag, pattern, kind, method, when, alpha, note) -> PatternRevision:

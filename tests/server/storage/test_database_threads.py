@@ -1,6 +1,7 @@
-"""Per-thread SQLite connections (server/storage/database.py): a thread's connection is closed as the
-thread ends, so a console that starts threads all day (each job's, the thread pool's) holds no
-connection — and no file or WAL — for a thread that is gone (found by the soak bench's fds_growth)."""
+"""SQLite connections and threads (server/storage/database.py): blocks borrow the pool's connections,
+so a console that starts threads all day (each job's, the thread pool's) holds the same files open
+whichever threads touched the database; a thread's own connection (`connection()`) is closed as the
+thread ends (both found by the soak bench's fds_growth)."""
 
 from __future__ import annotations
 
@@ -10,8 +11,7 @@ import threading
 
 import pytest
 
-from server.storage.database import Database
-from tests.waiting import wait_for
+from server.storage.database import POOL_SIZE, Database
 
 
 def _open_in_a_thread(db: Database) -> sqlite3.Connection:
@@ -60,13 +60,64 @@ def test_fifty_threads_that_wrote_leave_no_file_open(tmp_path):
             thread = threading.Thread(target=write, args=(n,))
             thread.start()
             thread.join(10)
-        assert db.connection().execute("SELECT COUNT(*) FROM t").fetchone()[0] == 50
-        # A thread's locals are released just after join() returns, on the ending thread: wait for it.
-        # SQLite keeps one closed connection's descriptor of the file while another connection of the
-        # process holds a lock on it (closing it would drop that lock: POSIX locks are per process) and
-        # reuses it for the next open: one at most, not one per thread.
-        wait_for(lambda: _db_fds(path) <= before + 1, 5.0, f"the database's open files back to at most {before + 1}")
-        assert sum(c.alive for c in db._all) == 1  # only this thread's connection is open
+        with db.reading() as conn:
+            assert conn.execute("SELECT COUNT(*) FROM t").fetchone()[0] == 50
+        assert _db_fds(path) == before  # the writers borrowed the pool's connections
+        assert db._all == []  # and none kept one of its own
     assert _db_fds(path) == 0  # close(): this thread's too
 
 
+
+
+def test_blocks_borrow_the_pools_connections_and_threads_keep_none(tmp_path):
+    """reading() and transaction() lend one of POOL_SIZE connections opened with the database: a thread
+    that ran a block holds nothing after it, so the open files do not follow the threads."""
+    path = tmp_path / "t.sqlite"
+    with Database(path) as db:
+        with db.transaction() as tx:
+            tx.execute("CREATE TABLE t (x INTEGER)")
+        before = _db_fds(path)
+
+        def write_and_read(n: int) -> None:
+            with db.transaction() as tx:
+                tx.execute("INSERT INTO t VALUES (?)", (n,))
+            with db.reading() as conn:
+                assert conn.execute("SELECT COUNT(*) FROM t WHERE x = ?", (n,)).fetchone()[0] == 1
+
+        threads = [threading.Thread(target=write_and_read, args=(n,)) for n in range(20)]
+        for thread in threads:  # all at once: more blocks than the pool's connections
+            thread.start()
+        for thread in threads:
+            thread.join(30)
+        with db.reading() as conn:
+            assert conn.execute("SELECT COUNT(*) FROM t").fetchone()[0] == 20
+        assert len(db._idle) == POOL_SIZE  # every block gave its connection back
+        assert _db_fds(path) == before
+        assert db._all == []  # no thread kept a connection of its own
+
+
+def test_a_block_inside_a_block_of_the_same_thread_shares_its_connection(tmp_path):
+    with Database(tmp_path / "t.sqlite") as db:
+        with db.transaction() as tx:
+            tx.execute("CREATE TABLE t (x INTEGER)")
+        with db.transaction() as tx:
+            tx.execute("INSERT INTO t VALUES (1)")
+            with db.reading() as inner:  # sees the uncommitted row: the same connection
+                assert inner is tx and inner.execute("SELECT COUNT(*) FROM t").fetchone()[0] == 1
+            assert db.connection() is tx
+        with pytest.raises(RuntimeError, match="boom"), db.transaction() as tx:
+            tx.execute("INSERT INTO t VALUES (2)")
+            raise RuntimeError("boom")
+        with db.reading() as conn:
+            assert conn.execute("SELECT COUNT(*) FROM t").fetchone()[0] == 1  # rolled back, lent again clean
+            assert not conn.in_transaction
+
+
+def test_after_close_the_pool_is_empty_and_a_lent_connection_is_closed_when_given_back(tmp_path):
+    db = Database(tmp_path / "t.sqlite")
+    with db.reading() as conn:
+        db.close()
+        conn.execute("SELECT 1")  # still usable inside its block
+    with pytest.raises(sqlite3.ProgrammingError, match="closed"):
+        conn.execute("SELECT 1")
+    assert db._idle == []
