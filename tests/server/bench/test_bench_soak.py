@@ -46,7 +46,8 @@ def test_the_check_finds_a_lost_event_one_out_of_order_and_a_job_nobody_saw():
 def test_the_resources_of_this_process_tree_are_read():
     mine = tree_resources(os.getpid())
     assert mine["rss_mb"] > 10 and mine["threads"] >= 1 and mine["fds"] >= 3 and mine["processes"] >= 1
-    assert mine["rss_mb_by_process"]["serve"] <= mine["rss_mb"]  # the root, named so
+    # the root, named so; each process's figure is rounded to 0.1 MB, the total is not
+    assert mine["rss_mb_by_process"]["serve"] <= mine["rss_mb"] + 0.05
     assert tree_resources(2 ** 22 + 12345) == {"rss_mb": 0.0, "threads": 0, "fds": 0, "processes": 0,
                                                "rss_mb_by_process": {}}
 
