@@ -221,6 +221,13 @@ def _fold_to_neutral(rig: MatrixRig) -> None:
     lab.robot.move_linear(neutral_pose(limits), speed=limits.robot_fast_speed_mm_s, wait=True, timeout_s=60.0)
 
 
+@pytest.fixture(scope="module")
+def rig():
+    """The module's rig (import it with `restored` into a test module: one lab for all its cells)."""
+    with matrix_rig() as made:
+        yield made
+
+
 @pytest.fixture(autouse=True)
 def restored(rig):
     """After every cell, passed or failed: `restore` (so one cell's failure is not the next one's)."""

@@ -24,8 +24,8 @@ from tests.server.executor.fault_matrix import (
     assert_event_names,
     assert_retracted_clear,
     inject_and_finish,
-    matrix_rig,
-    restored,  # noqa: F401 - the autouse fixture: every cell restores the rig after it
+    restored,  # noqa: F401 - with rig: the module's lab, restored after every cell
+    rig,  # noqa: F401
     start,
     wait_in_use,
 )
@@ -36,12 +36,6 @@ WATCHED = ("idle", "waiting_for_teats", "retrieving", "approaching", "positionin
 STOPS_DELIVERING = {"timeout": ("DeviceTimeoutError", "no frame"),
                     "unplugged": ("DeviceNotConnectedError", "connection lost"),
                     "alarm": ("DeviceFaultError", "DeviceTemperatureStatus")}
-
-
-@pytest.fixture(scope="module")
-def rig():
-    with matrix_rig() as rig:
-        yield rig
 
 
 def _tracked_job(rig) -> tuple[str, OnDemandTracking]:

@@ -17,19 +17,13 @@ from tests.server.executor.fault_matrix import (
     assert_retracted_clear,
     assert_stopped_in_place,
     inject_and_finish,
-    matrix_rig,
     restore,
-    restored,  # noqa: F401 - the autouse fixture: every cell restores the rig after it
+    restored,  # noqa: F401 - with rig: the module's lab, restored after every cell
+    rig,  # noqa: F401
     run_to_done,
     start,
     wait_in_use,
 )
-
-
-@pytest.fixture(scope="module")
-def rig():
-    with matrix_rig() as rig:
-        yield rig
 
 
 def _robot_moving(rig):

@@ -5,24 +5,16 @@ through her hind leg (found by the crash bench for the restart recovery, issue 1
 
 from __future__ import annotations
 
-import pytest
-
 from core.planning.mothership import neutral_pose
 from tests.server.executor.fault_matrix import (
     assert_cups_accounted,
     assert_retracted_clear,
     inject_and_finish,
-    matrix_rig,
-    restored,  # noqa: F401 - the autouse fixture: the rig restored after the test
+    restored,  # noqa: F401 - with rig: the module's lab, restored after every cell
+    rig,  # noqa: F401
     start,
     wait_in_use,
 )
-
-
-@pytest.fixture(scope="module")
-def rig():
-    with matrix_rig() as rig:
-        yield rig
 
 
 def test_an_abort_at_the_cup_stand_backs_out_along_the_aisle_never_through_the_legs_band(rig):
