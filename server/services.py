@@ -293,6 +293,7 @@ class Services:
                 self.live.stop_following(f"cannot track this selection: {error}")
         with self._lock:
             self.selection, self.selection_result = body, result
+        self.monitor_nudge()  # the state is a per-tick snapshot: the next one carries the new tracker state
         if self.waiting_job_id is not None and body.get("usable"):
             with phases("job"):
                 body["job"] = self._hand_to_waiting_job(result, float(pair.left.timestamp_s))

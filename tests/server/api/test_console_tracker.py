@@ -20,8 +20,10 @@ def test_selections_feed_the_tracker_and_a_new_cow_restarts_it(console):
     assert [t["updates"] for t in tracked] == [1, 2, 3] and tracked[-1]["cow"] == "TRACK-1"
     np.testing.assert_allclose(np.array(tracked[-1]["tips_mm"]), np.array(truth_tips(console)), atol=2.0)
     assert all(s > 0 for row in tracked[-1]["sigma_mm"] for s in row)
-    state = request(console, "GET", "/api/v1/state", "viewer").json()
-    assert state["tracker"]["updates"] == 3
+    # GET /state answers the monitor's latest snapshot (composed each tick, nudged by the selection): wait for it
+    state = wait_for(lambda: (lambda s: s if (s.get("tracker") or {}).get("updates") == 3 else None)(
+        request(console, "GET", "/api/v1/state", "viewer").json()), 30.0, "a state whose tracker has 3 updates")
+    assert state["tracker"]["cow"] == "TRACK-1"
     assert request(console, "POST", "/api/v1/cows/TRACK-2/arrive", "operator").status_code == 200
     body = request(console, "POST", "/api/v1/selection", "operator", true_selection(console)).json()
     assert body["tracked"]["updates"] == 1 and body["tracked"]["cow"] == "TRACK-2"
