@@ -792,6 +792,8 @@ class SimProjections(Message):
     timestamp_s: float
     left: list[Vec2 | None]
     right: list[Vec2 | None]
+    tips_mm: list[Vec3] = Field(description="the true teat tips (robot frame, mm) at the frame's instant: a "
+                                "swaying cow's teats are elsewhere a moment later (scoring only)")
 
 
 class SimCups(Message):

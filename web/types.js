@@ -1298,6 +1298,8 @@
  * @property {number} timestamp_s
  * @property {Array<(Array<number>|null)>} left
  * @property {Array<(Array<number>|null)>} right
+ * @property {Array<Array<number>>} tips_mm - the true teat tips (robot frame, mm) at the frame's instant: a
+ *   swaying cow's teats are elsewhere a moment later (scoring only)
  */
 
 /**

@@ -130,9 +130,11 @@ def cow_movement(body: CowMovementBody, principal: Operator, services: ServicesD
 def projections(principal: Viewer, services: ServicesDep,
                 frame_id: Annotated[int | None, Query(ge=0)] = None) -> dict:
     pair = services.frame_pair(frame_id)
-    pixels = services.lab.world.true_pixels(pair.left)
+    world = services.lab.world
+    pixels = world.true_pixels(pair.left)
     return {"frame_id": pair.frame_id, "timestamp_s": pair.left.timestamp_s,
-            "left": np.round(pixels["left"], 4).tolist(), "right": np.round(pixels["right"], 4).tolist()}
+            "left": np.round(pixels["left"], 4).tolist(), "right": np.round(pixels["right"], 4).tolist(),
+            "tips_mm": np.round(world.true_tips_robot(pair.left.timestamp_s), 4).tolist()}
 
 
 @router.post("/cups/reset", response_model=SimCups)

@@ -512,17 +512,22 @@ def test_apply_runs_a_job_with_live_state_and_estop_stops_the_next(console):
         assert started.status_code == 202, started.text
         job_id = started.json()["job_id"]
         assert request(console, "POST", "/api/v1/apply", "operator").status_code == 409  # one job at a time
-        state_times, job_events = [], []
+        running_states, job_events = [], []
         t0 = time.monotonic()
         while time.monotonic() - t0 < 3.0:
             message = ws.receive_json()
             if message["type"] == "state" and (message["data"].get("job") or {}).get("running"):
-                state_times.append(message["t"])
+                running_states.append((message["t"], message["data"]["monitor"]["published"]))
                 rates = message["data"]["monitor"]
                 assert (rates["sample_hz"], rates["publish_hz"]) == (settings.job_state_hz, settings.job_state_hz)
             elif message["type"] == "job":
                 job_events.append(message["data"].get("type"))
-        assert len(state_times) >= 2 and (state_times[-1] - state_times[0]) / (len(state_times) - 1) <= 0.12
+        # The publish rate from the monitor's own count: a state snapshot not yet sent when a newer one comes is
+        # dropped for the newer (server/events.py), so the messages this test received while it was busy with
+        # the two POSTs above are fewer than were published — counting them measured the test, not the console.
+        assert len(running_states) >= 2, running_states
+        (t_first, n_first), (t_last, n_last) = running_states[0], running_states[-1]
+        assert t_last > t_first and (n_last - n_first) / (t_last - t_first) >= 1.0 / 0.12, running_states
         assert job_events  # job steps are pushed
     job = _wait_job(console, job_id)
     assert job["state"] == "done", {k: job.get(k) for k in ("state", "reason", "result", "fault", "error", "steps")}
