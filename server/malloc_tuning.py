@@ -10,6 +10,10 @@ mappings, returned to the system when freed; a cap on the arenas bounds the per-
 
 Only where glibc is the C library (Linux); elsewhere, or when MALLOC_MMAP_THRESHOLD_ / MALLOC_ARENA_MAX
 are set in the environment (the operator's choice wins), nothing is changed.
+
+What was set is also put in the environment, which glibc reads when a process starts: the console's
+children (the simulated cameras' spawned render process, drivers/sim/render/worker.py, which receives a
+frame pair's worth of arrays every frame too) start with the same settings.
 """
 
 from __future__ import annotations
@@ -28,8 +32,9 @@ ARENA_MAX = 4
 
 
 def tune_malloc(environ: dict[str, str] | None = None) -> dict[str, int]:
-    """Apply the settings (call early, before the console's threads start); returns what was set."""
-    environ = dict(os.environ) if environ is None else environ
+    """Apply the settings (call early, before the console's threads start and before any child is spawned);
+    returns what was set, and writes it into `environ` (default: this process's environment, for children)."""
+    environ = os.environ if environ is None else environ
     if not sys.platform.startswith("linux"):
         return {}
     name = ctypes.util.find_library("c")
@@ -42,6 +47,8 @@ def tune_malloc(environ: dict[str, str] | None = None) -> dict[str, int]:
     applied: dict[str, int] = {}
     if "MALLOC_MMAP_THRESHOLD_" not in environ and mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES) == 1:
         applied["mmap_threshold_bytes"] = MMAP_THRESHOLD_BYTES
+        environ["MALLOC_MMAP_THRESHOLD_"] = str(MMAP_THRESHOLD_BYTES)
     if "MALLOC_ARENA_MAX" not in environ and mallopt(M_ARENA_MAX, ARENA_MAX) == 1:
         applied["arena_max"] = ARENA_MAX
+        environ["MALLOC_ARENA_MAX"] = str(ARENA_MAX)
     return applied

@@ -10,9 +10,14 @@ import sys
 import pytest
 
 CHILD = """
-import json
+import json, os, subprocess, sys
 from server.malloc_tuning import tune_malloc
-print(json.dumps(tune_malloc()))  # glibc's mallopt answers 1 for a setting it took
+applied = tune_malloc()  # glibc's mallopt answers 1 for a setting it took
+# a process this one starts afterwards (as serve spawns the render child) inherits the settings
+grandchild = subprocess.run([sys.executable, "-c", "import json, os; print(json.dumps({k: v for k, v in "
+                             "os.environ.items() if k.startswith('MALLOC_')}))"], capture_output=True, text=True,
+                            check=True)
+print(json.dumps({"applied": applied, "children": json.loads(grandchild.stdout)}))
 """
 
 
@@ -25,14 +30,20 @@ def run_child(env_extra: dict[str, str]) -> dict:
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt: Linux only")
-def test_serve_fixes_the_mmap_threshold_and_caps_the_arenas():
-    assert run_child({}) == {"mmap_threshold_bytes": 256 * 1024, "arena_max": 4}
+def test_serve_fixes_the_mmap_threshold_and_caps_the_arenas_for_itself_and_its_children():
+    result = run_child({})
+    assert result["applied"] == {"mmap_threshold_bytes": 256 * 1024, "arena_max": 4}
+    assert result["children"] == {"MALLOC_MMAP_THRESHOLD_": str(256 * 1024), "MALLOC_ARENA_MAX": "4"}
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt: Linux only")
 def test_the_operators_environment_wins():
-    assert run_child({"MALLOC_ARENA_MAX": "2"}) == {"mmap_threshold_bytes": 256 * 1024}
-    assert run_child({"MALLOC_MMAP_THRESHOLD_": "65536", "MALLOC_ARENA_MAX": "2"}) == {}
+    result = run_child({"MALLOC_ARENA_MAX": "2"})
+    assert result["applied"] == {"mmap_threshold_bytes": 256 * 1024}
+    assert result["children"] == {"MALLOC_MMAP_THRESHOLD_": str(256 * 1024), "MALLOC_ARENA_MAX": "2"}
+    result = run_child({"MALLOC_MMAP_THRESHOLD_": "65536", "MALLOC_ARENA_MAX": "2"})
+    assert result["applied"] == {}
+    assert result["children"] == {"MALLOC_MMAP_THRESHOLD_": "65536", "MALLOC_ARENA_MAX": "2"}
 
 
 def test_elsewhere_nothing_is_changed(monkeypatch):
