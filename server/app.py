@@ -51,8 +51,13 @@ def _build_executor(services: Services) -> Any:
     except ImportError:
         log.warning("server.executor is not available: apply/jobs answer 503")
         return None
+    from server.storage.job_archive import JobArchive  # noqa: PLC0415
+
+    # finished jobs beyond the newest jobs_kept_in_memory go to the database (a console that runs for weeks)
+    archive = JobArchive(services.db, getattr(services.recorder, "session_id", None))
     return JobExecutor(services.lab, on_event=services.on_executor_event, on_plan=services.on_plan,
-                       latch=services.estop_latch)  # one E-stop latch for the console and the executor
+                       latch=services.estop_latch,  # one E-stop latch for the console and the executor
+                       archive=archive, keep_in_memory=services.settings.jobs_kept_in_memory)
 
 
 def _bring_up(services: Services) -> None:

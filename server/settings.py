@@ -59,6 +59,8 @@ class Settings(BaseSettings):
     # jobs
     bring_up: bool = Field(default=True, description="home the axes and go to neutral at start (executor)")
     schedule: str = Field(default="overlapped", description="the executor's schedule: overlapped or sequential")
+    jobs_kept_in_memory: int = Field(default=200, ge=1, le=100_000, description="the newest jobs the executor "
+                                     "keeps in memory; older finished ones are read back from the database")
 
     # monitoring
     state_hz: float = Field(default=5.0, gt=0, le=200, description="device sampling rate with no job running "

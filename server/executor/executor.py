@@ -65,6 +65,7 @@ from server.executor.lifecycle import JobWorker
 from server.executor.plan_runner import PlanRunner
 from server.executor.planning import JobPlanning
 from server.executor.recovery import Recovery
+from server.executor.registry import KEEP_IN_MEMORY, JobArchiveLike, JobRegistry
 from server.executor.restart_recovery import is_recovery_source, retract_after_restart
 from server.executor.run_state import JobRun, TeatWatch, TipsPredictor
 from server.executor.safety import SafetyMonitor
@@ -86,11 +87,14 @@ class JobExecutor:
     on_plan(plan, kind): told each plan as it starts to run (the 3D view draws its path).
     cup_sensor: on hardware, `cup_sensor(index) -> bool` says whether cup index 0..3 is on a teat.
     latch: the E-stop latch to share (the console's Services gives its own); default a new one.
+    archive: where finished jobs beyond the newest `keep_in_memory` go (the console gives its database's,
+    server/storage/job_archive.py); without one every job stays in memory (registry.py).
     """
 
     def __init__(self, lab: Any, limits: MotionLimits | None = None, *, on_event: Callable[[dict], Any] | None = None,
                  cup_sensor: Callable[[int], bool] | None = None,
-                 on_plan: Callable[[Plan, str], Any] | None = None, latch: EstopLatch | None = None) -> None:
+                 on_plan: Callable[[Plan, str], Any] | None = None, latch: EstopLatch | None = None,
+                 archive: JobArchiveLike | None = None, keep_in_memory: int = KEEP_IN_MEMORY) -> None:
         self.lab = lab
         self.limits = limits if limits is not None else MotionLimits.from_mapping(lab.motion_table)
         self.clock = lab.clock
@@ -116,8 +120,7 @@ class JobExecutor:
         self._worker = JobWorker(ctx, self._planning, runner, self._conveyor, recovery, following, safety.check,
                                  self.estop)
         self._lock = waits.rlock()  # the registry and the current run; never taken on the E-stop's way
-        self._jobs: dict[str, Job] = {}
-        self._order: list[str] = []
+        self._jobs = JobRegistry(archive, keep_in_memory)  # the newest in memory, older finished ones archived
         self._run: JobRun | None = None
         self._last_stop: StopReport | None = None
 
@@ -177,8 +180,7 @@ class JobExecutor:
                 if run.track is not None:
                     run.track.stop()
                 raise
-            self._jobs[job.job_id] = job
-            self._order.append(job.job_id)
+            self._jobs.add(job)
             self._run = run
             self.cups.set_fine(False)
             job.cups = self._observer.observe()
@@ -186,7 +188,8 @@ class JobExecutor:
             run.thread = waits.thread(self._worker.work, name=f"job-{job.job_id}", args=(run,))
             self._events.emit("job_started", run, schedule=schedule, teats_known=teats is not None)
             run.thread.start()
-            return job.job_id
+        self._jobs.archive_old()  # outside the lock: a database write (only the finished jobs beyond the kept)
+        return job.job_id
 
     def provide_teats(self, job_id: str, tips_robot_mm: ArrayLike, *,
                       predict_tips_at: TipsPredictor | None = None,
@@ -204,9 +207,8 @@ class JobExecutor:
         with self._lock:
             run = self._run
             if run is None or run.job.job_id != job_id:
-                if job_id in self._jobs:
-                    raise JobStateError(f"job {job_id} is {self._jobs[job_id].state}; it does not take teats")
-                raise JobNotFoundError(job_id)
+                other = self._jobs.as_dict(job_id)  # JobNotFoundError if there is no such job
+                raise JobStateError(f"job {job_id} is {other['state']}; it does not take teats")
             if run.job.state not in ("idle", "retrieving", "waiting_for_teats") or run.teats_event.is_set():
                 raise JobStateError(f"job {job_id} is {run.job.state}; teats are taken only before the approach")
             self._planning.accept_teats(run, tips, predict_tips_at if predict_tips_at is not None else run.predict,
@@ -218,8 +220,7 @@ class JobExecutor:
         with self._lock:
             run = self._run
             if run is None or run.job.job_id != job_id or run.job.finished:
-                raise JobNotFoundError(job_id) if job_id not in self._jobs else JobStateError(
-                    f"job {job_id} is {self._jobs[job_id].state}")
+                raise JobStateError(f"job {job_id} is {self._jobs.as_dict(job_id)['state']}")
             run.abort_reason = reason
             run.teats_event.set()
             if run.plan_wake is not None:
@@ -305,9 +306,8 @@ class JobExecutor:
         record.planned = {**record.planned, "interrupted": job.get("interrupted")}
         record.done_event.set()
         with self._lock:
-            if record.job_id not in self._jobs:
-                self._jobs[record.job_id] = record
-                self._order.append(record.job_id)
+            self._jobs.add(record)
+        self._jobs.archive_old()
 
     def recover_after_restart(self, job_id: str, *, entry_pose: ArrayLike | None = None,
                               band: Any = None) -> dict[str, Any]:
@@ -336,38 +336,24 @@ class JobExecutor:
             job.done_event.set()
 
     def job(self, job_id: str) -> dict[str, Any]:
-        with self._lock:
-            if job_id not in self._jobs:
-                raise JobNotFoundError(job_id)
-            return self._jobs[job_id].as_dict()
+        """The job's snapshot (from memory, or the archive for an older finished one); JobNotFoundError."""
+        return self._jobs.as_dict(job_id)
 
     def job_snapshot(self, job_id: str) -> dict[str, Any]:
-        """`job(job_id)` without taking the executor's lock, for a caller on the event loop: the lock may be
-        held by a job's planning for a while, and a dict look-up is atomic; the record's copy is safe against
-        its worker writing (Job.as_dict)."""
-        job = self._jobs.get(job_id)
-        if job is None:
-            raise JobNotFoundError(job_id)
-        return job.as_dict()
+        """`job(job_id)` for a caller on the event loop: no executor lock (it may be held by a job's planning
+        for a while); the registry's look-up is a dict get, the record's copy safe against its worker writing
+        (Job.as_dict); an archived job is one indexed row."""
+        return self._jobs.as_dict(job_id)
 
     def jobs(self) -> list[dict[str, Any]]:
-        with self._lock:
-            return [self._jobs[j].as_dict() for j in self._order]
+        return self._jobs.all()
 
     def jobs_page(self, limit: int, before: str | None = None) -> tuple[list[dict[str, Any]], int, str | None]:
         """The `limit` newest jobs made before job `before` (all when None), oldest first; with how many jobs
         there are and the `before` of the next older page (None when this page reaches the first job).
         JobNotFoundError for an unknown `before`. Only the page is copied: a console that ran a thousand
-        jobs answers a dashboard's list as fast as one that ran ten."""
-        with self._lock:
-            end = len(self._order)
-            if before is not None:
-                if before not in self._jobs:
-                    raise JobNotFoundError(before)
-                end = self._order.index(before)
-            start = max(0, end - int(limit))
-            page = [self._jobs[j].as_dict() for j in self._order[start:end]]
-            return page, len(self._order), (self._order[start] if start > 0 else None)
+        jobs answers a dashboard's list as fast as one that ran ten (registry.py: memory, then the archive)."""
+        return self._jobs.page(limit, before)
 
     def state(self) -> dict[str, Any]:
         """{state: idle | <job state> | estopped | fault | recovery_needed, job_id, latched_by, estop: last stop
@@ -393,10 +379,9 @@ class JobExecutor:
 
     def wait(self, job_id: str, timeout_s: float | None = None) -> dict[str, Any]:
         """Block until the job has ended (or timeout_s clock seconds); returns the job."""
-        with self._lock:
-            if job_id not in self._jobs:
-                raise JobNotFoundError(job_id)
-            job = self._jobs[job_id]
+        job = self._jobs.in_memory(job_id)
+        if job is None:
+            return self._jobs.as_dict(job_id)  # archived: long finished (or JobNotFoundError)
         self.context.waits.wait_event(job.done_event, timeout_s)
         return job.as_dict()
 
@@ -406,10 +391,9 @@ class JobExecutor:
         waits = self.context.waits
         wanted = (states,) if isinstance(states, str) else tuple(states)
         deadline = waits.deadline(timeout_s)
-        with self._lock:
-            if job_id not in self._jobs:
-                raise JobNotFoundError(job_id)
-            job = self._jobs[job_id]
+        job = self._jobs.in_memory(job_id)
+        if job is None:
+            return str(self._jobs.as_dict(job_id)["state"])  # archived: long finished (or JobNotFoundError)
         while waits.before(deadline):
             if job.state in wanted or job.finished:
                 return job.state

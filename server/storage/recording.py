@@ -94,6 +94,19 @@ CONSOLE_MIGRATIONS: tuple[Migration, ...] = (
         CREATE INDEX session_records_by_kind ON session_records(kind, id);
         """,
     ),
+    Migration(
+        106,
+        "finished jobs moved out of the executor's memory, whole, for GET /jobs (server/storage/job_archive.py)",
+        """
+        CREATE TABLE archived_jobs (
+            seq         INTEGER PRIMARY KEY AUTOINCREMENT,
+            session_id  INTEGER REFERENCES console_sessions(id) ON DELETE CASCADE,
+            job_id      TEXT NOT NULL,
+            data_json   TEXT NOT NULL,
+            UNIQUE (session_id, job_id)
+        );
+        """,
+    ),
 )
 
 

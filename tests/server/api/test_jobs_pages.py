@@ -80,3 +80,22 @@ def test_a_bad_page_is_refused_naming_the_field(jobs_console, query, field, stat
     answer = call(console, "GET", f"/api/v1/jobs{query}", "viewer")
     assert answer.status_code == status, answer.text
     assert field in answer.text
+
+
+def test_jobs_beyond_the_kept_are_read_back_from_the_database(jobs_console):
+    """The console keeps the newest `jobs_kept_in_memory` (200) jobs as objects; the older ones above were
+    written to the database's archived_jobs and dropped from memory — and every answer is the same."""
+    console, order = jobs_console
+    services = console.services
+    kept = services.settings.jobs_kept_in_memory
+    registry = services.executor._jobs
+    in_memory = [job_id for job_id in order if registry.in_memory(job_id) is not None]
+    assert in_memory == order[-kept:]  # the newest, and nothing older in memory
+    with services.db.reading() as conn:
+        archived = [row[0] for row in conn.execute("SELECT job_id FROM archived_jobs WHERE session_id = ? ORDER BY seq",
+                                                   (services.recorder.session_id,))]
+    assert archived == order[:-kept]
+    first = call(console, "GET", f"/api/v1/jobs/{order[0]}", "viewer")
+    assert first.status_code == 200, first.text
+    assert first.json()["state"] == "interrupted" and first.json()["job_id"] == order[0]
+    assert call(console, "GET", "/api/v1/jobs/nosuchjob", "viewer").status_code == 404
