@@ -60,6 +60,21 @@ def _build_executor(services: Services) -> Any:
                        archive=archive, keep_in_memory=services.settings.jobs_kept_in_memory)
 
 
+def _end_the_job_for_shutdown(services: Services) -> None:
+    """SIGTERM or Ctrl-C: a running job is aborted and retracted (the executor's close, which E-stops it only if
+    the retract does not end in time); a last job left unretracted is recorded for a confirmed recovery at the
+    next start (server/crash_recovery.py `record_at_shutdown`)."""
+    executor = services.executor
+    if executor is None or not callable(getattr(executor, "close", None)):
+        return
+    try:
+        last_job = executor.close()
+        if services.recovery is not None and isinstance(last_job, dict):
+            services.recovery.record_at_shutdown(last_job)
+    except Exception:  # noqa: BLE001 - shutting down must finish
+        log.exception("ending the job for shutdown failed")
+
+
 def _bring_up(services: Services) -> None:
     """Home the axes and go to neutral (server.executor.prepare_lab) in the background, so the
     console answers at once; apply is refused (409) until this is done."""
@@ -222,6 +237,7 @@ def create_app(settings: Settings | None = None, *, lab: Any = None, executor: A
             yield
         finally:
             if services is not None:
+                _end_the_job_for_shutdown(services)  # first: the retract needs the devices and their supervisor
                 if services.devices is not None:
                     services.devices.stop()
                 if services.monitor is not None:

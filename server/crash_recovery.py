@@ -117,6 +117,33 @@ class CrashRecovery:
         print(f"mothership: job {', '.join(self.job_ids)} was interrupted; nothing moves until an operator "
               "confirms the recovery (POST /api/v1/recovery {\"confirm\": true})", flush=True)
 
+    # -- shutdown -----------------------------------------------------------------------------
+
+    def record_at_shutdown(self, last_job: dict[str, Any] | None) -> bool:
+        """The console is shutting down (SIGTERM, Ctrl-C: server/app.py), after the executor's close aborted and
+        retracted any running job. A last job that ended neither done nor retracted (E-stopped, now or before,
+        perhaps under the cow; a retract that failed) left the devices where they stopped: it is recorded
+        "interrupted" (server/job_journal.py), so the next start comes up latched "recovery needed" and nothing
+        moves — no homing, no bring-up — until an operator confirms the retract, as after a kill -9. Returns
+        whether it recorded one."""
+        if not last_job or last_job.get("schedule") == "recovery" or last_job.get("state") == "done":
+            return False
+        if last_job.get("retracted") is True or self.needed:  # retracted; or a recovery is still to be confirmed
+            return False
+        ended = str(last_job.get("state"))
+        states = [st.get("state") for st in last_job.get("states") or [] if st.get("state") not in (ended, None)]
+        where = states[-1] if states else "idle"
+        job = {**last_job, "state": "interrupted",
+               "states": [*(last_job.get("states") or []), {"state": "interrupted", "t_s": None}],
+               "reason": (f"interrupted: the console shut down after the job ended {ended} in {where} without "
+                          f"retracting ({last_job.get('reason')}); the devices are where they stopped"),
+               "interrupted": {"in_state": where, "ended": ended, "at_shutdown": True,
+                               "steps_running": [], "session_id": getattr(self.services.recorder, "session_id", None)}}
+        mark_interrupted(self.services.recorder, job)
+        log.warning("job %s ended %s without retracting: the next start needs a confirmed recovery",
+                    job["job_id"], ended)
+        return True
+
     # -- the operator's confirmation ----------------------------------------------------------
 
     def confirm(self, principal: Any) -> dict[str, Any]:

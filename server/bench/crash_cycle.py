@@ -142,6 +142,21 @@ class CrashLab:
             if path.exists():
                 path.rename(self.work / f"serve-crash-{self.starts}.{suffix}.txt")
 
+    def terminate(self, *, timeout_s: float = 120.0) -> tuple[int, float]:
+        """SIGTERM, as systemd or Ctrl-C stops the console; wait for it to exit. Returns (exit code, wall s)."""
+        assert self.console is not None
+        process = self.console.process
+        started = time.monotonic()
+        os.kill(process.pid, signal.SIGTERM)
+        code = process.proc.wait(timeout_s)
+        took = time.monotonic() - started
+        process.close()
+        for suffix in ("stdout", "stderr"):  # keep each run's log
+            path = self.work / f"serve-crash.{suffix}.txt"
+            if path.exists():
+                path.rename(self.work / f"serve-crash-{self.starts}.{suffix}.txt")
+        return int(code), took
+
     def close(self) -> None:
         if self.console is not None:
             self.console.close()

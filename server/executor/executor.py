@@ -49,8 +49,8 @@ from server.executor.cup_observer import CupObserver
 from server.executor.cups import cup_source_for
 from server.executor.errors import (
     EstopLatchedError,
+    ExecutorError,
     JobBusyError,
-    JobNotFoundError,
     JobStateError,
     NoValidPlanError,
     ResetRefusedError,
@@ -78,6 +78,10 @@ __all__ = ["JobExecutor", "SCHEDULES"]
 SCHEDULES = ("sequential", "overlapped")
 RESET_RETRY_S = 0.1             # clock seconds before the reset's second try at bringing the devices back
 STATE_POLL_S = 0.001            # clock seconds between looks at a job's state in wait_for_state
+# A running job at shutdown (SIGTERM, Ctrl-C) is aborted and retracted, as the operator's abort; this long
+# (clock s) it may take — a retract is a few seconds — before the E-stop ends it where it is.
+SHUTDOWN_RETRACT_S = 30.0
+SHUTDOWN_REASON = "the console is shutting down"
 
 
 class JobExecutor:
@@ -400,14 +404,27 @@ class JobExecutor:
             waits.sleep_s(STATE_POLL_S)
         return job.state
 
-    def close(self) -> None:
+    def close(self, retract_timeout_s: float = SHUTDOWN_RETRACT_S) -> dict[str, Any] | None:
+        """Shut down. A running job is aborted as an operator's abort is — stop, then the safe retract — and
+        given `retract_timeout_s` clock seconds to end; only a job still running then is E-stopped where it is
+        (an E-stop under the cow leaves the cups and the arms there). Returns the last job's record (None if
+        none ran): the console records one that did not end retracted as needing a recovery at the next start
+        (server/crash_recovery.py)."""
         with self._lock:
             run = self._run
         if run is not None and not run.job.finished:
-            self.estop("shutdown")
+            if not self.latch.is_latched:
+                try:
+                    self.abort(run.job.job_id, SHUTDOWN_REASON)
+                except ExecutorError:  # it ended meanwhile
+                    pass
+                self.context.waits.wait_event(run.job.done_event, retract_timeout_s)
+            if not run.job.finished:
+                self.estop("shutdown")
             if run.thread is not None:
                 self.context.waits.join(run.thread, 5.0)
         self._stop_all.close()
+        return None if run is None else run.job.as_dict()
 
     def device_state(self) -> DeviceState:
         """Where the devices are now, in plan terms (flange pose, joint values of eq. 2.1)."""

@@ -171,3 +171,37 @@ def test_mothership_serve_killed_mid_job_loses_nothing_and_moves_nothing(tmp_pat
         assert sum(job["state"] == "interrupted" for job in jobs) >= 1
         audit = lab.call("GET", "/audit?limit=100", role="admin").json()["entries"]
         assert any(entry["action"] == "recovery" for entry in audit)
+
+
+@pytest.mark.slow
+def test_mothership_serve_stopped_mid_job_retracts_first_and_starts_again_without_a_recovery(tmp_path):
+    """SIGTERM while the arms rise under the cow: the console aborts the job and retracts before it exits (not
+    the E-stop that left them between her legs); the next start on the same data dir needs no recovery and
+    brings the lab up, the effector outside the legs band."""
+    import sqlite3
+    from contextlib import closing
+
+    from server.bench.crash_cycle import CrashLab, _device_sample, legs_band_excess_mm  # noqa: PLC0415
+    from server.executor.executor import SHUTDOWN_REASON
+
+    with CrashLab(tmp_path) as lab:
+        lab.start()
+        job_id = lab.start_job()
+        at_stop = lab.wait_for("tracking", job_id)
+        teats = at_stop["teats_robot_mm"]
+        code, _ = lab.terminate()
+        # uvicorn shuts down gracefully (the lifespan's end ran), then raises the captured signal again, so the
+        # exit status says SIGTERM ended it, as a shell or systemd expects
+        assert code in (0, -15), code
+        db = lab.console.data_dir / "mothership.sqlite"
+        with closing(sqlite3.connect(db)) as conn:
+            assert conn.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+            rows = {kind: json.loads(data) for kind, data in conn.execute(
+                "SELECT kind, data_json FROM session_records WHERE job_id = ? ORDER BY id", (job_id,))}
+        assert rows["outcome"]["result"] == "aborted" and rows["outcome"]["reason"] == SHUTDOWN_REASON, rows["outcome"]
+        assert "interrupted" not in rows and "estop" not in rows  # retracted: nothing to recover
+        lab.start()  # waits for the bring-up to be done: no "recovery needed" latch held it back
+        state = lab.get("/state")
+        assert not (state.get("recovery") or {}).get("needed") and (state.get("executor") or {}).get("state") == "idle"
+        excess = legs_band_excess_mm(teats, [_device_sample(state)])
+        assert not excess or max(excess) <= 1e-6, excess  # not between her legs
