@@ -371,6 +371,7 @@ class Services:
             self.recorder.record("estop", entry, actor=source)
         finally:
             self.bus.publish("estop", entry)
+            self.monitor_nudge()  # the next state (GET /state, /ws) carries the latch now, not a tick later
         return entry
 
     def reset(self, actor: str) -> dict[str, Any]:
@@ -389,6 +390,7 @@ class Services:
         entry = {"by": actor, "at": _now_iso(), "errors": errors}
         self.recorder.record("reset", entry, actor=actor)
         self.bus.publish("reset", entry)
+        self.monitor_nudge()
         return entry
 
     def estop_state(self, executor_state: dict[str, Any] | None = None) -> dict[str, Any]:

@@ -367,10 +367,9 @@ def test_estop_in_the_middle_of_a_second_job_stops_it(operator, console):
     page.click("#apply")
     page.wait_for_function("window.mothership.jobId !== null && window.mothership.job")
     # In the middle: once the robot is moving.
-    deadline = time.monotonic() + 30
-    while time.monotonic() < deadline and not console.api("GET", "/state").get("robot", {}).get("moving"):
-        time.sleep(0.05)
-    assert console.api("GET", "/state")["robot"].get("moving"), "the second job never moved the robot"
+    # (the robot may pause between moves: what counts is that it was seen moving, not a second read after)
+    wait_for(lambda: console.api("GET", "/state").get("robot", {}).get("moving"), 30.0, "the second job moving the robot",
+             poll_s=0.05)
     page.click("#estop")
     page.wait_for_function("document.getElementById('estop-status').textContent.includes('latched')", timeout=5000)
     job = wait_job(page, ("aborted", "fault", "done"), 10.0)
@@ -454,7 +453,8 @@ def test_dashboards_for_several_viewers_and_estop_for_every_role(browser, consol
         for _, other in pages:
             other.wait_for_function("document.getElementById('estop-status').textContent.includes('latched')",
                                     timeout=5000)
-        assert console.api("GET", "/state")["estop"]["latched"] is True
+        # GET /state is the monitor's per-tick snapshot (the E-stop nudges it): the next one carries the latch
+        wait_for(lambda: console.api("GET", "/state")["estop"]["latched"] is True, 10.0, "/state showing the latch")
         reset_until_accepted(console)
         for _, other in pages:
             other.wait_for_function("!document.getElementById('estop-status').textContent.includes('latched')",

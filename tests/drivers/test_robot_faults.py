@@ -37,7 +37,7 @@ def test_no_answer_times_out_within_bounds_and_names_the_device():
         started = time.monotonic()
         with pytest.raises(DeviceTimeoutError, match=r"^robot: no answer to GETPOSE after 2 attempts.*cable"):
             rig.driver.pose()
-        assert time.monotonic() - started < 0.4
+        assert time.monotonic() - started < 2 * 0.1 + 1.0  # 2 attempts × 0.1 s, plus slack: bounded, not hung
         rig.driver.ping()  # the link is usable again
 
 
@@ -93,7 +93,7 @@ def test_a_movel_never_answered_asks_status_and_raises_if_the_link_is_dead():
         with pytest.raises(DeviceTimeoutError, match="may be moving") as caught:
             rig.driver.move_linear(offset(dx=30.0))
         assert caught.value.device == "robot"
-        assert time.monotonic() - started < 0.5
+        assert time.monotonic() - started < 2 * 0.1 + 1.0  # MOVEL then STATUS, 0.1 s each, plus slack
         assert rig.driver.is_moving  # unknown is treated as possibly moving
         rig.twin.restore_link()
         assert rig.driver.refresh_status() == "IDLE"  # never reached the controller
@@ -108,7 +108,7 @@ def test_a_dropped_line_mid_move_times_out_wait_done_instead_of_hanging():
         started = time.monotonic()
         with pytest.raises(DeviceTimeoutError, match="stopped answering while move .* may still be moving"):
             rig.driver.wait_done(move_id, timeout_s=10.0)
-        assert time.monotonic() - started < 1.0
+        assert time.monotonic() - started < 0.4 + 1.0  # nominally ~0.3–0.4 s, plus slack; far below the 10 s
         assert rig.driver.is_moving  # the driver does not pretend to know it stopped
         # The arm finished its move while nobody could hear; the line comes back; STATUS settles it.
         wait_for(lambda: not rig.physics.is_moving(rig.now_s()), 30.0, "the arm to finish its move unheard")

@@ -1,5 +1,6 @@
 """RobotLineDriver against RobotTwin over a real pty: every command, moves, stops, I/O, E-stop."""
 
+import math
 import threading
 import time
 
@@ -32,7 +33,8 @@ def test_commands_need_a_connection():
 
 def test_ping_pose_and_status():
     with robot_rig() as rig:
-        assert rig.driver.ping() < 0.1
+        round_trip_s = rig.driver.ping()
+        assert 0.0 < round_trip_s < 2.0 and math.isfinite(round_trip_s)  # a real round trip, not a timeout
         np.testing.assert_allclose(rig.driver.pose(), HOME, atol=1e-3)
         assert rig.driver.refresh_status() == "IDLE"
         assert rig.received_verbs()[:3] == ["STATUS", "PING", "GETPOSE"]
@@ -111,24 +113,27 @@ def test_stop_from_another_thread_releases_a_blocked_wait_done_promptly():
         thread.join(timeout=2.0)
         assert not thread.is_alive()
         assert outcome["result"] == "STOPPED"
-        assert stop_returned - called < 0.1
-        # slow speed: 100 mm/s stops at 2000 mm/s² in 0.05 s simulated — well under 0.2 s of wall time
-        assert outcome["at"] - called < 0.3
+        # "promptly": neither stop() nor the released waiter sat out wait_done's 10 s timeout (or the 1 s move);
+        # slow speed: 100 mm/s stops at 2000 mm/s² in 0.05 s simulated, so nominally a few ms of wall time
+        assert stop_returned - called < 2.0
+        assert outcome["at"] - called < 2.0
 
 
 def test_stop_is_not_blocked_behind_a_request_the_controller_never_answers():
-    with robot_rig(timeout_s=0.5, retries=0) as rig:
+    with robot_rig(timeout_s=5.0, retries=0) as rig:
         move_id = rig.driver.move_linear(offset(dx=1000.0), speed="slow")
         rig.twin.inject_no_answer(1)
         heard = len(rig.twin.received)
         pending = threading.Thread(target=lambda: pytest.raises(Exception, rig.driver.pose))
         pending.start()
-        # GETPOSE is now outstanding for up to 0.5 s: the twin swallowed a request and pose() waits for it
+        # GETPOSE is now outstanding for up to 5 s: the twin swallowed a request and pose() waits for it
         wait_for(lambda: len(rig.twin.received) > heard and inside(pending, "pose"), 10.0,
                  "a swallowed request with pose() waiting for its answer")
         called = time.monotonic()
         rig.driver.stop()
-        assert time.monotonic() - called < 0.1
+        # queued behind the unanswered GETPOSE, stop() would take its full 5 s timeout; it takes a round trip
+        # (STOP's reply then releases pose() too: the answer before it was evidently lost)
+        assert time.monotonic() - called < 2.0
         with pytest.raises(RobotMoveError, match="STOPPED"):
             rig.driver.wait_done(move_id, timeout_s=2.0)
         pending.join()
@@ -251,12 +256,12 @@ def test_standalone_twin_serves_a_socket():
 
 def test_events_arriving_between_replies_are_routed_to_the_move_not_to_requests():
     with robot_rig() as rig:
-        move_id = rig.driver.move_linear(offset(dx=60.0), speed="slow")
+        move_id = rig.driver.move_linear(offset(dx=600.0), speed="slow")  # 6 s simulated, ~0.6 s of wall time
         poses = []
-        deadline = time.monotonic() + 3.0
+        deadline = time.monotonic() + 10.0
         while rig.driver.is_moving and time.monotonic() < deadline:
             poses.append(rig.driver.pose()[0, 3])  # GETPOSE replies interleave with EVT DONE
-        rig.driver.wait_done(move_id, timeout_s=1.0)
+        rig.driver.wait_done(move_id, timeout_s=5.0)
         # how many round trips fit in the move is the host's speed (5 under a load of 10 on 2 cores);
         # what matters is that replies kept coming during it, in order, and no line went astray
         assert len(poses) >= 2 and poses == sorted(poses)
@@ -265,7 +270,8 @@ def test_events_arriving_between_replies_are_routed_to_the_move_not_to_requests(
 
 def test_a_driver_connecting_while_the_arm_moves_knows_it_is_moving():
     with robot_rig() as rig:
-        move_id = rig.driver.move_linear(offset(dx=300.0), speed="slow")
+        # 1000 mm at 100 mm/s: 10 s simulated, ~1 s of wall time to disconnect, reconnect and say hello in
+        move_id = rig.driver.move_linear(offset(dx=1000.0), speed="slow")
         rig.driver.disconnect()  # e.g. the console restarted mid-move
         from drivers.robot_line.driver import RobotLineDriver
 
@@ -273,5 +279,5 @@ def test_a_driver_connecting_while_the_arm_moves_knows_it_is_moving():
             assert second.is_moving
             with pytest.raises(RobotBusyError):
                 second.move_linear(offset(dx=10.0))
-            second.wait_done(move_id, timeout_s=3.0)  # it hears the EVT DONE of a move it did not start
+            second.wait_done(move_id, timeout_s=10.0)  # it hears the EVT DONE of a move it did not start
             assert not second.is_moving

@@ -20,12 +20,14 @@ def test_movel_round_trip_to_the_printed_precision(move_id, xyz, rpy, speed):
     assert line.endswith(b"\r\n") and len(line) <= p.MAX_LINE
     parsed = p.parse_request(line[:-2])
     assert parsed.move_id == move_id
-    assert all(abs(a - b) <= 0.0005 for a, b in zip(parsed.xyz_mm, xyz))
-    assert all(abs(a - b) <= 0.00005 for a, b in zip(parsed.rpy_deg, rpy))
+    # half the last printed digit, plus the float error of the subtraction (0.0625 prints as 0.062, and
+    # 0.0625 - 0.062 is a hair over 0.0005 in binary floating point)
+    assert all(abs(a - b) <= 0.0005 + 1e-9 for a, b in zip(parsed.xyz_mm, xyz))
+    assert all(abs(a - b) <= 0.00005 + 1e-9 for a, b in zip(parsed.rpy_deg, rpy))
     if isinstance(speed, str):
         assert parsed.speed == speed
     else:
-        assert abs(parsed.speed - speed) <= 0.0005
+        assert abs(parsed.speed - speed) <= 0.0005 + 1e-9
 
 
 def test_movel_line_is_the_documented_text():

@@ -160,12 +160,13 @@ def test_a_twin_killed_is_lost_and_comes_back_by_itself_when_restarted(tmp_path,
         wait_for("the bring-up", lambda: console.state()["bringup"]["state"] == "done", 180)
         linear = lab_twins["linear"]
         linear.kill()  # the cable out
-        lost = wait_for("the linear controller seen lost", lambda: (d := console.state()["devices"]["linear"])[
-            "state"] == "disconnected" and d, 60)
+        # the supervisor marks the device, then tells the console (bring-up "needed", the fault): a snapshot may
+        # fall between the two, so wait for the whole of it
+        state = wait_for("the linear controller seen lost", lambda: (s := console.state())["devices"]["linear"][
+            "state"] == "disconnected" and s["bringup"]["state"] == "needed" and any(
+            f["source"] == "device linear" for f in s["faults"]) and s, 60)
+        lost = state["devices"]["linear"]
         assert "link lost" in lost["error"], lost
-        state = console.state()
-        assert state["bringup"]["state"] == "needed", state["bringup"]
-        assert any(f["source"] == "device linear" for f in state["faults"]), state["faults"]
         status, body = console.api("POST", "/apply", {})
         assert status == 409 and {"device_disconnected", "not_homed"} <= {r["code"] for r in body["reasons"]}, body
         assert console.api("POST", "/bringup")[0] == 409  # homing needs every motion device
@@ -225,11 +226,10 @@ def test_the_robot_killed_mid_job_faults_the_job_naming_it_and_homes_again_when_
         assert "robot" in job["reason"], job["reason"]
         # the console keeps serving, and shows the robot lost
         assert console._health()
-        robot = wait_for("the robot seen disconnected", lambda: (d := console.state()["devices"]["robot"])[
-            "state"] == "disconnected" and d, 60)
+        state = wait_for("the robot seen disconnected", lambda: (s := console.state())["devices"]["robot"][
+            "state"] == "disconnected" and s["bringup"]["state"] == "needed" and s, 60)
+        robot = state["devices"]["robot"]
         assert "link lost" in robot["error"], robot
-        state = console.state()
-        assert state["bringup"]["state"] == "needed", state["bringup"]
         steps = setup_steps(console)
         assert "robot is disconnected" in steps["devices"]["why"], steps["devices"]
         assert [a["label"] for a in steps["devices"]["actions"]] == ["Reconnect robot"]

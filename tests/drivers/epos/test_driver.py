@@ -84,18 +84,19 @@ def test_homing_times_out_instead_of_hanging():
         rig.endpoint.stop()
 
 
-def test_move_reaches_target_and_reports_the_drives_position(homed_rig):
+def test_move_reaches_target_and_reports_the_drives_position(slow_homed_rig):
+    homed_rig = slow_homed_rig  # a 1.2 rad move long enough (~0.1 s wall) to be seen moving on a loaded host
     servo, physics = homed_rig.servo, homed_rig.physics
     servo.move_to_angle_rad(1.2)
     assert not servo.is_target_reached()
     assert physics.is_moving(homed_rig.now_s())
-    servo.wait_target_reached(timeout_s=2)
+    servo.wait_target_reached(timeout_s=5)
     assert servo.is_target_reached()
     assert servo.angle_rad() == pytest.approx(1.2, abs=1 / servo.counts_per_rad)
     # the arm itself carries Table 5.2's error (axis 1: within a few σ of 0.282° ± 1.051°)
     true_error_deg = math.degrees(physics.angle_rad(homed_rig.now_s()) - 1.2)
     assert abs(true_error_deg - 0.282) < 5 * 1.051
-    servo.move_to_angle_rad(-0.4, wait=True, timeout_s=2)
+    servo.move_to_angle_rad(-0.4, wait=True, timeout_s=5)
     assert servo.angle_rad() == pytest.approx(-0.4, abs=1 / servo.counts_per_rad)
 
 

@@ -274,7 +274,7 @@ def test_realtime_bytes_do_not_wait_behind_a_pending_homing(manual_rig):
     assert rig.twin.state == "Home"
     started = time.monotonic()
     status = rig.driver.soft_reset()
-    assert time.monotonic() - started < 0.5
+    assert time.monotonic() - started < rig.driver.reset_timeout_s + 1.0  # not behind the homing's 5 s
     worker.join(2.0)
     assert status.state == "Alarm" and status.alarm_code == 6
     assert failures and failures[0].code == 6 and "homing all axes failed" in str(failures[0])

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 import serial
@@ -48,13 +46,11 @@ def test_a_virtual_clock_lab_talks_to_its_twins_in_process():
 
 
 def test_bring_up_and_a_move_give_the_same_times_and_readings_every_run():
-    started = time.perf_counter()
     first = _bring_up_and_move(11)
-    wall_s = time.perf_counter() - started
     assert first == _bring_up_and_move(11)
     prepared_at = first[0][1]
-    assert prepared_at > 1.0  # homing takes seconds of clock time...
-    assert wall_s < prepared_at  # ...and less wall time than that, even on two busy cores
+    assert prepared_at > 1.0  # homing takes seconds of clock time (that clock time costs no wall time is
+    # tests/drivers/test_virtual_clock.py's claim; how fast this host runs the lab is not a correctness check)
     moved_by = np.subtract(first[1][2], first[0][2])
     np.testing.assert_allclose(moved_by, [50.0, -20.0, 30.0], atol=1.0)  # Table 5.4's error is sub-mm
 

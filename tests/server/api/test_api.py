@@ -527,7 +527,10 @@ def test_apply_runs_a_job_with_live_state_and_estop_stops_the_next(console):
         # the two POSTs above are fewer than were published — counting them measured the test, not the console.
         assert len(running_states) >= 2, running_states
         (t_first, n_first), (t_last, n_last) = running_states[0], running_states[-1]
-        assert t_last > t_first and (n_last - n_first) / (t_last - t_first) >= 1.0 / 0.12, running_states
+        # faster than at rest (idle_state_hz) by well over the noise of a loaded machine; the rate a job asks
+        # for, job_state_hz, is asserted in every message above
+        assert t_last > t_first and (n_last - n_first) / (t_last - t_first) >= 2 * settings.idle_state_hz, \
+            running_states
         assert job_events  # job steps are pushed
     job = _wait_job(console, job_id)
     assert job["state"] == "done", {k: job.get(k) for k in ("state", "reason", "result", "fault", "error", "steps")}

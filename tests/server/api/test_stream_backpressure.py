@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import socket
 import threading
-import time
 
 import numpy as np
 import pytest
@@ -79,14 +78,17 @@ def test_a_stalled_client_skips_to_the_newest_frames(live_server):
 
 
 def test_a_fast_client_gets_every_frame_at_the_source_rate(live_server):
-    port, token, _ = live_server
+    port, token, app = live_server
+    hub = app.state.services.hub
     sock = socket.create_connection(("127.0.0.1", port), timeout=30)
     sock.sendall(f"GET /api/v1/cameras/right/stream HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {token}\r\n\r\n".encode())
     buffer = bytearray()
     _read_part_id(sock, buffer)
-    started = time.monotonic()
+    grabbed_before = hub.grabbed
     ids = [_read_part_id(sock, buffer) for _ in range(30)]
-    rate = 30 / (time.monotonic() - started)
+    grabbed = hub.grabbed - grabbed_before
     sock.close()
-    assert rate > 10, rate  # the source gives 30/s; a loaded test machine still streams well above 10
-    assert len(set(ids)) == len(ids)
+    assert np.all(np.diff(ids) >= 1), ids  # each part a newer frame
+    # against the source, not the wall clock: a client that reads at once keeps pace with the grabber (the
+    # stalled client above skips 20 and more; a machine too busy to encode each frame may skip one or two)
+    assert np.diff(ids).max() <= 5 and len(ids) >= grabbed / 3, (ids, grabbed)

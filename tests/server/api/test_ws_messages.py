@@ -55,6 +55,10 @@ def test_every_message_of_a_job_run_is_defined(console):
     wait_for(lambda: call(console, "GET", f"/api/v1/jobs/{job_id}", "viewer").json()["state"] in ("done", "aborted",
                                                                                                     "fault"),
              180.0, f"job {job_id} to end", poll_s=0.2)
+    # the job's final state is set just before its job_finished event is sent (server/executor/lifecycle.py)
+    wait_for(lambda: any(m["type"] == "job" and m["data"].get("type") == "job_finished"
+                         and m["data"].get("job_id") == job_id for m in console.services.bus.recent(500)),
+             30.0, f"job {job_id}'s job_finished on the bus")
     assert call(console, "POST", "/api/v1/estop", "viewer").status_code == 200
     assert call(console, "POST", "/api/v1/reset").status_code == 200
 

@@ -15,6 +15,7 @@ import pytest
 from server.bench import bench_console as B
 from server.bench.console_probe import (BOUNDARY, Served, StreamCounter, dump_toml, parse_head, percentile_ms,
                                         process_tree, read_mjpeg, server_time_s, thread_cpu_s, tree_cpu_s)
+from tests.waiting import wait_for
 
 # burns ~0.3 s of CPU, says so in a file, then sleeps until killed
 BURN = ("import sys, time\n"
@@ -124,10 +125,15 @@ def test_closing_a_served_process_ends_its_whole_tree(tmp_path):
     tree = process_tree(served.pid)
     assert len(tree) == 2
     served.close(timeout_s=5.0)
-    time.sleep(0.2)
-    for pid in tree:
-        stat = f"/proc/{pid}/stat"
-        assert not os.path.exists(stat) or open(stat).read().rsplit(")", 1)[1].split()[0] == "Z"
+
+    def gone(pid: int) -> bool:
+        try:
+            with open(f"/proc/{pid}/stat") as stat:
+                return stat.read().rsplit(")", 1)[1].split()[0] == "Z"
+        except FileNotFoundError:
+            return True
+
+    wait_for(lambda: all(gone(pid) for pid in tree), 10.0, "every process of the tree ended")
 
 
 def test_a_figure_passes_on_its_limit_and_nan_is_not_judged():
