@@ -56,8 +56,9 @@ def apply_blockers(services: Any) -> list[Blocker]:
     recovery = getattr(services, "recovery", None)  # server/crash_recovery.py: a job the console never saw end
     if recovery is not None and recovery.needed:
         reasons.insert(0, Blocker("recovery_needed", f"job {', '.join(recovery.job_ids)} was interrupted (the console "
-                                                     "stopped while it ran): confirm the recovery first — POST "
-                                                     "/api/v1/recovery {\"confirm\": true} retracts from where the "
+                                                     "stopped while it ran): confirm the recovery first — the panel "
+                                                     "under the top bar, or POST /api/v1/recovery {\"confirm\": true}; "
+                                                     "it retracts from where the "
                                                      f"devices are (recovery {recovery.state})"))
     bringup = getattr(services, "bringup", {}) or {}
     state = bringup.get("state")

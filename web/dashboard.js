@@ -234,6 +234,7 @@ function deg(rad) { return Number.isFinite(rad) ? (rad * 180 / Math.PI).toFixed(
 /** @param {import("./types.js").State} s */
 function renderState(s) {
   dash.lastStateAt = Date.now();
+  renderRecovery(s.recovery); // recovery.js: after a restart that found an interrupted job
   const rows = [];
   const robot = s.robot || {};
   rows.push(["robot toolplate (mm)", robot.xyz_mm ? robot.xyz_mm.map((x) => fmt(x, 1)).join(", ") : robot.error || "—"]);

@@ -1378,6 +1378,7 @@ function onState(s) {
   renderTracking(s.tracking ?? null);
   noteCow(s.cow);
   if (s.control) noteControl(s.control);
+  renderRecovery(s.recovery); // recovery.js: after a restart that found an interrupted job
   renderApply();
 }
 

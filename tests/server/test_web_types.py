@@ -20,7 +20,7 @@ from server.commands.jsdoc_types import generate, js_type
 from server.schemas import FINAL_JOB_STATES, WS_MESSAGES
 
 TYPES_JS = web_dir() / "types.js"
-PAGES = ("operator.js", "common.js", "dashboard.js")
+PAGES = ("operator.js", "common.js", "dashboard.js", "recovery.js")
 TYPEDEF = re.compile(r"@typedef \{.*\} (\w+)\n")
 
 

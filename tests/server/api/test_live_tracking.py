@@ -43,8 +43,9 @@ def _select_true_tips(console, seed: int, tag: str, scene: str = "lab") -> dict:
 def test_after_a_selection_every_new_pair_is_measured_on_the_holes(console):
     selection = _select_true_tips(console, 3, "TRACK-3")
     first = _tracking_of(console, selection, "a tracked pair with all four tips measured")
-    later = wait_for(lambda: (t := _tracking(console)) and t.get("pairs", 0) >= 3 and t.get("rate_hz") and t,
-                     timeout_s=30.0, what="three tracked pairs and a rate", poll_s=0.1)
+    later = wait_for(lambda: (t := _tracking(console)) and t.get("pairs", 0) >= 3 and t.get("rate_hz")
+                     and t.get("time_s", -1.0) > first["time_s"] and t,
+                     timeout_s=30.0, what="three tracked pairs, a rate, and a pair newer than the first", poll_s=0.1)
     assert first["following"] and first["cow"] == "TRACK-3" and first["stopped"] is None
     truth = call(console, "GET", f"/api/v1/sim/projections?frame_id={first['frame_id']}", "viewer").json()
     error_px = np.concatenate([np.linalg.norm(np.array(first["pixels"][side]) - np.array(truth[side]), axis=1)
