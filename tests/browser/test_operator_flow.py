@@ -129,7 +129,10 @@ def test_a_wrong_token_is_refused_on_the_sign_in_page(browser, console):
 
 def test_both_feeds_update_live(operator, console):
     page = operator
+    # None when no pair is grabbed yet: the cameras start on demand (camera_idle_after_s), and this page's
+    # streams may not have asked yet
     first_ids = console.api("GET", "/cameras")["latest_frame_id"]
+    first_ids = -1 if first_ids is None else first_ids
     signatures = {}
     for cam in ("left", "right"):
         page.wait_for_function("(cam) => { const i = document.querySelector(`#feed-${cam} img.frame`); "
