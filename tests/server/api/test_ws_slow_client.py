@@ -109,6 +109,7 @@ def test_a_client_past_the_bound_is_closed_with_a_reason_and_its_reconnection_co
     url, services, headers = served
     bus = services.bus
     before = bus.subscriber_count
+    published_through: dict[str, int] = {}
 
     async def body() -> tuple[list[dict], Any, dict]:
         bus.max_backlog = 50  # for the subscription made next
@@ -119,6 +120,7 @@ def test_a_client_past_the_bound_is_closed_with_a_reason_and_its_reconnection_co
                 bus.max_backlog = MAX_BACKLOG
                 for n in range(COUNT):
                     bus.publish("job", _job(n), plain=True)
+                published_through["seq"] = bus.seq
                 wait_for(lambda: bus.subscriber_count == before, 30.0, "the slow client to be unsubscribed")
                 got = []
                 closed = None
@@ -139,7 +141,9 @@ def test_a_client_past_the_bound_is_closed_with_a_reason_and_its_reconnection_co
     assert closed.reason.startswith("too slow: 51 events") and "reconnect" in closed.reason
     jobs = [m["data"]["seq"] for m in got if m["type"] == "job"]
     assert jobs == list(range(len(jobs))) and len(jobs) < COUNT  # what it got came in order, then the close
-    assert hello["seq"] == bus.seq  # the reconnection's hello: everything up to now is behind it
+    # the reconnection's hello: everything published before it is behind it (the console's own state messages
+    # go on meanwhile, so the bus may be further on by now: CI saw 17 more under load)
+    assert published_through["seq"] <= hello["seq"] <= bus.seq, (published_through, hello["seq"], bus.seq)
     recent = hello["data"]["recent"]
     assert recent and recent[-1]["seq"] <= hello["seq"] and recent[-1]["data"]["seq"] == COUNT - 1
     assert time.monotonic() - started < 120
