@@ -65,10 +65,13 @@ def _end_the_job_for_shutdown(services: Services) -> None:
     the retract does not end in time); a last job left unretracted is recorded for a confirmed recovery at the
     next start (server/crash_recovery.py `record_at_shutdown`)."""
     executor = services.executor
-    if executor is None or not callable(getattr(executor, "close", None)):
+    if executor is None:
+        return
+    close = getattr(executor, "close", None) or getattr(executor, "stop", None)  # (a test's stand-in may only stop)
+    if not callable(close):
         return
     try:
-        last_job = executor.close()
+        last_job = close()
         if services.recovery is not None and isinstance(last_job, dict):
             services.recovery.record_at_shutdown(last_job)
     except Exception:  # noqa: BLE001 - shutting down must finish
@@ -243,7 +246,7 @@ def create_app(settings: Settings | None = None, *, lab: Any = None, executor: A
                 if services.monitor is not None:
                     services.monitor.stop()
                 services.hub.stop()
-                for part in (services.live, services.executor, services.scene3d):
+                for part in (services.live, services.scene3d):  # (the executor was closed first, above)
                     stop = getattr(part, "close", None) or getattr(part, "stop", None)
                     if stop is not None:
                         try:
